@@ -95,6 +95,7 @@ class Session:
         self.progress = Progress()
         self.rng = np.random.default_rng([config.seed, 2])  # resets only
         self._stop_requested = False
+        self._stopped_by_signal = False
         self._resumed = False
         self._last_checkpoint_step = 0
         self._pending_checkpoint: tuple[int, bytes] | None = None  # (global step, npz bytes)
@@ -152,8 +153,13 @@ class Session:
         for sink in self.sinks:
             sink.handle(event)
 
+    def _stop_on_signal(self) -> None:
+        self._stopped_by_signal = True
+        self.request_stop()
+
     def request_stop(self) -> None:
-        """Ask the loop to stop after the step in flight (signal handlers call this)."""
+        """Ask the loop to stop after the step in flight (the signal handlers call this, and
+        sinks that end a session early, such as the efficiency experiment's monitor)."""
         self._stop_requested = True
         if not getattr(self.bench, "virtual_time", False):
             self.bench.stop()
@@ -211,13 +217,14 @@ class Session:
 
     # --- the loop ----------------------------------------------------------------------
     async def run(self) -> SessionResult:
-        loop = asyncio.get_running_loop()
-        installed = []
+        # Plain signal handlers, not the event loop's: on a virtual-time bench the loop runs
+        # many steps without yielding, and a handler must still stop it after the step in
+        # flight. (They run in the main thread between bytecodes; elsewhere none is installed.)
+        previous = {}
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
-                loop.add_signal_handler(sig, self.request_stop)
-                installed.append(sig)
-            except (NotImplementedError, RuntimeError, ValueError):
+                previous[sig] = signal.signal(sig, lambda _signum, _frame: self._stop_on_signal())
+            except ValueError:  # not the main thread
                 pass
         wall = time.perf_counter()
         cfg = self.config
@@ -240,10 +247,10 @@ class Session:
                 pass
             raise
         finally:
-            for sig in installed:
-                loop.remove_signal_handler(sig)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
         self.bench.stop()
-        if interrupted and not self.checkpoint_path:
+        if interrupted and self._stopped_by_signal and not self.checkpoint_path:
             # Stopped by a signal without a checkpoint file: keep the work in one anyway.
             self.checkpoint_path = f"microbench-interrupted-{self.session_id[:8]}.ckpt.npz"
         if interrupted or (self.checkpoint_path

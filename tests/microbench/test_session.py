@@ -64,17 +64,23 @@ def test_same_seed_same_q_other_seed_other_q():
 
 
 class _StopAfter:
-    """A sink that asks the session to stop after `n` steps, as a signal handler would."""
+    """A sink that interrupts the session after `n` steps: with SIGINT to this process (the
+    session's handler catches it), or `by_signal=False` by asking it to stop, as a sink that
+    ends a session early does (the efficiency experiment's monitor)."""
 
     name = "stopper"
 
-    def __init__(self, n):
+    def __init__(self, n, by_signal=True):
         self.n = n
+        self.by_signal = by_signal
         self.session = None
 
     def handle(self, event):
         if isinstance(event, StepDone) and event.record.global_step + 1 == self.n:
-            self.session.request_stop()
+            if self.by_signal:
+                signal.raise_signal(signal.SIGINT)
+            else:
+                self.session.request_stop()
 
     def checkpoint_state(self):
         return None
@@ -83,10 +89,10 @@ class _StopAfter:
         pass
 
 
-def _interrupted_learn(config, record, checkpoint, stop_after):
+def _interrupted_learn(config, record, checkpoint, stop_after, by_signal=True):
     """Run `learn` but stop after `stop_after` steps (mid-episode)."""
     import microbench.learn as L
-    stopper = _StopAfter(stop_after)
+    stopper = _StopAfter(stop_after, by_signal)
     original = L.Session.run
 
     async def run(self):
@@ -129,6 +135,14 @@ def test_an_interrupted_session_without_a_checkpoint_file_still_keeps_one(tmp_pa
     assert (tmp_path / first.checkpoint).exists() and first.checkpoint.startswith("microbench-interrupted-")
     resumed = learn(config, resume=first.checkpoint, progress=False)
     assert resumed.result.q_sha256 == learn(config, progress=False).result.q_sha256
+
+
+def test_a_session_a_sink_stops_leaves_no_file_behind(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    first = _interrupted_learn(_small(episodes=3, seed=2, learner_q0=0.5), None, None, 300,
+                               by_signal=False)
+    assert first.result.interrupted and first.result.global_step == 300
+    assert first.checkpoint is None and list(tmp_path.iterdir()) == []
 
 
 def test_checkpoint_is_plain_npz_and_bad_files_are_clear_errors(tmp_path):
