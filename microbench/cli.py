@@ -229,8 +229,13 @@ def emulate_pi(axes, daisy_chain, time_scale):
               help="Folder for the CSV, the plots and report.md.")
 @click.option("--workers", type=click.IntRange(1), default=None, help="Local worker processes (default: the cores).")
 @click.option("--dask", "dask_address", help="Run on an existing Dask cluster, e.g. tcp://127.0.0.1:8786.")
+@click.option("--world", type=click.Choice(["sim", "model"]), default="sim", show_default=True,
+              help="Learn on the simulator, or on its dense empirical model (built once into OUT, "
+                   "then pushes cost microseconds; not for efficiency).")
+@click.option("--model-samples", type=click.IntRange(1), default=16, show_default=True,
+              help="Tries of every action from every state for --world model.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
-def experiment(name, runs, episodes, out, workers, dask_address, as_json):
+def experiment(name, runs, episodes, out, workers, dask_address, world, model_samples, as_json):
     """The paper's experiments: CSV data, a PNG plot and a section of OUT/report.md each."""
     from .experiments import EXPERIMENTS, make_executor, run_experiment
     names = [*EXPERIMENTS, "efficiency"] if name == "all" else [name]
@@ -238,10 +243,12 @@ def experiment(name, runs, episodes, out, workers, dask_address, as_json):
     with make_executor(workers=workers, dask=dask_address) as executor:
         for each in names:
             summary = run_experiment(each, runs=runs, episodes=episodes, out=out,
-                                     executor=executor, progress=not as_json)
+                                     executor=executor, progress=not as_json, world=world,
+                                     model_samples=model_samples)
             summaries.append(summary)
             if not as_json:
-                click.echo(f"{each}: {summary['runs']} runs in {summary['wall_s']} s on "
+                where = f" ({summary['world']})" if "world" in summary else ""
+                click.echo(f"{each}{where}: {summary['runs']} runs in {summary['wall_s']} s on "
                            f"{summary['executor']}; {summary['csv']}, {summary['plot']}")
     if as_json:
         click.echo(json.dumps({"experiments": [{k: v for k, v in s.items() if k != "results"}

@@ -19,12 +19,22 @@ __all__ = ["EXPERIMENTS", "DaskExecutor", "Executor", "LocalExecutor", "RunResul
            "make_executor", "run_experiment", "run_learning"]
 
 
+#: Where the runs of an experiment learn: the simulator itself, or its dense empirical model.
+WORLDS = ("sim", "model")
+
+
 def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | Path = "out",
                    executor: Executor | None = None, progress: bool = False,
-                   overrides: dict | None = None) -> dict:
+                   overrides: dict | None = None, world: str = "sim",
+                   model_samples: int = 16) -> dict:
     """Run experiment `name`, write its CSV, plot and report section; return a summary.
 
-    `overrides` (`Config.replace` keys) apply to every run under the experiment's own."""
+    `overrides` (`Config.replace` keys) apply to every run under the experiment's own.
+    `world` "model" learns on the simulator's dense empirical model (`model_world`), built with
+    `model_samples` tries per state and action (or read from OUT's cache) for each setting the
+    experiment varies; "sim" on the simulator."""
+    if world not in WORLDS:
+        raise ValueError(f"unknown world {world!r}; choose one of {', '.join(WORLDS)}")
     if name == "efficiency":
         return _run_efficiency(runs=runs, out=Path(out), executor=executor or LocalExecutor(),
                                progress=progress, overrides=overrides)
@@ -39,13 +49,17 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
         from dataclasses import replace
         specs = [replace(spec, overrides={**overrides, **spec.overrides}) for spec in specs]
     executor = executor or LocalExecutor()
+    start = time.perf_counter()
+    run = run_learning if world == "sim" else _model_runner(specs, out, executor, model_samples,
+                                                            progress)
+    model_s = time.perf_counter() - start
     results: list[RunResult | None] = [None] * len(specs)
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(specs), unit="run", desc=f"{name} on {executor.name}")
     start = time.perf_counter()
-    for index, result in executor.imap(run_learning, specs):
+    for index, result in executor.imap(run, specs):
         results[index] = result
         if bar is not None:
             bar.update(1)
@@ -57,11 +71,48 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
     done = [r for r in results if r is not None]
     write_csv(done, out / f"{name}.csv")
     section = experiment.report(done, out)
+    if world == "model":
+        heading, _, rest = section.partition("\n")
+        section = (f"{heading}\n\nLearnt on the simulator's dense empirical model ({model_samples} "
+                   f"tries of every action from every state; `--world model`), not on the "
+                   f"simulator itself.\n{rest}")
     _update_report(out / "report.md", name, section)
     return {"experiment": name, "runs": len(done), "episodes": episodes, "wall_s": round(wall, 1),
-            "executor": executor.name, "csv": str(out / f"{name}.csv"),
+            "world": world, "model_wall_s": round(model_s, 1), "executor": executor.name, "csv": str(out / f"{name}.csv"),
             "plot": str(out / f"{name}.png"), "report": str(out / "report.md"),
             "results": {r.spec.group + f"/seed{r.spec.seed}": r.steps_per_episode for r in done}}
+
+
+def _model_runner(specs, out: Path, executor, samples: int, progress: bool):
+    """One function for every spec: learning on the model of the spec's own overrides (built
+    once per distinct setting, e.g. per push length)."""
+    from .efficiency import build_model, model_path
+    from .model_world import ModelRunner, ModelsRunner
+    settings = {}
+    for spec in specs:
+        key = _model_overrides(spec.overrides)
+        settings.setdefault(tuple(sorted(key.items())), key)
+    paths = {}
+    for key, overrides in settings.items():
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(unit="chunk", desc=f"empirical model {dict(key) or 'defaults'}")
+        build_model(executor, samples=samples, cache_dir=out, overrides=overrides,
+                    progress=(lambda d, n: (setattr(bar, "total", n), bar.update(1)))
+                    if bar else None)
+        if bar is not None:
+            bar.close()
+        paths[key] = str(model_path(out, samples, overrides))
+    if len(paths) == 1:
+        return ModelRunner(next(iter(paths.values())))
+    return ModelsRunner(paths, _model_overrides)
+
+
+def _model_overrides(overrides: dict) -> dict:
+    """The overrides that change the world (not the learner, the task or the session)."""
+    return {k: v for k, v in overrides.items()
+            if not k.startswith(("learner_", "task_", "session_"))}
 
 
 def _run_efficiency(*, runs, out, executor, progress, overrides) -> dict:

@@ -61,15 +61,22 @@ def model_key(config_toml: str, samples: int) -> str:
     return hashlib.sha256(f"{samples}\n{config_toml}".encode()).hexdigest()[:16]
 
 
+def model_path(cache_dir: Path, samples: int, overrides: dict | None = None) -> Path:
+    """Where `build_model` caches the table of this configuration and sample count."""
+    from ..config import Config, config_to_toml
+    config = Config().replace(**dict(overrides or {}))
+    return Path(cache_dir) / f"model-{model_key(config_to_toml(config), samples)}.npz"
+
+
 def build_model(executor, *, samples: int, cache_dir: Path, overrides: dict | None = None,
                 chunk_states: int = 128, progress=None) -> np.ndarray:
     """`next_states` (n_states x 6 x samples, int32) of the simulator, from cache if present."""
-    from ..config import Config, config_to_toml
+    from ..config import Config
     from ..task import PushTask
     from drivers.geometry import BenchGeometry
     overrides = dict(overrides or {})
     config = Config().replace(**overrides)
-    path = Path(cache_dir) / f"model-{model_key(config_to_toml(config), samples)}.npz"
+    path = model_path(cache_dir, samples, overrides)
     if path.exists():
         with np.load(path, allow_pickle=False) as npz:
             return npz["next_states"]
@@ -253,7 +260,8 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
                               if bar else None)
     if bar is not None:
         bar.close()
-    task = PushTask(BenchGeometry.from_design(Config().replace(**overrides).geometry))
+    config = Config().replace(**overrides)
+    task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
     optimum = mean_from_uniform_starts(optimal_steps(next_states, task.goal_state), task.goal_state)
     specs = [EfficiencySpec(learner, seed, next_states, optimum, eval_every=eval_every,
                             max_pushes=max_pushes, overrides=overrides)

@@ -99,3 +99,45 @@ def test_efficiency_experiment_on_a_small_bench(tmp_path):
     assert again["optimum"] == summary["optimum"]
     assert (tmp_path / "efficiency.csv").exists() and (tmp_path / "efficiency.png").exists()
     assert "## efficiency" in summary["section"]
+
+
+def test_learning_on_a_model_table_follows_the_table(tmp_path):
+    import numpy as np
+
+    from drivers.geometry import BenchGeometry
+    from microbench.config import Config
+    from microbench.experiments.model_world import run_learning_on_model
+    from microbench.task import PushTask
+    config = Config().replace(**TINY)
+    task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
+    # every push from every state lands on the goal: every episode is one step
+    table = np.full((task.n_states, 6, 3), task.goal_state, dtype=np.int32)
+    np.savez(tmp_path / "to-goal.npz", next_states=table)
+    result = run_learning_on_model(RunSpec("t", "stmq", "stmq", 3, 4, TINY), str(tmp_path / "to-goal.npz"))
+    assert result.steps_per_episode == [1, 1, 1, 1] and all(result.reached_goal)
+    # every push stays put: episodes are cut at the configured cap
+    np.savez(tmp_path / "stay.npz", next_states=np.repeat(
+        np.arange(task.n_states, dtype=np.int32)[:, None, None], 6, axis=1).repeat(2, axis=2))
+    capped = run_learning_on_model(
+        RunSpec("t", "qlearning", "qlearning", 3, 2, {**TINY, "session_max_steps_per_episode": 50}),
+        str(tmp_path / "stay.npz"))
+    assert capped.steps_per_episode == [50, 50] and not any(capped.reached_goal)
+    with pytest.raises(ValueError, match="states.*rebuild it for this geometry"):
+        run_learning_on_model(RunSpec("t", "stmq", "stmq", 3, 1, {}), str(tmp_path / "stay.npz"))
+
+
+def test_compare_on_the_model_world_builds_the_model_once_and_depends_only_on_seeds(tmp_path):
+    overrides = {**TINY, **QUICK}
+    with LocalExecutor(workers=2) as executor:
+        first = run_experiment("compare", runs=1, episodes=2, out=tmp_path, executor=executor,
+                               overrides=overrides, world="model", model_samples=1)
+        (model,) = tmp_path.glob("model-*.npz")
+        built = model.stat().st_mtime_ns
+        again = run_experiment("compare", runs=1, episodes=2, out=tmp_path, executor=executor,
+                               overrides=overrides, world="model", model_samples=1)
+    assert list(tmp_path.glob("model-*.npz")) == [model] and model.stat().st_mtime_ns == built
+    assert first["world"] == "model" and first["results"] == again["results"]
+    report = (tmp_path / "report.md").read_text()
+    assert "## compare" in report and "dense empirical model" in report
+    with pytest.raises(ValueError, match="unknown world 'moon'"):
+        run_experiment("compare", out=tmp_path, world="moon")
