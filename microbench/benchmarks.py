@@ -18,15 +18,23 @@ def bench_sim(pushes: int = 5000, seed: int = 0) -> dict:
             "sim_physics_steps_per_push": round(result.physics_steps / pushes, 2)}
 
 
-def bench_recording(episodes: int = 10, rounds: int = 2, seed: int = 1) -> dict:
+def bench_recording(episodes: int = 10, rounds: int = 5, seed: int = 1) -> dict:
     """Learning throughput with and without `--record`, interleaved, and their ratio.
 
     The session is the default one (STM-Q on the simulated bench) for `episodes` episodes: the
-    same pushes with and without recording, since the seed fixes everything."""
+    same pushes with and without recording, since the seed fixes everything. One untimed
+    episode with and without recording first, so that neither side of the first round pays
+    for imports and compilation; each round runs both sides, alternating which goes first;
+    the ratio is the median of the rounds' ratios. Each recording is deleted once measured,
+    so that the page cache of earlier rounds' files does not weigh on later rounds."""
     from .learn import learn
     config = Config().replace(seed=seed, session_episodes=episodes)
     plain, recorded, sizes = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
+        warm_up = config.replace(session_episodes=1)
+        learn(warm_up, record=None, progress=False)
+        learn(warm_up, record=str(Path(tmp) / "warm-up.mcap"), progress=False)
+        (Path(tmp) / "warm-up.mcap").unlink()
         for k in range(rounds):
             for with_record in ((False, True) if k % 2 == 0 else (True, False)):
                 path = Path(tmp) / f"run{k}.mcap" if with_record else None
@@ -35,10 +43,13 @@ def bench_recording(episodes: int = 10, rounds: int = 2, seed: int = 1) -> dict:
                 (recorded if with_record else plain).append(rate)
                 if path:
                     sizes.append(path.stat().st_size / outcome.result.global_step)
-    ratio = statistics.median(r / p for r, p in zip(recorded, plain))
+                    path.unlink()
+    ratios = [r / p for r, p in zip(recorded, plain)]
+    ratio = statistics.median(ratios)
     return {"learn_steps_per_s": round(statistics.median(plain), 1),
             "learn_recorded_steps_per_s": round(statistics.median(recorded), 1),
             "recording_throughput_ratio": round(ratio, 3),
+            "recording_throughput_ratios": [round(x, 3) for x in ratios],
             "recording_cost_fraction": round(1 - ratio, 3),
             "recording_bytes_per_step": round(statistics.median(sizes), 1)}
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -130,6 +131,28 @@ def write_session(
         rec._file.flush()
         out.recorder = rec
     return out
+
+
+def chunk_end_offsets(path: Path) -> list[int]:
+    """The offset just after each top-level Chunk record of a file (its message indexes
+    follow: a cut among them loses nothing of the chunk)."""
+    data = Path(path).read_bytes()
+    ends, pos = [], 8
+    while pos + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if pos + 9 + length > len(data):
+            break
+        pos += 9 + length
+        if opcode == 0x06:
+            ends.append(pos)
+    return ends
+
+
+def step_chunk_end_offsets(s: Session) -> list[int]:
+    """For each step of `s` (closed), where the chunk holding its step record ends: the
+    smallest cut that keeps the step whole."""
+    ends = chunk_end_offsets(s.path)
+    return [max(e for e in ends if e <= end) for end in s.step_end_offsets]
 
 
 def same_record(a, b) -> bool:

@@ -10,7 +10,7 @@ from mcap.reader import make_reader
 
 from replay import RecordingError, TruncatedRecordingWarning, open_recording, recover
 from replay import schema as S
-from replay_helpers import assert_same_records, write_session
+from replay_helpers import assert_same_records, step_chunk_end_offsets, write_session
 from test_roundtrip import plain_mcap_records
 
 
@@ -29,15 +29,18 @@ def test_recover_a_cut_file_keeps_every_complete_step(tmp_path):
     s.recorder._file.flush()
     data = s.path.read_bytes()
     s.recorder.close()
+    # A step is whole once its chunk is (its message indexes follow the chunk).
+    step_ends = step_chunk_end_offsets(s)
     rng = np.random.default_rng(1)
     offsets = sorted(set(s.step_end_offsets[1:] + [e + 7 for e in s.step_end_offsets[1:]]
+                         + [e + d for e in step_ends[1:] for d in (-1, 0, 1)]
                          + [len(data)] + [int(x) for x in rng.integers(s.step_end_offsets[0], len(data), 15)]))
     for n in offsets:
         src = tmp_path / "cut.mcap"
         src.write_bytes(data[:n])
         dst = tmp_path / "fixed.mcap"
         report = recover(src, dst, overwrite=True)
-        expected_steps = sum(1 for e in s.step_end_offsets if e <= n)
+        expected_steps = sum(1 for e in step_ends if e <= n)
         assert report.ended == "truncated" and report.steps_kept == expected_steps
         # the plain mcap reader reads it with its summary
         plain = plain_mcap_records(dst)

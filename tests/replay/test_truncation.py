@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from replay import RecordingError, TruncatedRecordingWarning, describe, open_recording
-from replay_helpers import assert_same_records, write_session
+from replay_helpers import assert_same_records, step_chunk_end_offsets, write_session
 
 
 def cut(src, dst, n):
@@ -34,9 +34,14 @@ def test_truncated_file_reads_every_complete_step_before_the_cut(tmp_path):
     s = write_session(tmp_path / "run.mcap", episodes=(4, 3))
     data_size = s.path.stat().st_size
     metadata_end = 0
-    for n in cut_offsets(s, data_size, np.random.default_rng(0)):
+    # A step is whole once its chunk is; the message indexes after the chunk only index it.
+    step_ends = step_chunk_end_offsets(s)
+    assert all(c < e for c, e in zip(step_ends, s.step_end_offsets))
+    offsets = set(cut_offsets(s, data_size, np.random.default_rng(0)))
+    offsets |= {e + d for e in step_ends for d in (-1, 0, 1)}
+    for n in sorted(offsets):
         path = cut(s.path, tmp_path / "cut.mcap", n)
-        expected = sum(1 for end in s.step_end_offsets if end <= n)
+        expected = sum(1 for end in step_ends if end <= n)
         try:
             steps = read_steps(path)
         except RecordingError as exc:
