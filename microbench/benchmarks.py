@@ -18,7 +18,7 @@ def bench_sim(pushes: int = 5000, seed: int = 0) -> dict:
             "sim_physics_steps_per_push": round(result.physics_steps / pushes, 2)}
 
 
-def bench_recording(episodes: int = 10, rounds: int = 5, seed: int = 1) -> dict:
+def bench_recording(episodes: int = 10, rounds: int = 6, seed: int = 1) -> dict:
     """Learning throughput with and without `--record`, interleaved, and their ratio.
 
     The session is the default one (STM-Q on the simulated bench) for `episodes` episodes: the

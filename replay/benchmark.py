@@ -5,13 +5,16 @@ event loop does) of synthetic data into a temporary MCAP file and reports the wa
 step in µs and the file size per step in bytes. The frames imitate the bench's: a dark disc on
 a bright back-lit field with Gaussian noise.
 
-Measured on the 2-core development machine (128x128 mono8, one chunk per step, mean / median
-µs per step, bytes per step): raw + no compression (the default) 51 / 46 µs, 16.8 kB; raw +
-lz4 81 / 75 µs, 16.1 kB; raw + zstd 115 / 107 µs, 9.4 kB; png 290 / 275 µs, 10.7 kB. With
-`steps_per_chunk=16` the raw default costs 38 / 23 µs. Against a loop of 2000 steps/s
-(500 µs per step) the default costs about 10% of throughput, 5% at 1000 steps/s. The writer
-also keeps about 370 bytes per chunk in memory (the chunk index, written in the summary at
-close): 37 MB per 100k steps at one chunk per step.
+Measured on the 2-core development machine with other jobs keeping both cores busy (load
+about 5; 128x128 mono8, one chunk per step, mean / median µs per step, bytes per step): raw +
+no compression (the default) 49 / 27 µs, 16.9 kB; raw + lz4 104 / 60 µs, 16.2 kB; raw + zstd
+132 / 84 µs, 9.5 kB; png 435 / 267 µs, 10.8 kB. With `steps_per_chunk=16` the raw default
+costs 38 / 12 µs. Of the default's median, about 7 µs is the write system call, 4 µs the
+chunk's CRC and the rest Python (the mcap library's writer took 45 µs for the same step
+before the recorder packed its records itself; see replay/writer.py). Inside the learning
+loop the same work costs about twice as much as here, its caches being cold after the
+simulation's own work. The writer also keeps about 100 bytes per chunk in memory (the chunk
+index, packed, written in the summary at close): 10 MB per 100k steps at one chunk per step.
 """
 
 from __future__ import annotations

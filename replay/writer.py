@@ -102,8 +102,7 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _MESSAGE_HEAD_SIZE = _MESSAGE_HEAD.size  # 31: 9 of record header, 22 of fields
 # A MessageIndex record of one message: opcode, length, channel id, entries' length, log
 # time, offset of the message in the chunk's records.
-_INDEX_ONE = struct.Struct("<BQHIQQ")
-_INDEX_ONE_SIZE = _INDEX_ONE.size
+_INDEX_ONE_SIZE = struct.calcsize("<BQHIQQ")
 _FOOTER_HEAD = struct.Struct("<BQQQ")
 _IOV_MAX = 512  # well under Linux's 1024 iovecs per writev
 _writev = getattr(os, "writev", None)
@@ -275,10 +274,7 @@ class SessionRecorder:
         self._parts: list = []
         self._chunk_bytes = 0
         self._chunk_start_ns = -1
-        self._entries: list[bytes] = []  # a MessageIndex record of each message
-        self._entry_channels: list[int] = []  # and its channel
-        self._chunk_channels = 0  # bit set of the channels with a message in the chunk
-        self._chunk_repeats = False  # a channel has more than one message in the chunk
+        self._entries: list[int] = []  # channel, log time, offset in the chunk, ...
         self._compression = b"" if compression == "none" else compression.encode()
         self._compress = {
             "none": None,
@@ -289,6 +285,7 @@ class SessionRecorder:
         # opcode, length, start, end, uncompressed size, crc, compression, records length
         self._chunk_head = struct.Struct(f"<BQQQQII{n}sQ")
         self._chunk_index_structs: dict[int, struct.Struct] = {}
+        self._index_structs: dict[int, struct.Struct] = {}
         # Written at close: packed ChunkIndex records (bytes, no Python object per chunk).
         self._chunk_indexes = bytearray()
         self._chunk_count = 0
@@ -419,20 +416,11 @@ class SessionRecorder:
             _OP_MESSAGE, 22 + size, channel, sequence, log_time_ns, log_time_ns))
         chunk += parts
         self._chunk_bytes = offset + _MESSAGE_HEAD_SIZE + size
-        # The message's own index record, right if it stays the only one of its channel in
-        # the chunk (the usual case: a push, a frame, a step); regrouped at close otherwise.
-        self._entries.append(_INDEX_ONE.pack(
-            _OP_MESSAGE_INDEX, 22, channel, 16, log_time_ns, offset))
-        self._entry_channels.append(channel)
+        self._entries += (channel, log_time_ns, offset)
         if self._chunk_start_ns < 0:
             self._chunk_start_ns = log_time_ns
-            self._chunk_channels = 0
             if self._first_log_time_ns < 0:
                 self._first_log_time_ns = log_time_ns
-        bit = 1 << channel
-        if self._chunk_channels & bit:
-            self._chunk_repeats = True
-        self._chunk_channels |= bit
         self._last_log_time_ns = log_time_ns
         self._counts[topic] += 1
 
@@ -443,17 +431,26 @@ class SessionRecorder:
     def _message_indexes(self, start: int) -> tuple[list[int], bytes]:
         """([channel id, offset in the file, ...], records) of the message indexes of the
         chunk being built, written from file offset `start`: one record per channel, channels
-        in order of first message."""
+        in order of first message, each listing (log time, offset in the chunk) of its
+        messages."""
+        entries = self._entries  # channel, log time, offset in the chunk, for each message
+        channels = entries[0::3]
         offsets: list[int] = []
-        if not self._chunk_repeats:  # each message's own record is its channel's index
-            for channel in self._entry_channels:
+        fields: list[int] = []
+        if len(set(channels)) == len(channels):  # the usual case: push, frame, step
+            for k in range(0, len(entries), 3):
+                channel = entries[k]
+                fields += (_OP_MESSAGE_INDEX, 22, channel, 16, entries[k + 1], entries[k + 2])
                 offsets += (channel, start)
                 start += _INDEX_ONE_SIZE
-            return offsets, b"".join(self._entries)
+            packer = self._index_structs.get(len(channels))
+            if packer is None:
+                packer = self._index_structs[len(channels)] = struct.Struct(
+                    "<" + "BQHIQQ" * len(channels))
+            return offsets, packer.pack(*fields)
         groups: dict[int, list[int]] = {}
-        for entry in self._entries:
-            _, _, channel, _, log_time_ns, offset = _INDEX_ONE.unpack(entry)
-            groups.setdefault(channel, []).extend((log_time_ns, offset))
+        for k in range(0, len(entries), 3):
+            groups.setdefault(entries[k], []).extend(entries[k + 1 : k + 3])
         records = []
         for channel, group in groups.items():
             n = len(group) // 2
@@ -506,10 +503,8 @@ class SessionRecorder:
         self._chunk_count += 1
         self._parts = []
         self._entries = []
-        self._entry_channels = []
         self._chunk_bytes = 0
         self._chunk_start_ns = -1
-        self._chunk_repeats = False
 
     def _flush(self) -> None:
         self._close_chunk()
