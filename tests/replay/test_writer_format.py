@@ -265,3 +265,28 @@ def test_push_and_step_bytes_are_schemas_whatever_came_before(tmp_path):
         record = _random_step(rng)
         assert rec._step_bytes(record) == S.step_to_message(record).SerializeToString()
     rec.close()
+
+
+def test_large_chunks_and_short_writes_still_make_the_same_file(tmp_path, monkeypatch):
+    import os
+
+    from replay import open_recording
+    from replay import writer as W
+    from replay_helpers import assert_same_records
+
+    reference = write_session(tmp_path / "ref.mcap", episodes=(30, 20), steps_per_chunk=25)
+
+    # A chunk of more than _IOV_MAX pieces goes out joined; a short writev is completed.
+    calls = []
+
+    def short_writev(fd, parts):
+        calls.append(len(parts))
+        data = b"".join(parts)
+        return os.write(fd, data[: max(1, len(data) // 3)])
+
+    monkeypatch.setattr(W, "_writev", short_writev)
+    monkeypatch.setattr(W, "_IOV_MAX", 64)
+    s = write_session(tmp_path / "run.mcap", episodes=(30, 20), steps_per_chunk=25)
+    assert calls and max(calls) <= 64
+    assert s.path.read_bytes() == reference.path.read_bytes()
+    assert_same_records(open_recording(s.path), reference.records)
