@@ -21,11 +21,24 @@ from drivers.types import N_ACTIONS, Location
 
 @dataclass(frozen=True)
 class TaskConfig:
+    """Where the goal is. `goal_mm` places it in bench mm from the barrier centre, so the same
+    setting serves any camera scale; `goal_px`, when given, names the pixel instead (on a real
+    bench, the pixel picked in the camera image).
+
+    The default goal lies by the barrier, 1.5 mm from the centre towards the lower right, near
+    one of the spots where long pushes collect the part: with it the simulated bench shows the
+    paper's push-length effect (README, "Results")."""
+
+    goal_mm: tuple[float, ...] = setting(
+        (0.975, 1.175), -1000.0, 1000.0,
+        "goal position (x, y) in mm from the barrier centre (x right, y down, as the image)")
     goal_px: tuple[int, ...] = setting(
-        (), 0, 100_000, "goal pixel (x, y); empty for the pixel at the barrier centre")
+        (), 0, 100_000, "goal pixel (x, y) instead of goal_mm; empty to use goal_mm")
 
     def __post_init__(self) -> None:
         check_ranges(self, "task.")
+        if len(self.goal_mm) != 2:
+            raise SettingError("task.goal_mm", self.goal_mm, "[x, y] in mm from the barrier centre")
         if len(self.goal_px) not in (0, 2):
             raise SettingError("task.goal_px", self.goal_px, "[] or [x, y] in pixels")
 
@@ -42,15 +55,19 @@ class PushTask:
         self.n_states = self.grid.n_states
         self.state_pixels = self.grid.state_pixels
         if self.config.goal_px:
+            key, value = "task.goal_px", list(self.config.goal_px)
             gx, gy = (int(v) for v in self.config.goal_px)
         else:
-            gx, gy = (int(round(v)) for v in geometry.centre_px)
+            key, value = "task.goal_mm", list(self.config.goal_mm)
+            gx, gy = (int(round(v)) for v in geometry.mm_to_px(*self.config.goal_mm))
         goal_state = self.grid.state_at(gx, gy)
         if goal_state < 0:
-            raise SettingError("task.goal_px", [gx, gy],
-                               "a pixel the part's centre can reach (inside the barrier, "
-                               f"at most {geometry.centroid_radius_mm * geometry.px_per_mm:.1f} px "
-                               f"from the centre {geometry.centre_px})")
+            reach_mm = geometry.centroid_radius_mm
+            where = (f"at most {reach_mm:.3f} mm from the barrier centre" if key == "task.goal_mm"
+                     else f"at most {reach_mm * geometry.px_per_mm:.1f} px from the centre "
+                          f"{geometry.centre_px}")
+            raise SettingError(key, value,
+                               f"a point the part's centre can reach (inside the barrier, {where})")
         self.goal_px = (gx, gy)
         self.goal_state = goal_state
 

@@ -38,6 +38,8 @@ def test_toml_round_trip(tmp_path):
     ("[session]\nepisodes = 2.5", ["session.episodes", "2.5"]),
     ("seed = -1", ["seed = -1"]),
     ("[task]\ngoal_px = [0, 0]", ["task.goal_px", "reach"]),
+    ("[task]\ngoal_mm = [2, 2]", ["task.goal_mm", "[2, 2]", "reach", "1.550 mm"]),
+    ("[task]\ngoal_mm = [1]", ["task.goal_mm", "[x, y]"]),
     ("[geometry]\npusher_angles_deg = [0, 120]", ["geometry.pusher_angles_deg", "3 angles"]),
 ])
 def test_bad_configuration_names_file_key_value_and_range(tmp_path, text, words):
@@ -100,6 +102,19 @@ def test_random_starts_are_uniform_and_never_the_goal(task):
         x_mm, y_mm = task.start_position_mm(int(s), rng)
         x_px, y_px = task.geometry.mm_to_px(x_mm, y_mm)
         assert task.state_of(Location(x_px, y_px, x_mm, y_mm, 1.0)) == s
+
+
+def test_the_default_goal_is_by_the_barrier_at_any_camera_scale():
+    from pathlib import Path
+
+    from drivers.geometry import GeometryConfig
+    from microbench.config import load_config
+    default = PushTask(BenchGeometry.from_design(GeometryConfig()))
+    assert default.goal_px == (83, 87)  # 0.975 mm right, 1.175 mm down of the centre (63.5, 63.5)
+    tiny = load_config(Path(__file__).parents[2] / "recordings" / "tiny.toml")  # 5 px/mm, 32 x 32 frames
+    task = PushTask(BenchGeometry.from_design(tiny.geometry), tiny.task)
+    x_mm, y_mm = task.geometry.px_to_mm(*task.goal_px)
+    assert abs(x_mm - 0.975) <= 0.5 / 5 and abs(y_mm - 1.175) <= 0.5 / 5
 
 
 def test_custom_goal(tmp_path):

@@ -48,7 +48,9 @@ def test_several_sessions_strictly():
 def test_open_loop_with_any_learner():
     result, out = invoke(LEARNING, "--mode", "open-loop", "--learner", "dynaq", "--json")
     assert result.exit_code == 0, result.output
-    assert out["learner"] == "dynaq" and out["steps"] == 1237
+    from replay.reader import open_recording
+    recorded_steps = sum(1 for _ in open_recording(LEARNING).steps())
+    assert out["learner"] == "dynaq" and out["steps"] == recorded_steps > 500
     assert out["states_match"] and out["divergences"] == 0 and 0 <= out["agreement"] <= 1
     again = invoke(LEARNING, "--mode", "open-loop", "--learner", "dynaq", "--json")[1]
     assert again["q_sha256"] == out["q_sha256"]

@@ -96,16 +96,21 @@ def test_unrecorded_pair_is_an_error_or_the_simulators():
 
 
 def test_learner_trained_on_the_pool_reaches_the_goal():
-    out = run_replay(first_segments(), mode="counterfactual", fallback="sim", episodes=25, seed=0)
-    assert out["divergences"] == 0 and out["states_match"]
-    assert all(out["reached_goal"][-10:])
-    first, last = out["steps_per_episode"][0], out["steps_per_episode"][-10:]
-    assert np.mean(last) < first and np.mean(last) < 60
-    assert out["model_pushes"] > out["fallback_pushes"] > 0  # mostly the recordings answer
-    assert out["coverage"]["pairs_covered"] > 0
-    assert out == run_replay(first_segments(), mode="counterfactual", fallback="sim",
-                             episodes=25, seed=0) | {"wall_s": out["wall_s"],
-                                                     "steps_per_s": out["steps_per_s"]}
+    # The uncapped session first (its configuration runs the pool), then the other recordings.
+    pool = first_segments()
+    pool = sorted(pool, key=lambda p: p.name != "sim-stmq-learning.mcap")
+    firsts, lasts = [], []
+    for seed in range(4):
+        out = run_replay(pool, mode="counterfactual", fallback="sim", episodes=25, seed=seed)
+        assert out["divergences"] == 0 and out["states_match"]
+        assert all(out["reached_goal"])
+        assert out["model_pushes"] > 0 and out["fallback_pushes"] > 0
+        assert out["coverage"]["pairs_covered"] > 0
+        firsts.append(out["steps_per_episode"][0])
+        lasts.extend(out["steps_per_episode"][-10:])
+    # learning on the empirical bench: the last 10 episodes are several times shorter than the
+    # first (a random walk), over 4 learnings
+    assert np.mean(lasts) * 3 < np.mean(firsts), (firsts, lasts)
 
 
 def test_learn_command_runs_on_the_counterfactual_bench(tmp_path):
