@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import statistics
 import tempfile
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -18,6 +19,29 @@ def bench_sim(pushes: int = 5000, seed: int = 0) -> dict:
             "sim_physics_steps_per_push": round(result.physics_steps / pushes, 2)}
 
 
+class _CpuClock:
+    """A sink that reads the loop thread's CPU time at the session's start and end (after
+    the sinks before it, the recorder's last writes included, have handled the end)."""
+
+    name = "cpu-clock"
+
+    def __init__(self) -> None:
+        self.start = self.end = 0.0
+
+    def handle(self, event) -> None:
+        from .events import SessionEnded, SessionStarted
+        if isinstance(event, SessionStarted):
+            self.start = time.thread_time()
+        elif isinstance(event, SessionEnded):
+            self.end = time.thread_time()
+
+    def checkpoint_state(self) -> None:
+        return None
+
+    def close(self) -> None:
+        pass
+
+
 def bench_recording(episodes: int = 10, rounds: int = 6, seed: int = 1) -> dict:
     """Learning throughput with and without `--record`, interleaved, and their ratio.
 
@@ -26,10 +50,16 @@ def bench_recording(episodes: int = 10, rounds: int = 6, seed: int = 1) -> dict:
     episode with and without recording first, so that neither side of the first round pays
     for imports and compilation; each round runs both sides, alternating which goes first;
     the ratio is the median of the rounds' ratios. Each recording is deleted once measured,
-    so that the page cache of earlier rounds' files does not weigh on later rounds."""
+    so that the page cache of earlier rounds' files does not weigh on later rounds.
+
+    `recording_throughput_ratio` is of wall time, the figure that counts. On a machine that
+    other jobs keep busy its rounds scatter widely (a run that loses the CPU for a while looks
+    slow whichever side it is), so `recording_cpu_ratio` gives the same ratio of the loop
+    thread's CPU time, which time spent waiting for the CPU does not enter."""
     from .learn import learn
     config = Config().replace(seed=seed, session_episodes=episodes)
     plain, recorded, sizes = [], [], []
+    plain_cpu, recorded_cpu = [], []
     with tempfile.TemporaryDirectory() as tmp:
         warm_up = config.replace(session_episodes=1)
         learn(warm_up, record=None, progress=False)
@@ -38,18 +68,23 @@ def bench_recording(episodes: int = 10, rounds: int = 6, seed: int = 1) -> dict:
         for k in range(rounds):
             for with_record in ((False, True) if k % 2 == 0 else (True, False)):
                 path = Path(tmp) / f"run{k}.mcap" if with_record else None
-                outcome = learn(config, record=str(path) if path else None, progress=False)
-                rate = outcome.result.global_step / outcome.result.wall_s
-                (recorded if with_record else plain).append(rate)
+                clock = _CpuClock()
+                outcome = learn(config, record=str(path) if path else None, progress=False,
+                                extra_sinks=[clock])
+                steps = outcome.result.global_step
+                (recorded if with_record else plain).append(steps / outcome.result.wall_s)
+                (recorded_cpu if with_record else plain_cpu).append(steps / (clock.end - clock.start))
                 if path:
-                    sizes.append(path.stat().st_size / outcome.result.global_step)
+                    sizes.append(path.stat().st_size / steps)
                     path.unlink()
     ratios = [r / p for r, p in zip(recorded, plain)]
     ratio = statistics.median(ratios)
+    cpu_ratio = statistics.median(r / p for r, p in zip(recorded_cpu, plain_cpu))
     return {"learn_steps_per_s": round(statistics.median(plain), 1),
             "learn_recorded_steps_per_s": round(statistics.median(recorded), 1),
             "recording_throughput_ratio": round(ratio, 3),
             "recording_throughput_ratios": [round(x, 3) for x in ratios],
+            "recording_cpu_ratio": round(cpu_ratio, 3),
             "recording_cost_fraction": round(1 - ratio, 3),
             "recording_bytes_per_step": round(statistics.median(sizes), 1)}
 
