@@ -19,6 +19,14 @@ class RecorderSink:
 
     The first segment is `path`; a resumed session continues in `segment_path(path, k)`.
     The final checkpoint is attached when the session ends.
+
+    A step's push and the frame after it (step >= 0) are held until the step's `StepDone`,
+    which carries them too, and then written with the step in one
+    `SessionRecorder.write_full_step` call: the same records in the same order as three
+    calls, for less work. Held events go to the recorder, in order, before any other event,
+    before `checkpoint_state` and before `close`, so the file and the recorder's position are
+    those of writing each event as it comes (held messages were never on disk before the
+    step's flush either).
     """
 
     name = "recorder"
@@ -37,9 +45,36 @@ class RecorderSink:
             self.path, session_id=session_id, segment=segment, config_toml=config_toml,
             seed=seed, learner=learner, resume_from=resume_from, frame_format=frame_format,
             overwrite=segment == 0)
+        self._push: PushDone | None = None  # held: the push of the step in progress
+        self._frame: FrameObserved | None = None  # held: the frame after it
+
+    def _release(self) -> None:
+        """Write the held push and frame, if any, as they came."""
+        push, frame = self._push, self._frame
+        self._push = self._frame = None
+        if push is not None:
+            self.recorder.write_push(push.report, episode=push.episode, step=push.step)
+        if frame is not None:
+            self.recorder.write_frame(frame.frame)
 
     def handle(self, event) -> None:
         rec = self.recorder
+        kind = type(event)
+        if kind is PushDone and event.step >= 0 and self._push is None and self._frame is None:
+            self._push = event
+            return
+        if (kind is FrameObserved and event.step >= 0 and self._push is not None
+                and self._frame is None):
+            self._frame = event
+            return
+        if (kind is StepDone and self._frame is not None
+                and event.report is self._push.report and event.after.frame is self._frame.frame):
+            push = self._push
+            self._push = self._frame = None
+            rec.write_full_step(push.report, event.after.frame, event.record,
+                                episode=push.episode, step=push.step)
+            return
+        self._release()
         if isinstance(event, FrameObserved):
             rec.write_frame(event.frame)
         elif isinstance(event, PushDone):
@@ -54,10 +89,16 @@ class RecorderSink:
             rec.close()
 
     def checkpoint_state(self) -> dict:
+        if not self.recorder.closed:
+            self._release()
         return {"position": self.recorder.position().to_dict(), "first_path": str(self.first_path)}
 
     def close(self) -> None:
-        self.recorder.close()
+        try:
+            if not self.recorder.closed:
+                self._release()
+        finally:
+            self.recorder.close()
 
 
 class ProgressSink:

@@ -1,8 +1,9 @@
 """How much recording costs per step, for `microbench bench --what recording`.
 
-`run_recording_benchmark()` writes `n_steps` steps (one push, one frame, one step record, as the
-event loop does) of synthetic data into a temporary MCAP file and reports the wall time per
-step in µs and the file size per step in bytes. The frames imitate the bench's: a dark disc on
+`run_recording_benchmark()` writes `n_steps` steps (one push, one frame, one step record, with
+one `write_full_step` call, as the event loop's recorder sink does) of synthetic data into a
+temporary MCAP file and reports the wall time per step in µs and the file size per step in
+bytes. The frames imitate the bench's: a dark disc on
 a bright back-lit field with Gaussian noise.
 
 Measured on the 2-core development machine with other jobs keeping both cores busy (load
@@ -67,8 +68,8 @@ def run_recording_benchmark(
 ) -> dict:
     """Write `n_steps` steps (push + frame + step) and measure.
 
-    Returns a JSON-able dict: `us_per_step` (mean wall time of write_push + write_frame +
-    write_step, including the per-step flush and the StepRecord's construction; the frame
+    Returns a JSON-able dict: `us_per_step` (mean wall time of write_full_step: push, frame
+    and step, including the per-step flush and the StepRecord's construction; the frame
     and the PushReport, which the bench makes anyway, are not timed),
     `us_per_step_median` and `us_per_step_p99` (the median is the figure least disturbed by
     other processes on the machine), `bytes_per_step` (file size
@@ -89,15 +90,15 @@ def run_recording_benchmark(
             frame = Frame(image=frames[i % len(frames)], time_ns=report.end_time_ns, sequence=i + 1)
             t_ns = report.end_time_ns
             start = clock()
-            rec.write_push(report, episode=0, step=i)
-            rec.write_frame(frame)
-            rec.write_step(
+            rec.write_full_step(
+                report, frame,
                 StepRecord(
                     episode=0, step=i, global_step=i, state=i % 3000, action=i % 6, reward=0.0,
                     next_state=(i + 1) % 3000, terminal=False, x_px=10.0, y_px=11.0,
                     next_x_px=10.5, next_y_px=11.5, frame_sequence=i, next_frame_sequence=i + 1,
                     time_ns=t_ns,
-                )
+                ),
+                episode=0, step=i,
             )
             durations[i] = clock() - start
         start = time.perf_counter()

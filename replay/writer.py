@@ -104,6 +104,11 @@ _MESSAGE_HEAD_SIZE = _MESSAGE_HEAD.size  # 31: 9 of record header, 22 of fields
 # time, offset of the message in the chunk's records.
 _INDEX_ONE_SIZE = struct.calcsize("<BQHIQQ")
 _FOOTER_HEAD = struct.Struct("<BQQQ")
+# write_full_step's records: an uncompressed chunk (compression ""), the message indexes of its
+# three messages, and its chunk index with their three offsets.
+_FULL_STEP_CHUNK_HEAD = struct.Struct("<BQQQQIIQ")
+_FULL_STEP_INDEX = struct.Struct("<" + "BQHIQQ" * 3)
+_FULL_STEP_CHUNK_INDEX = struct.Struct("<BQQQQQI" + "HQ" * 3 + "QIQQ")
 _IOV_MAX = 512  # well under Linux's 1024 iovecs per writev
 _writev = getattr(os, "writev", None)
 
@@ -350,6 +355,8 @@ class SessionRecorder:
                 self._write_record(channel)
                 self._channels[topic] = channel.id
             self._frame_channel = self._channels[S.TOPIC_FRAME]
+            self._step_channels = (self._channels[S.TOPIC_PUSH], self._channels[S.TOPIC_FRAME],
+                                   self._channels[S.TOPIC_STEP])
         except BaseException:
             self._file.close()
             raise
@@ -597,6 +604,74 @@ class SessionRecorder:
         self._steps_since_flush += 1
         if self._steps_since_flush >= self._steps_per_chunk:
             self._flush()
+
+    def write_full_step(self, report: PushReport, frame: Frame, rec: StepRecord, *,
+                        episode: int, step: int) -> None:
+        """`write_push(report, episode=, step=)`, `write_frame(frame)` and `write_step(rec)`
+        in one call: the same records, the same bytes, the same flush (see module doc).
+
+        The learning loop's every step goes through here, so it does the work of the three
+        calls in one pass when it can: raw frames, one step per chunk, no message waiting in
+        the chunk, and times, sequences and image as the three calls would accept. Otherwise
+        it makes the three calls (which raise what they raise)."""
+        t_push = int(report.end_time_ns)
+        t_frame = int(frame.time_ns)
+        t_step = int(rec.time_ns)
+        sequence = int(frame.sequence)
+        image = frame.image
+        if (self._closed or not self._raw_frames or self._steps_per_chunk != 1
+                or self._chunk_start_ns >= 0 or self._compress is not None
+                or not 0 <= self._last_log_time_ns <= t_push <= t_frame <= t_step
+                or not 0 <= sequence < _UINT32
+                or image.dtype != np.uint8 or image.ndim != 2):
+            self.write_push(report, episode=episode, step=step)
+            self.write_frame(frame)
+            self.write_step(rec)
+            return
+        push = self._push_bytes(report, episode, step)
+        frame_parts, frame_size = raw_image_parts(image, t_frame)
+        head, pixels, after = frame_parts
+        data = self._step_bytes(rec)
+        channels = self._channels
+        counts = self._counts
+        c_push, c_frame, c_step = self._step_channels
+        o_frame = _MESSAGE_HEAD_SIZE + len(push)
+        o_step = o_frame + _MESSAGE_HEAD_SIZE + frame_size
+        usize = o_step + _MESSAGE_HEAD_SIZE + len(data)
+        pack = _MESSAGE_HEAD.pack
+        h_push = pack(_OP_MESSAGE, 22 + len(push), c_push, counts[S.TOPIC_PUSH] % _UINT32,
+                      t_push, t_push)
+        h_frame = pack(_OP_MESSAGE, 22 + frame_size, c_frame, sequence, t_frame, t_frame)
+        h_step = pack(_OP_MESSAGE, 22 + len(data), c_step, rec.global_step % _UINT32,
+                      t_step, t_step)
+        crc32 = zlib.crc32
+        crc = crc32(data, crc32(h_step, crc32(after, crc32(pixels, crc32(head, crc32(
+            h_frame, crc32(push, crc32(h_push))))))))
+        chunk_offset = self._pos
+        chunk_length = _FULL_STEP_CHUNK_HEAD.size + usize
+        index_start = chunk_offset + chunk_length
+        index = _FULL_STEP_INDEX.pack(
+            _OP_MESSAGE_INDEX, 22, c_push, 16, t_push, 0,
+            _OP_MESSAGE_INDEX, 22, c_frame, 16, t_frame, o_frame,
+            _OP_MESSAGE_INDEX, 22, c_step, 16, t_step, o_step)
+        self._write((_FULL_STEP_CHUNK_HEAD.pack(_OP_CHUNK, 40 + usize, t_push, t_step, usize,
+                                                crc, 0, usize),
+                     h_push, push, h_frame, head, pixels, after, h_step, data, index),
+                    chunk_length + _FULL_STEP_INDEX.size)
+        self._chunk_indexes += _FULL_STEP_CHUNK_INDEX.pack(
+            _OP_CHUNK_INDEX, 94, t_push, t_step, chunk_offset, chunk_length, 30,
+            c_push, index_start, c_frame, index_start + _INDEX_ONE_SIZE,
+            c_step, index_start + 2 * _INDEX_ONE_SIZE, _FULL_STEP_INDEX.size, 0,
+            usize, usize)
+        self._chunk_count += 1
+        counts[S.TOPIC_PUSH] += 1
+        counts[S.TOPIC_FRAME] += 1
+        counts[S.TOPIC_STEP] += 1
+        if self._first_log_time_ns < 0:
+            self._first_log_time_ns = t_push
+        self._last_log_time_ns = t_step
+        if self._fsync:
+            os.fsync(self._fd)
 
     def write_episode(self, rec: EpisodeRecord) -> None:
         """Record an episode's end, logged at rec.time_ns, and flush."""

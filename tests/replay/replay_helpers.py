@@ -57,12 +57,15 @@ def write_session(
     start=None,
     close=True,
     trailing_partial=False,
+    full_steps=False,
     **kwargs,
 ) -> Session:
     """Write a session of `episodes` (steps per episode) with random values.
 
     `start` = (t_ns, global_step, frame_sequence, first episode index) to continue a session.
     `trailing_partial` writes the push and frame of one more step without its step record.
+    `full_steps` writes each step's push, frame and step with one `write_full_step` call
+    instead of `write_push`, `write_frame`, `write_step` (the same records).
     """
     rng = np.random.default_rng(seed)
     out = Session(path=path)
@@ -73,13 +76,14 @@ def write_session(
         metadata={"calibration": {"px_per_mm": "25.0"}}, **kwargs,
     )
 
-    def frame():
+    def frame(write=True):
         nonlocal seq, t_ns
         t_ns += int(rng.integers(1, 1000))
         f = Frame(image=rng.integers(0, 256, size=size_px[::-1], dtype=np.uint8), time_ns=t_ns,
                   sequence=seq)
         seq += 1
-        rec.write_frame(f, log_time_ns=t_ns)
+        if write:
+            rec.write_frame(f, log_time_ns=t_ns)
         out.records.append(f)
         return f
 
@@ -89,9 +93,10 @@ def write_session(
         for s in range(n_steps):
             report = make_push(rng, episode, s, t_ns)
             t_ns = report.end_time_ns
-            rec.write_push(report, episode=episode, step=s)
+            if not full_steps:
+                rec.write_push(report, episode=episode, step=s)
             out.records.append(PushRecord(episode, s, report))
-            after = frame()
+            after = frame(write=not full_steps)
             step = StepRecord(
                 episode=episode, step=s, global_step=g, state=int(rng.integers(3000)),
                 action=report.action.index, reward=float(s == n_steps - 1),
@@ -100,7 +105,10 @@ def write_session(
                 next_x_px=float(rng.random() * 100), next_y_px=float(rng.random() * 100),
                 frame_sequence=before.sequence, next_frame_sequence=after.sequence, time_ns=t_ns,
             )
-            rec.write_step(step)
+            if full_steps:
+                rec.write_full_step(report, after, step, episode=episode, step=s)
+            else:
+                rec.write_step(step)
             out.records.append(step)
             out.step_end_offsets.append(os.path.getsize(path))
             g += 1

@@ -290,3 +290,45 @@ def test_large_chunks_and_short_writes_still_make_the_same_file(tmp_path, monkey
     assert calls and max(calls) <= 64
     assert s.path.read_bytes() == reference.path.read_bytes()
     assert_same_records(open_recording(s.path), reference.records)
+
+
+@pytest.mark.parametrize("options", [
+    {}, {"fsync": True}, {"frame_format": "png"}, {"compression": "lz4"}, {"steps_per_chunk": 2},
+    {"size_px": (128, 128)}, {"size_px": (1, 1)},
+])
+def test_write_full_step_writes_the_bytes_of_its_three_calls(tmp_path, options):
+    three = write_session(tmp_path / "three.mcap", episodes=(4, 1, 3), **options)
+    one = write_session(tmp_path / "one.mcap", episodes=(4, 1, 3), full_steps=True, **options)
+    assert one.path.read_bytes() == three.path.read_bytes()
+    assert one.step_end_offsets == three.step_end_offsets
+    assert one.position == three.position
+
+
+def test_write_full_step_refuses_what_its_three_calls_refuse(tmp_path):
+    from drivers.types import Action, PushReport
+    from replay.records import StepRecord
+
+    def report(end_ns):
+        return PushReport(action=Action.from_index(1), contact=True, commanded_approach_mm=1.0,
+                          commanded_push_mm=1.0, commanded_retract_mm=0.0, reached_approach_mm=1.0,
+                          reached_push_mm=1.0, reached_retract_mm=0.0, approach_s=0.1, push_s=0.1,
+                          retract_s=0.1, start_time_ns=0, end_time_ns=end_ns, moved_px=0.5)
+
+    def step(t_ns):
+        return StepRecord(episode=0, step=0, global_step=0, state=1, action=1, reward=0.0,
+                          next_state=2, terminal=False, x_px=1.0, y_px=1.0, next_x_px=1.0,
+                          next_y_px=1.0, frame_sequence=0, next_frame_sequence=1, time_ns=t_ns)
+
+    image = np.zeros((4, 4), np.uint8)
+    rec = SessionRecorder(tmp_path / "x.mcap", session_id="x")
+    rec.write_full_step(report(10), Frame(image, 20, 1), step(30), episode=0, step=0)
+    with pytest.raises(ValueError, match="earlier than the last"):
+        rec.write_full_step(report(25), Frame(image, 40, 2), step(50), episode=0, step=1)
+    with pytest.raises(ValueError, match="outside 0..2"):
+        rec.write_full_step(report(60), Frame(image, 70, 2**32), step(80), episode=0, step=2)
+    with pytest.raises(ValueError, match="mono8"):
+        rec.write_full_step(report(90), Frame(image.astype(np.int16), 100, 3), step(110),
+                            episode=0, step=3)
+    rec.close()
+    with pytest.raises(ValueError, match="closed"):
+        rec.write_full_step(report(200), Frame(image, 210, 4), step(220), episode=0, step=4)
