@@ -10,8 +10,10 @@ Measured on the 2-core development machine with other jobs keeping both cores bu
 about 5; 128x128 mono8, one chunk per step, mean / median µs per step, bytes per step): raw +
 no compression (the default) 49 / 27 µs, 16.9 kB; raw + lz4 104 / 60 µs, 16.2 kB; raw + zstd
 132 / 84 µs, 9.5 kB; png 435 / 267 µs, 10.8 kB. With `steps_per_chunk=16` the raw default
-costs 38 / 12 µs. Of the default's median, about 7 µs is the write system call, 4 µs the
-chunk's CRC and the rest Python (the mcap library's writer took 45 µs for the same step
+costs 38 / 12 µs. (Those figures are of three calls per step, write_push, write_frame and
+write_step; write_full_step, timed here since, has a median of 22-39 µs for the default, depending on the load.) Of
+the default's median, about 7 µs is the write system call, 4 µs the chunk's CRC and the rest
+Python (the mcap library's writer took 45 µs for the same step
 before the recorder packed its records itself; see replay/writer.py). Inside the learning
 loop the same work costs about twice as much as here, its caches being cold after the
 simulation's own work. The writer also keeps about 100 bytes per chunk in memory (the chunk
