@@ -112,7 +112,7 @@ def test_the_default_goal_is_by_the_barrier_at_any_camera_scale():
     default = PushTask(BenchGeometry.from_design(GeometryConfig()))
     assert default.goal_px == (83, 87)  # 0.975 mm right, 1.175 mm down of the centre (63.5, 63.5)
     tiny = load_config(Path(__file__).parents[2] / "recordings" / "tiny.toml")  # 5 px/mm, 32 x 32 frames
-    task = PushTask(BenchGeometry.from_design(tiny.geometry), tiny.task)
+    task = PushTask(BenchGeometry.from_design(tiny.geometry))  # the default task, not tiny's goal_px
     x_mm, y_mm = task.geometry.px_to_mm(*task.goal_px)
     assert abs(x_mm - 0.975) <= 0.5 / 5 and abs(y_mm - 1.175) <= 0.5 / 5
 
