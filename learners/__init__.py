@@ -18,6 +18,7 @@ from .defaults import (
 )
 from .errors import LearnerConfigError, LearnerError, LearnerStateError
 from .goal_directed import distance_initial_values
+from .local_model import STMQLocal
 from .registry import LEARNERS, learner_names, load_learner, make_learner
 
 __all__ = [
@@ -27,6 +28,7 @@ __all__ = [
     "make_learner",
     "load_learner",
     "distance_initial_values",
+    "STMQLocal",
     "LearnerError",
     "LearnerConfigError",
     "LearnerStateError",

@@ -36,7 +36,7 @@ except ImportError:  # pragma: no cover - numba is a declared dependency
         return lambda fn: fn
 
 __all__ = ["COMPILED", "sweep", "sweep_bonus", "state_values", "STATE", "ACTION", "START", "CAP", "HEAD",
-           "LEN", "N_FIELDS"]
+           "LEN", "N_FIELDS", "sweep_local", "refill_model", "refill_around", "refill_all"]
 
 #: Columns of the ``pairs`` table.
 STATE, ACTION, START, CAP, HEAD, LEN = 0, 1, 2, 3, 4, 5
@@ -157,3 +157,157 @@ def state_values(q, terminal):
                 best = x
         v[y] = best
     return v
+
+
+# --------------------------------------------------------------- STM-Q with a local model
+# (learners.local_model). The own FIFOs are STM-Q's (``pairs`` and the pools, indexed by
+# ``pair_slot[y * n_actions + v]``, -1 for a pair never tried). The planning model is derived
+# from them: row ``r`` of ``model_next`` holds the outcomes of pair ``order[r]`` (the sweep's
+# r-th pair), its own FIFO's first, then the outcomes it borrows; ``model_n[r]`` counts them
+# and ``model_reward[r]`` is the sum of their rewards. The sweep reads the rows in order, so
+# the model streams through the cache.
+
+
+@njit(cache=True, nogil=True)
+def sweep_local(q, v, terminal, order, model_next, model_n, model_reward, gamma, floor):
+    """One in-place sweep, in the order of ``order``, of every pair that has a model:
+    Q(y, v) <- (sum of its outcomes' rewards + gamma * sum of v[y']) / count, that is the
+    mean of r + gamma * max_w Q(y', w) over its own and borrowed outcomes. Pairs without a
+    model keep their value; terminal states are skipped (``v`` is 0 on them). ``v`` is kept
+    equal to max_w q[y, w] as in ``sweep``; values below ``floor`` are stored as 0.0.
+
+    The sum of v uses four accumulators in a fixed order (independent additions pipeline,
+    where one running sum waits for each addition in turn): deterministic, bit for bit."""
+    n_actions = q.shape[1]
+    qf = q.reshape(-1)
+    for r in range(order.shape[0]):
+        c = model_n[r]
+        if c == 0:
+            continue
+        p = order[r]
+        y = p // n_actions
+        if terminal[y]:
+            continue
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        a3 = 0.0
+        j = 0
+        while j + 4 <= c:
+            a0 += v[model_next[r, j]]
+            a1 += v[model_next[r, j + 1]]
+            a2 += v[model_next[r, j + 2]]
+            a3 += v[model_next[r, j + 3]]
+            j += 4
+        while j < c:
+            a0 += v[model_next[r, j]]
+            j += 1
+        qn = (model_reward[r] + gamma * ((a0 + a1) + (a2 + a3))) / c
+        if abs(qn) < floor:
+            qn = 0.0
+        old = qf[p]
+        qf[p] = qn
+        vy = v[y]
+        if qn > vy:
+            v[y] = qn
+        elif qn < old and old == vy:
+            row = y * n_actions
+            best = qf[row]
+            for w in range(1, n_actions):
+                x = qf[row + w]
+                if x > best:
+                    best = x
+            v[y] = best
+
+
+@njit(cache=True, nogil=True)
+def refill_model(y, u, quota, n_actions, nb_ptr, nb_idx, pair_slot, pairs, pool_next,
+                 pool_reward, pixels, pixel_state, x0, y0, goal, rank, model_next, model_n,
+                 model_reward, n_borrowed):
+    """Rebuild the model row of pair (y, u): its own FIFO's outcomes and rewards (oldest first:
+    the row, hence the sweep's sums, do not depend on where the ring starts, so a restored
+    checkpoint, whose rings start at their oldest entry, computes the same bits), then, while
+    it holds n < ``quota`` own outcomes, ``quota - n`` displacements of action u observed at
+    y's neighbours (``nb_idx[nb_ptr[y]:nb_ptr[y + 1]]``, nearest first; each
+    neighbour's FIFO newest first), translated to y's pixel and mapped to a state by
+    ``pixel_state`` (the nearest state of every pixel of a box whose corner is (x0, y0));
+    a borrowed outcome has reward 1 on the goal, else 0."""
+    p = y * n_actions + u
+    r = rank[p]
+    k = pair_slot[p]
+    c = 0
+    total = 0.0
+    if k >= 0:
+        start = pairs[k, START]
+        cap = pairs[k, CAP]
+        head = pairs[k, HEAD]
+        own = pairs[k, LEN]
+        for t in range(own):
+            idx = head + t
+            if idx >= cap:
+                idx -= cap
+            model_next[r, c] = pool_next[start + idx]
+            total += pool_reward[start + idx]
+            c += 1
+    n_own = c
+    need = quota - n_own
+    if need > 0:
+        yx = pixels[y, 0]
+        yy = pixels[y, 1]
+        got = 0
+        for j in range(nb_ptr[y], nb_ptr[y + 1]):
+            z = nb_idx[j]
+            kz = pair_slot[z * n_actions + u]
+            if kz < 0:
+                continue
+            start = pairs[kz, START]
+            cap = pairs[kz, CAP]
+            head = pairs[kz, HEAD]
+            n = pairs[kz, LEN]
+            dx = yx - pixels[z, 0]
+            dy = yy - pixels[z, 1]
+            for t in range(n - 1, -1, -1):
+                idx = head + t
+                if idx >= cap:
+                    idx -= cap
+                z2 = pool_next[start + idx]
+                y2 = pixel_state[pixels[z2, 1] + dy - y0, pixels[z2, 0] + dx - x0]
+                model_next[r, c] = y2
+                if y2 == goal:
+                    total += 1.0
+                c += 1
+                got += 1
+                if got == need:
+                    break
+            if got == need:
+                break
+    model_n[r] = c
+    model_reward[r] = total
+    n_borrowed[p] = c - n_own
+
+
+@njit(cache=True, nogil=True)
+def refill_around(x, u, quota, n_actions, nb_ptr, nb_idx, pair_slot, pairs, pool_next,
+                  pool_reward, pixels, pixel_state, x0, y0, goal, rank, model_next, model_n,
+                  model_reward, n_borrowed):
+    """The FIFO of (x, u) changed: rebuild the model rows of (x, u) and of (y, u) for every
+    neighbour y of x (the neighbour relation is symmetric)."""
+    refill_model(x, u, quota, n_actions, nb_ptr, nb_idx, pair_slot, pairs, pool_next,
+                 pool_reward, pixels, pixel_state, x0, y0, goal, rank, model_next, model_n,
+                 model_reward, n_borrowed)
+    for j in range(nb_ptr[x], nb_ptr[x + 1]):
+        refill_model(nb_idx[j], u, quota, n_actions, nb_ptr, nb_idx, pair_slot, pairs,
+                     pool_next, pool_reward, pixels, pixel_state, x0, y0, goal, rank,
+                     model_next, model_n, model_reward, n_borrowed)
+
+
+@njit(cache=True, nogil=True)
+def refill_all(quota, n_actions, nb_ptr, nb_idx, pair_slot, pairs, pool_next, pool_reward,
+               pixels, pixel_state, x0, y0, goal, rank, model_next, model_n, model_reward,
+               n_borrowed):
+    """Rebuild every model row (after a checkpoint is loaded)."""
+    for y in range(nb_ptr.shape[0] - 1):
+        for u in range(n_actions):
+            refill_model(y, u, quota, n_actions, nb_ptr, nb_idx, pair_slot, pairs, pool_next,
+                         pool_reward, pixels, pixel_state, x0, y0, goal, rank, model_next,
+                         model_n, model_reward, n_borrowed)

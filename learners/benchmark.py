@@ -123,7 +123,11 @@ def _step_learner(name: str, grid: PushGrid, seed: int) -> Any:
         params["q0"] = distance_initial_values(
             grid.distances_px(), grid.n_actions, 0.9, grid.long_px / 2
         )
-    if name in ("stmq", "stmq-reference", "stmq-mbie", "stmq-goal"):
+    if name == "stmq-local":
+        s = np.arange(grid.n_states)
+        params["goal_state"] = grid.goal_state
+        params["state_pixels"] = np.stack([s % grid.width_px, s // grid.width_px], axis=1)
+    if name in ("stmq", "stmq-reference", "stmq-mbie", "stmq-goal", "stmq-local"):
         params["memory"] = 15
     return make_learner(name, n_states=grid.n_states, n_actions=grid.n_actions, seed=seed, **params)
 

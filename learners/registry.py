@@ -9,6 +9,7 @@ from .base import Learner, _scalar, read_state_dict
 from .dynaq import DynaQ
 from .errors import LearnerConfigError, LearnerStateError
 from .goal_directed import STMQGoal
+from .local_model import STMQLocal
 from .mbie import STMQMBIE
 from .prioritized import PrioritizedSweeping
 from .qlearning import QLearning
@@ -27,6 +28,7 @@ LEARNERS: dict[str, type[Learner]] = {
         PrioritizedSweeping,
         STMQMBIE,
         STMQGoal,
+        STMQLocal,
     )
 }
 

@@ -7,7 +7,8 @@ import numpy as np
 from learners import Learner, distance_initial_values, make_learner
 from learners_mdps import stochastic_grid
 
-NAMES = ["qlearning", "dynaq", "stmq", "stmq-reference", "prioritized", "stmq-mbie", "stmq-goal"]
+NAMES = ["qlearning", "dynaq", "stmq", "stmq-reference", "prioritized", "stmq-mbie", "stmq-goal",
+         "stmq-local"]
 
 
 def grid():
@@ -20,6 +21,10 @@ def build(name: str, seed: int = 9) -> Learner:
     if name == "stmq-goal":
         xs, ys = np.arange(16) % 4, np.arange(16) // 4
         params["q0"] = distance_initial_values((3 - xs) + (3.0 - ys), 4, 0.9, 1.0)
+    if name == "stmq-local":
+        s = np.arange(16)
+        params.update(goal_state=15, state_pixels=np.stack([s % 4, s // 4], axis=1),
+                      radius_px=1.5, borrow=3)
     if name.startswith("stmq"):
         params["memory"] = 3
     if name == "dynaq":

@@ -26,12 +26,21 @@ def _params(name: str, mdp, **extra):
             xs, ys = np.arange(n) % w, np.arange(n) // w
             d = np.abs(xs - goal % w) + np.abs(ys - goal // w).astype(float)
         p["q0"] = distance_initial_values(d, mdp.n_actions, GAMMA, 1.0)
+    if name == "stmq-local":
+        # the chain on a row of pixels, the grid on its square of pixels
+        n = mdp.n_states
+        w = n if mdp.name == "chain" else int(round(np.sqrt(n)))
+        s = np.arange(n)
+        p["goal_state"] = int(np.flatnonzero(mdp.terminal)[0])
+        p["state_pixels"] = np.stack([s % w, s // w], axis=1)
+        p.setdefault("radius_px", 1.5)
     if name in ("qlearning", "dynaq"):
         p.setdefault("alpha", 0.2)
     return p
 
 
-ALL = ["qlearning", "dynaq", "stmq", "stmq-reference", "prioritized", "stmq-mbie", "stmq-goal"]
+ALL = ["qlearning", "dynaq", "stmq", "stmq-reference", "prioritized", "stmq-mbie", "stmq-goal",
+       "stmq-local"]
 
 
 @pytest.mark.parametrize("name", ALL)

@@ -16,12 +16,16 @@ from learners import (
 )
 from learners.base import Learner
 
-NAMES = ["qlearning", "dynaq", "stmq", "stmq-reference", "prioritized", "stmq-mbie", "stmq-goal"]
+NAMES = ["qlearning", "dynaq", "stmq", "stmq-reference", "prioritized", "stmq-mbie", "stmq-goal",
+         "stmq-local"]
 
 
 def _make(name, n_states=6, n_actions=3, seed=0, **kw):
     if name == "stmq-goal" and "q0" not in kw:
         kw["q0"] = np.zeros((n_states, n_actions))
+    if name == "stmq-local":  # states on adjacent pixels of a line (they borrow), goal last
+        kw.setdefault("goal_state", n_states - 1)
+        kw.setdefault("state_pixels", np.stack([np.arange(n_states), np.zeros(n_states, int)], 1))
     return make_learner(name, n_states=n_states, n_actions=n_actions, seed=seed, **kw)
 
 

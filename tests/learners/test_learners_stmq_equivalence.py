@@ -84,14 +84,19 @@ def test_stmq_memory_one_is_deterministic_dynaq_with_full_sweeps(data, gamma, q0
 @settings(max_examples=60, deadline=None)
 @given(data=transition_sequences(), memory=st.integers(1, 5), gamma=common["gamma"])
 def test_mbie_without_bonus_is_stmq(data, memory, gamma):
-    """The MBIE-EB sweep is the STM-Q sweep plus the bonus: with beta = 0 they agree bitwise."""
+    """The MBIE-EB sweep is the STM-Q sweep plus the bonus: with beta = 0 they agree bitwise.
+
+    Rewards are kept in [0, 0.5], so no value comes near MBIE-EB's clip at
+    v_max = 1 / (1 - gamma): with rewards up to 1, a reward-1 self-loop converges to
+    1 / (1 - gamma), which the rounded sums can exceed by one ulp, and MBIE-EB clips it there
+    while STM-Q does not (found by hypothesis: memory 1, gamma 2.2e-07)."""
     n_states, seq = data
     kw = dict(n_states=n_states, n_actions=N_ACTIONS, seed=0, memory=memory, gamma=gamma)
     stmq = make_learner("stmq", q0=1.0, epsilon=0.0, **kw)
     mbie = make_learner("stmq-mbie", beta=0.0, **kw)
     for s, a, r, s2, term in seq:
         for learner in (stmq, mbie):
-            learner.observe(s, a, min(max(r, 0.0), 1.0), s2, term)
+            learner.observe(s, a, 0.5 * min(max(r, 0.0), 1.0), s2, term)
             learner.plan()
         assert stmq.values().tobytes() == mbie.values().tobytes()
 
