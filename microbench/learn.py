@@ -25,7 +25,8 @@ def learner_params(config: Config, task: PushTask) -> dict:
     """The parameters of `config.learner` that its learner accepts (memory 0: its default).
 
     `stmq-goal` gets its initial values from each state's distance to the goal pixel, in units
-    of half the long push's length in pixels (the typical progress a push makes)."""
+    of half the long push's length in pixels (the typical progress a push makes); `stmq-local`
+    gets the goal state and every state's pixel (it lends displacements between nearby pixels)."""
     cls = LEARNERS[config.learner.name] if config.learner.name in LEARNERS else None
     if cls is None:
         return {}
@@ -42,6 +43,9 @@ def learner_params(config: Config, task: PushTask) -> dict:
         step_px = 0.5 * config.push.long_push_mm * config.geometry.px_per_mm
         params["q0"] = distance_initial_values(task.distances_to_goal_px(), task.n_actions,
                                                config.learner.gamma, step_px)
+    if config.learner.name == "stmq-local":
+        params["goal_state"] = task.goal_state
+        params["state_pixels"] = task.state_pixels
     return params
 
 

@@ -23,7 +23,7 @@ EPSILONS = (0.05, 0.1, 0.2, 0.3)
 #: STM-Q memory sizes M_max tried to choose the default (the paper does not give it).
 MEMORIES = (4, 8, 15, 30)
 #: Learners compared; `stmq-reference` is left out: it is `stmq` bit for bit, 400 times slower.
-COMPARED_LEARNERS = ("stmq", "qlearning", "dynaq", "prioritized", "stmq-mbie", "stmq-goal")
+COMPARED_LEARNERS = ("stmq", "qlearning", "dynaq", "prioritized", "stmq-mbie", "stmq-goal", "stmq-local")
 #: A policy is "good" once the moving mean of 5 episodes is at most this many steps.
 GOOD_POLICY_STEPS = 100
 
