@@ -94,32 +94,43 @@ def build_model(executor, *, samples: int, cache_dir: Path, overrides: dict | No
     return next_states
 
 
+def _backwards(mask: np.ndarray, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """`mask` grown by every state with an observed transition into it (to a fixed point)."""
+    while True:
+        grown = mask.copy()
+        np.logical_or.at(grown, sources, mask[targets])
+        if np.array_equal(grown, mask):
+            return mask
+        mask = grown
+
+
 def policy_steps(next_states: np.ndarray, policy: np.ndarray, goal: int) -> np.ndarray:
-    """Expected pushes to the goal from each state under `policy` (inf where it never arrives)."""
+    """Expected pushes to the goal from each state under `policy` (inf where it may never arrive).
+
+    A state from which the policy can reach, with any probability, a state that cannot reach the
+    goal has an infinite expectation: the part may be caught there for ever. Only the other states
+    are solved for (exact sparse solve); all their outcomes are among themselves or the goal."""
     from scipy.sparse import csr_matrix, identity
     from scipy.sparse.linalg import spsolve
     n, _, samples = next_states.shape
     outcomes = next_states[np.arange(n), policy]  # n x samples
-    # States that can reach the goal: backwards search over the policy's observed transitions.
-    can_reach = np.zeros(n, dtype=bool)
-    can_reach[goal] = True
     sources = np.repeat(np.arange(n), samples)
     targets = outcomes.ravel()
-    while True:
-        grown = can_reach.copy()
-        np.logical_or.at(grown, sources, can_reach[targets])
-        if np.array_equal(grown, can_reach):
-            break
-        can_reach = grown
+    leaves_goal = sources != goal  # the goal is absorbing: its own outcomes are not taken
+    sources, targets = sources[leaves_goal], targets[leaves_goal]
+    start = np.zeros(n, dtype=bool)
+    start[goal] = True
+    can_reach = _backwards(start, sources, targets)
+    may_be_caught = _backwards(~can_reach, sources, targets)
     steps = np.full(n, INFINITE)
     steps[goal] = 0.0
-    solve = np.flatnonzero(can_reach & (np.arange(n) != goal))
+    solve = np.flatnonzero(~may_be_caught & (np.arange(n) != goal))
     if solve.size:
         index = np.full(n, -1)
         index[solve] = np.arange(solve.size)
         rows = np.repeat(np.arange(solve.size), samples)
         cols = index[outcomes[solve].ravel()]
-        keep = cols >= 0  # outcomes at the goal contribute 0; unreachable ones cannot occur
+        keep = cols >= 0  # the others are the goal, which contributes 0
         p = csr_matrix((np.full(keep.sum(), 1.0 / samples), (rows[keep], cols[keep])),
                        shape=(solve.size, solve.size))
         steps[solve] = spsolve((identity(solve.size, format="csr") - p).tocsc(),

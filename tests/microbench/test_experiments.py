@@ -80,6 +80,12 @@ def test_optimal_and_policy_steps_on_a_known_chain():
     # a stochastic action: right with probability 1/3, stay otherwise -> 3 pushes per cell
     nxt[:, 1] = [[min(s + 1, 4), s, s] for s in range(n)]
     assert policy_steps(nxt, np.ones(n, dtype=int), goal=4)[:4].tolist() == pytest.approx([12, 9, 6, 3])
+    # a trap: from state 2, one outcome in three goes to state 0, which the policy never leaves;
+    # states that may be caught never arrive (they do not count the trap as an arrival)
+    nxt[2, 0] = [3, 3, 0]
+    nxt[0, 1] = 0  # state 0 stays put under action 1
+    caught = policy_steps(nxt, np.array([1, 0, 0, 0, 0]), goal=4)
+    assert np.isinf(caught[:3]).all() and caught[3] == 1.0 and caught[4] == 0.0
 
 
 @pytest.mark.slow
