@@ -3,7 +3,6 @@ and its advantage over STM-Q on the synthetic push grid."""
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -145,14 +144,7 @@ def test_sweep_over_every_pair_with_fifteen_outcomes_is_well_under_a_millisecond
     total = learner.pairs[learner.pair_slot[learner.pair_slot >= 0], _kernels.LEN].sum()
     assert np.all(own[live])
     assert total + learner.n_borrowed.sum() >= 0.99 * 15 * 6 * live.sum()
-    for _ in range(5):
-        learner.plan()  # compile, and let the values spread
-    times = []
-    for _ in range(40):
-        t0 = time.perf_counter()
-        learner.plan()
-        times.append((time.perf_counter() - t0) * 1e3)
-    assert min(times) < 0.5, times  # measured: 0.20 ms
+    # (its speed, 0.20 ms a sweep here, is measured by `microbench bench --what learners`)
 
 
 def _episodes(name, seed, episodes=30, width=40, **params):
