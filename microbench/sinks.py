@@ -75,6 +75,11 @@ class RecorderSink:
                                 episode=push.episode, step=push.step)
             return
         self._release()
+        self.write(event)
+
+    def write(self, event) -> None:
+        """Write one event as it is (no holding back)."""
+        rec = self.recorder
         if isinstance(event, FrameObserved):
             rec.write_frame(event.frame)
         elif isinstance(event, PushDone):

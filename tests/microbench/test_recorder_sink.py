@@ -18,19 +18,7 @@ class ImmediateRecorderSink(RecorderSink):
     """The sink as it was: every event written when it comes, one recorder call each."""
 
     def handle(self, event) -> None:
-        rec = self.recorder
-        if isinstance(event, FrameObserved):
-            rec.write_frame(event.frame)
-        elif isinstance(event, PushDone):
-            rec.write_push(event.report, episode=event.episode, step=event.step)
-        elif isinstance(event, StepDone):
-            rec.write_step(event.record)
-        elif isinstance(event, EpisodeEnded):
-            rec.write_episode(event.record)
-            rec.write_snapshot(event.snapshot)
-        elif isinstance(event, SessionEnded):
-            rec.attach("checkpoint.npz", event.checkpoint_npz, "application/x-npz")
-            rec.close()
+        self.write(event)
 
 
 class Script:
