@@ -100,7 +100,7 @@ def _model_runner(specs, out: Path, executor, samples: int, progress: bool):
             bar = tqdm(unit="chunk", desc=f"empirical model {dict(key) or 'defaults'}")
         build_model(executor, samples=samples, cache_dir=out, overrides=overrides,
                     progress=(lambda d, n: (setattr(bar, "total", n), bar.update(1)))
-                    if bar else None)
+                    if bar is not None else None)
         if bar is not None:
             bar.close()
         paths[key] = str(model_path(out, samples, overrides))

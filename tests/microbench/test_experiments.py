@@ -136,7 +136,8 @@ def test_compare_on_the_model_world_builds_the_model_once_and_depends_only_on_se
     overrides = {**TINY, **QUICK}
     with LocalExecutor(workers=2) as executor:
         first = run_experiment("compare", runs=1, episodes=2, out=tmp_path, executor=executor,
-                               overrides=overrides, world="model", model_samples=1)
+                               overrides=overrides, world="model", model_samples=1,
+                               progress=True)
         (model,) = tmp_path.glob("model-*.npz")
         built = model.stat().st_mtime_ns
         again = run_experiment("compare", runs=1, episodes=2, out=tmp_path, executor=executor,
