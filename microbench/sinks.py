@@ -141,6 +141,12 @@ class ProgressSink:
         elif isinstance(event, EpisodeEnded) and self.bar is not None:
             self.bar.update(1)
         elif isinstance(event, SessionEnded) and self.bar is not None:
+            # The last refresh may be many episodes old (every 10 s off a terminal): end on the
+            # session's own figures instead.
+            rate = self._steps / max(time.perf_counter() - self._t0, 1e-9)
+            last = event.steps_per_episode[-1] if event.steps_per_episode else 0
+            self.bar.set_postfix_str(f"{self._steps} pushes, {rate:.0f} pushes/s, "
+                                     f"last episode {last} steps", refresh=False)
             self.bar.close()
             self.bar = None
 

@@ -245,3 +245,18 @@ def test_kill_9_at_random_moments_then_recover_and_resume(tmp_path):
         recording = open_recording(find_segments(rec))
         assert [(s.global_step, s.state, s.action) for s in recording.steps()] == \
             [(s.global_step, s.state, s.action) for s in reference_steps]
+
+
+def test_progress_bar_off_a_terminal_ends_on_the_sessions_own_figures():
+    """Off a terminal the bar refreshes every 10 s, so its last postfix could be many episodes
+    old; at the end it shows the session's pushes and its last episode."""
+    import io
+
+    from microbench.sinks import ProgressSink
+    stream = io.StringIO()
+    outcome = learn(_small(episodes=3, seed=4), progress=False,
+                    extra_sinks=[ProgressSink(stream=stream)])
+    steps = outcome.result.steps_per_episode
+    final = stream.getvalue().rstrip().splitlines()[-1]
+    assert "3/3" in final
+    assert f"{sum(steps)} pushes" in final and f"last episode {steps[-1]} steps" in final
