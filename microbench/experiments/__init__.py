@@ -86,7 +86,7 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
 def _model_runner(specs, out: Path, executor, samples: int, progress: bool):
     """One function for every spec: learning on the model of the spec's own overrides (built
     once per distinct setting, e.g. per push length)."""
-    from .efficiency import build_model, model_path
+    from .efficiency import build_model_showing_progress, model_path
     from .model_world import ModelRunner, ModelsRunner
     settings = {}
     for spec in specs:
@@ -94,15 +94,9 @@ def _model_runner(specs, out: Path, executor, samples: int, progress: bool):
         settings.setdefault(tuple(sorted(key.items())), key)
     paths = {}
     for key, overrides in settings.items():
-        bar = None
-        if progress:
-            from tqdm import tqdm
-            bar = tqdm(unit="chunk", desc=f"empirical model {dict(key) or 'defaults'}")
-        build_model(executor, samples=samples, cache_dir=out, overrides=overrides,
-                    progress=(lambda d, n: (setattr(bar, "total", n), bar.update(1)))
-                    if bar is not None else None)
-        if bar is not None:
-            bar.close()
+        build_model_showing_progress(executor, samples=samples, cache_dir=out,
+                                     overrides=overrides, progress=progress,
+                                     desc=f"empirical model {dict(key) or 'defaults'}")
         paths[key] = str(model_path(out, samples, overrides))
     if len(paths) == 1:
         return ModelRunner(next(iter(paths.values())))

@@ -94,6 +94,20 @@ def build_model(executor, *, samples: int, cache_dir: Path, overrides: dict | No
     return next_states
 
 
+def build_model_showing_progress(executor, *, samples: int, cache_dir: Path,
+                                 overrides: dict | None, progress: bool, desc: str) -> np.ndarray:
+    """`build_model`, with a bar of the chunks sampled on standard error when `progress`."""
+    if not progress:
+        return build_model(executor, samples=samples, cache_dir=cache_dir, overrides=overrides)
+    from tqdm import tqdm
+    with tqdm(unit="chunk", desc=desc) as bar:
+        def advance(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(1)
+        return build_model(executor, samples=samples, cache_dir=cache_dir, overrides=overrides,
+                           progress=advance)
+
+
 def _backwards(mask: np.ndarray, sources: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """`mask` grown by every state with an observed transition into it (to a fixed point)."""
     while True:
@@ -262,15 +276,9 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
     from .definitions import COMPARED_LEARNERS
     overrides = dict(overrides or {})
     learners = learners or COMPARED_LEARNERS
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(unit="chunk", desc="efficiency: empirical model")
-    next_states = build_model(executor, samples=samples, cache_dir=out, overrides=overrides,
-                              progress=(lambda d, n: (setattr(bar, "total", n), bar.update(1)))
-                              if bar else None)
-    if bar is not None:
-        bar.close()
+    next_states = build_model_showing_progress(executor, samples=samples, cache_dir=out,
+                                               overrides=overrides, progress=progress,
+                                               desc="efficiency: empirical model")
     config = Config().replace(**overrides)
     task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
     optimum = mean_from_uniform_starts(optimal_steps(next_states, task.goal_state), task.goal_state)
@@ -278,6 +286,7 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
                             max_pushes=max_pushes, overrides=overrides)
              for learner in learners for seed in range(1, runs + 1)]
     results: list[dict | None] = [None] * len(specs)
+    bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(specs), unit="run", desc=f"efficiency on {executor.name}")

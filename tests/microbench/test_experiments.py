@@ -94,7 +94,8 @@ def test_efficiency_experiment_on_a_small_bench(tmp_path):
     with LocalExecutor(workers=2) as executor:
         summary = run_efficiency_experiment(runs=1, out=tmp_path, executor=executor,
                                             overrides=TINY, samples=2, eval_every=250,
-                                            max_pushes=2000, learners=("stmq", "stmq-goal"))
+                                            max_pushes=2000, learners=("stmq", "stmq-goal"),
+                                            progress=True)
         assert summary["optimum"] > 1
         assert len(list(tmp_path.glob("model-*.npz"))) == 1  # cached for the next run
         for result in summary["results"]:
