@@ -7,7 +7,7 @@
    iteration on that model (each evaluation an exact sparse solve); its mean over uniformly drawn
    start states (all but the goal) is the reference.
 3. Each learner learns on the simulator; every `eval_every` pushes its greedy policy (argmax Q,
-   ties to the lowest action, as `Learner.greedy`) is evaluated exactly on the model. The
+   ties at random as the learner acts with epsilon 0) is evaluated exactly on the model. The
    efficiency figure is the number of real pushes until that policy's mean steps to the goal is
    within 10 % of the optimum. Each start's expected pushes are capped at `STEP_CAP` (1000): a
    start from which the policy never arrives counts as 1000 pushes.
@@ -118,20 +118,37 @@ def _backwards(mask: np.ndarray, sources: np.ndarray, targets: np.ndarray) -> np
         mask = grown
 
 
+def greedy_action_probabilities(q: np.ndarray) -> np.ndarray:
+    """The greedy policy as a learner acts with epsilon 0: uniform among the actions of greatest
+    value in each state (n x actions). States a learner knows nothing about (all values equal)
+    thus get a random push, not always the first action."""
+    q = np.asarray(q)
+    ties = q == q.max(axis=1, keepdims=True)
+    return ties / ties.sum(axis=1, keepdims=True)
+
+
 def policy_steps(next_states: np.ndarray, policy: np.ndarray, goal: int) -> np.ndarray:
     """Expected pushes to the goal from each state under `policy` (inf where it may never arrive).
 
-    A state from which the policy can reach, with any probability, a state that cannot reach the
+    `policy` is an action per state (n,) or action probabilities per state (n x actions). A
+    state from which the policy can reach, with any probability, a state that cannot reach the
     goal has an infinite expectation: the part may be caught there for ever. Only the other states
     are solved for (exact sparse solve); all their outcomes are among themselves or the goal."""
     from scipy.sparse import csr_matrix, identity
     from scipy.sparse.linalg import spsolve
-    n, _, samples = next_states.shape
-    outcomes = next_states[np.arange(n), policy]  # n x samples
-    sources = np.repeat(np.arange(n), samples)
-    targets = outcomes.ravel()
+    n, n_actions, samples = next_states.shape
+    policy = np.asarray(policy)
+    if policy.ndim == 1:
+        probabilities = np.zeros((n, n_actions))
+        probabilities[np.arange(n), policy] = 1.0
+    else:
+        probabilities = policy
+    state, action = np.nonzero(probabilities)  # the pairs the policy may take
+    sources = np.repeat(state, samples)
+    targets = next_states[state, action].ravel()
+    weights = np.repeat(probabilities[state, action] / samples, samples)
     leaves_goal = sources != goal  # the goal is absorbing: its own outcomes are not taken
-    sources, targets = sources[leaves_goal], targets[leaves_goal]
+    sources, targets, weights = sources[leaves_goal], targets[leaves_goal], weights[leaves_goal]
     start = np.zeros(n, dtype=bool)
     start[goal] = True
     can_reach = _backwards(start, sources, targets)
@@ -142,11 +159,9 @@ def policy_steps(next_states: np.ndarray, policy: np.ndarray, goal: int) -> np.n
     if solve.size:
         index = np.full(n, -1)
         index[solve] = np.arange(solve.size)
-        rows = np.repeat(np.arange(solve.size), samples)
-        cols = index[outcomes[solve].ravel()]
-        keep = cols >= 0  # the others are the goal, which contributes 0
-        p = csr_matrix((np.full(keep.sum(), 1.0 / samples), (rows[keep], cols[keep])),
-                       shape=(solve.size, solve.size))
+        rows, cols = index[sources], index[targets]
+        keep = (rows >= 0) & (cols >= 0)  # outcomes not solved for are the goal's, worth 0
+        p = csr_matrix((weights[keep], (rows[keep], cols[keep])), shape=(solve.size, solve.size))
         steps[solve] = spsolve((identity(solve.size, format="csr") - p).tocsc(),
                                np.ones(solve.size))
     return steps
@@ -223,7 +238,7 @@ class _PolicyMonitor:
         pushes = event.record.global_step + 1
         if pushes % self.spec.eval_every and pushes < self.spec.max_pushes:
             return
-        policy = np.asarray(self.session.learner.values()).argmax(axis=1)
+        policy = greedy_action_probabilities(self.session.learner.values())
         mean = mean_from_uniform_starts(policy_steps(self.spec.next_states, policy, self.goal),
                                         self.goal)
         self.curve.append((pushes, mean))
@@ -307,8 +322,9 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
              f"Dense empirical model of the simulator: every state x action tried {samples} times "
              f"({next_states.shape[0]} states). Optimum (policy iteration on it): "
              f"{optimum:.2f} mean pushes to the goal from uniform random starts. Each learner's "
-             f"greedy policy is evaluated exactly on the model every {eval_every} pushes (starts "
-             f"it cannot bring to the goal count as {STEP_CAP}); budget {max_pushes} pushes.", "",
+             f"greedy policy (ties at random) is evaluated exactly on the model every {eval_every} "
+             f"pushes (starts it cannot bring to the goal count as {STEP_CAP}); budget "
+             f"{max_pushes} pushes.", "",
              "| learner | runs | reached | pushes to within 10 % (median of those reached) | "
              "best mean steps seen | first episode |", "|---|---|---|---|---|---|"]
     for learner in learners:

@@ -149,3 +149,25 @@ def test_compare_on_the_model_world_builds_the_model_once_and_depends_only_on_se
     assert "## compare" in report and "dense empirical model" in report
     with pytest.raises(ValueError, match="unknown world 'moon'"):
         run_experiment("compare", out=tmp_path, world="moon")
+
+
+def test_the_greedy_policy_breaks_ties_at_random_as_the_learner_acts():
+    """A state the learner knows nothing about (all values 0) gets a random push, not always
+    push 0: where push 0 stays put, the deterministic argmax would count a trap that the learner,
+    which breaks ties at random, never falls into."""
+    import numpy as np
+
+    from microbench.experiments.efficiency import greedy_action_probabilities, policy_steps
+    q = np.array([[0.0, 0.0], [0.0, 0.5], [0.3, 0.3], [0.0, 0.0]])
+    assert greedy_action_probabilities(q).tolist() == [[0.5, 0.5], [0.0, 1.0], [0.5, 0.5],
+                                                       [0.5, 0.5]]
+    # states 0..3 on a line, goal 3; action 0 stays, action 1 moves right
+    nxt = np.zeros((4, 2, 2), dtype=np.int32)
+    for s in range(4):
+        nxt[s, 0] = s
+        nxt[s, 1] = min(s + 1, 3)
+    values = np.zeros((4, 2))
+    assert np.isinf(policy_steps(nxt, values.argmax(axis=1), goal=3)[:3]).all()
+    # half the time a push right: 2 pushes per cell
+    steps = policy_steps(nxt, greedy_action_probabilities(values), goal=3)
+    assert steps.tolist() == pytest.approx([6.0, 4.0, 2.0, 0.0])
