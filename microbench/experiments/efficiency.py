@@ -9,8 +9,9 @@
 3. Each learner learns on the simulator; every `eval_every` pushes its greedy policy (argmax Q,
    ties at random as the learner acts with epsilon 0) is evaluated exactly on the model. The
    efficiency figure is the number of real pushes until that policy's mean steps to the goal is
-   within 10 % of the optimum. Each start's expected pushes are capped at `STEP_CAP` (1000): a
-   start from which the policy never arrives counts as 1000 pushes.
+   within 10 % of the optimum. Episodes are cut at `STEP_CAP` (1000) pushes: a start counts the
+   expected pushes of such an episode, E[min(T, 1000)], so a start from which the policy never
+   arrives counts 1000, and one that is caught with probability 1 % about 10 more than it would.
 """
 
 from __future__ import annotations
@@ -127,15 +128,10 @@ def greedy_action_probabilities(q: np.ndarray) -> np.ndarray:
     return ties / ties.sum(axis=1, keepdims=True)
 
 
-def policy_steps(next_states: np.ndarray, policy: np.ndarray, goal: int) -> np.ndarray:
-    """Expected pushes to the goal from each state under `policy` (inf where it may never arrive).
-
-    `policy` is an action per state (n,) or action probabilities per state (n x actions). A
-    state from which the policy can reach, with any probability, a state that cannot reach the
-    goal has an infinite expectation: the part may be caught there for ever. Only the other states
-    are solved for (exact sparse solve); all their outcomes are among themselves or the goal."""
-    from scipy.sparse import csr_matrix, identity
-    from scipy.sparse.linalg import spsolve
+def _policy_chain(next_states: np.ndarray, policy: np.ndarray, goal: int):
+    """The transitions of the model under `policy` (an action per state, or action
+    probabilities per state): source states, target states and probabilities, one entry per
+    sample of every pair the policy may take; none leave the goal, which is absorbing."""
     n, n_actions, samples = next_states.shape
     policy = np.asarray(policy)
     if policy.ndim == 1:
@@ -147,8 +143,21 @@ def policy_steps(next_states: np.ndarray, policy: np.ndarray, goal: int) -> np.n
     sources = np.repeat(state, samples)
     targets = next_states[state, action].ravel()
     weights = np.repeat(probabilities[state, action] / samples, samples)
-    leaves_goal = sources != goal  # the goal is absorbing: its own outcomes are not taken
-    sources, targets, weights = sources[leaves_goal], targets[leaves_goal], weights[leaves_goal]
+    leaves_goal = sources != goal
+    return sources[leaves_goal], targets[leaves_goal], weights[leaves_goal]
+
+
+def policy_steps(next_states: np.ndarray, policy: np.ndarray, goal: int) -> np.ndarray:
+    """Expected pushes to the goal from each state under `policy` (inf where it may never arrive).
+
+    `policy` is an action per state (n,) or action probabilities per state (n x actions). A
+    state from which the policy can reach, with any probability, a state that cannot reach the
+    goal has an infinite expectation: the part may be caught there for ever. Only the other states
+    are solved for (exact sparse solve); all their outcomes are among themselves or the goal."""
+    from scipy.sparse import csr_matrix, identity
+    from scipy.sparse.linalg import spsolve
+    n = next_states.shape[0]
+    sources, targets, weights = _policy_chain(next_states, policy, goal)
     start = np.zeros(n, dtype=bool)
     start[goal] = True
     can_reach = _backwards(start, sources, targets)
@@ -164,6 +173,27 @@ def policy_steps(next_states: np.ndarray, policy: np.ndarray, goal: int) -> np.n
         p = csr_matrix((weights[keep], (rows[keep], cols[keep])), shape=(solve.size, solve.size))
         steps[solve] = spsolve((identity(solve.size, format="csr") - p).tocsc(),
                                np.ones(solve.size))
+    return steps
+
+
+def capped_policy_steps(next_states: np.ndarray, policy: np.ndarray, goal: int,
+                        cap: int | None = None) -> np.ndarray:
+    """E[min(T, cap)] from each state under `policy`: the mean pushes of episodes cut at `cap`
+    (default `STEP_CAP`), T the pushes to the goal. Unlike `policy_steps`, a small chance of
+    being caught costs in proportion to that chance, not everything. Exact: `cap` steps of
+    the recursion h <- 1 + P h (h = 0 at the goal), fewer once h stops changing."""
+    from scipy.sparse import csr_matrix
+    cap = STEP_CAP if cap is None else int(cap)
+    n = next_states.shape[0]
+    sources, targets, weights = _policy_chain(next_states, policy, goal)
+    p = csr_matrix((weights, (sources, targets)), shape=(n, n))
+    steps = np.zeros(n)
+    for _ in range(cap):
+        new = 1.0 + p @ steps
+        new[goal] = 0.0
+        if np.max(np.abs(new - steps)) < 1e-12:
+            return new
+        steps = new
     return steps
 
 
@@ -239,8 +269,8 @@ class _PolicyMonitor:
         if pushes % self.spec.eval_every and pushes < self.spec.max_pushes:
             return
         policy = greedy_action_probabilities(self.session.learner.values())
-        mean = mean_from_uniform_starts(policy_steps(self.spec.next_states, policy, self.goal),
-                                        self.goal)
+        mean = mean_from_uniform_starts(
+            capped_policy_steps(self.spec.next_states, policy, self.goal), self.goal)
         self.curve.append((pushes, mean))
         if mean <= (1 + self.spec.tolerance) * self.spec.optimum_mean:
             self.reached_at = pushes
@@ -323,8 +353,8 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
              f"({next_states.shape[0]} states). Optimum (policy iteration on it): "
              f"{optimum:.2f} mean pushes to the goal from uniform random starts. Each learner's "
              f"greedy policy (ties at random) is evaluated exactly on the model every {eval_every} "
-             f"pushes (starts it cannot bring to the goal count as {STEP_CAP}); budget "
-             f"{max_pushes} pushes.", "",
+             f"pushes, each start counting the expected pushes of an episode cut at {STEP_CAP}; "
+             f"budget {max_pushes} pushes.", "",
              "| learner | runs | reached | pushes to within 10 % (median of those reached) | "
              "best mean steps seen | first episode |", "|---|---|---|---|---|---|"]
     for learner in learners:

@@ -171,3 +171,24 @@ def test_the_greedy_policy_breaks_ties_at_random_as_the_learner_acts():
     # half the time a push right: 2 pushes per cell
     steps = policy_steps(nxt, greedy_action_probabilities(values), goal=3)
     assert steps.tolist() == pytest.approx([6.0, 4.0, 2.0, 0.0])
+
+
+def test_capped_steps_charge_a_trap_by_its_probability():
+    """E[min(T, cap)]: a policy caught with a small probability costs in proportion, where the
+    exact expectation is infinite."""
+    import numpy as np
+
+    from microbench.experiments.efficiency import capped_policy_steps, policy_steps
+    # state 0 -> goal 2 with probability 3/4, -> state 1 (stays for ever) with 1/4
+    nxt = np.zeros((3, 1, 4), dtype=np.int32)
+    nxt[0, 0] = [2, 2, 2, 1]
+    nxt[1, 0] = 1
+    nxt[2, 0] = 2
+    policy = np.zeros(3, dtype=int)
+    assert np.isinf(policy_steps(nxt, policy, goal=2)[0])
+    capped = capped_policy_steps(nxt, policy, goal=2, cap=100)
+    assert capped.tolist() == pytest.approx([0.75 * 1 + 0.25 * 100, 100.0, 0.0])
+    # without traps it is the exact expectation (a geometric number of pushes, mean 4)
+    nxt[0, 0] = [2, 0, 0, 0]
+    assert capped_policy_steps(nxt, policy, goal=2)[0] == pytest.approx(4.0)
+    assert policy_steps(nxt, policy, goal=2)[0] == pytest.approx(4.0)
