@@ -49,7 +49,9 @@ def sweep(q, v, terminal, pairs, n_h, pool_next, pool_reward, gamma, floor):
 
     ``q`` must be C-contiguous (it is read and written through a flat view). The body is
     written out in full (not through helper functions): numba then compiles it to a loop about
-    three times faster.
+    three times faster. That holds for an ``inline="always"`` helper too: the shared block
+    "store, keeping v[y] exact" as one took this sweep from 0.16 to 0.53 ms
+    (`microbench bench --what learners`), so the three sweeps each spell it out.
     """
     n_actions = q.shape[1]
     qf = q.reshape(-1)
