@@ -49,3 +49,18 @@ def drive(learner: Learner, mdp, s: int, t0: int, t1: int) -> tuple[list[int], i
         learner.plan()
         s = int(rng.choice(starts)) if done else s2
     return actions, s
+
+
+def episode_lengths(learner: Learner, grid, episodes: int) -> list[int]:
+    """Learn `episodes` episodes on a `learners.synthetic.PushGrid`; the steps each took."""
+    lengths = []
+    for _ in range(episodes):
+        s, n, done = grid.reset(), 0, False
+        while not done:
+            a = learner.act(s)
+            s2, r, done = grid.step(s, a)
+            learner.observe(s, a, r, s2, done)
+            learner.plan()
+            s, n = s2, n + 1
+        lengths.append(n)
+    return lengths

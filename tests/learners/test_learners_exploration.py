@@ -9,6 +9,7 @@ import numpy as np
 
 from learners import distance_initial_values, make_learner
 from learners.synthetic import PushGrid
+from learners_drive import episode_lengths
 
 EPISODES, SEEDS, WIDTH = 30, 6, 40
 
@@ -22,17 +23,7 @@ def _episodes(name, seed, **params):
     learner = make_learner(
         name, n_states=grid.n_states, n_actions=grid.n_actions, seed=seed, **params
     )
-    lengths = []
-    for _ in range(EPISODES):
-        s, n, done = grid.reset(), 0, False
-        while not done:
-            a = learner.act(s)
-            s2, r, done = grid.step(s, a)
-            learner.observe(s, a, r, s2, done)
-            learner.plan()
-            s, n = s2, n + 1
-        lengths.append(n)
-    return lengths
+    return episode_lengths(learner, grid, EPISODES)
 
 
 def _runs(name, **params):

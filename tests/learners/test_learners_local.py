@@ -10,6 +10,7 @@ import pytest
 from learners import LearnerConfigError, _kernels, make_learner
 from learners.defaults import SMALLEST_NORMAL
 from learners.synthetic import PushGrid
+from learners_drive import episode_lengths
 
 
 def _line(n=10, **kw):
@@ -153,17 +154,7 @@ def _episodes(name, seed, episodes=30, width=40, **params):
         params.update(goal_state=grid.goal_state, state_pixels=_grid_pixels(grid))
     learner = make_learner(name, n_states=grid.n_states, n_actions=grid.n_actions, seed=seed,
                            **params)
-    lengths = []
-    for _ in range(episodes):
-        s, n, done = grid.reset(), 0, False
-        while not done:
-            a = learner.act(s)
-            s2, r, done = grid.step(s, a)
-            learner.observe(s, a, r, s2, done)
-            learner.plan()
-            s, n = s2, n + 1
-        lengths.append(n)
-    return lengths
+    return episode_lengths(learner, grid, episodes)
 
 
 def test_local_model_shortens_the_first_episode_and_the_learning_on_the_push_grid():
