@@ -63,7 +63,7 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
         results[index] = result
         if bar is not None:
             bar.update(1)
-            bar.set_postfix_str(f"last: {result.spec.group} seed {result.spec.seed}, "
+            bar.set_postfix_str(f"last: {_result_key(result.spec)}, "
                                 f"{result.total_pushes} pushes")
     if bar is not None:
         bar.close()
@@ -80,7 +80,12 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
     return {"experiment": name, "runs": len(done), "episodes": episodes, "wall_s": round(wall, 1),
             "world": world, "model_wall_s": round(model_s, 1), "executor": executor.name, "csv": str(out / f"{name}.csv"),
             "plot": str(out / f"{name}.png"), "report": str(out / "report.md"),
-            "results": {r.spec.group + f"/seed{r.spec.seed}": r.steps_per_episode for r in done}}
+            "results": {_result_key(r.spec): r.steps_per_episode for r in done}}
+
+
+def _result_key(spec: RunSpec) -> str:
+    """`learner/group/seedN`, or `group/seedN` where the group is the learner."""
+    return "/".join(dict.fromkeys([spec.learner, spec.group])) + f"/seed{spec.seed}"
 
 
 def _model_runner(specs, out: Path, executor, samples: int, progress: bool):

@@ -19,6 +19,8 @@ from .runs import RunResult, RunSpec
 #: The paper's Fig. 7 table: long push length (mm) -> (first episode, 50th episode), mean steps.
 PAPER_PUSH_LENGTH = {0.2: (83157.0, 49.0), 0.3: (34348.0, 57.3), 0.4: (1875.8, 41.95),
                      1.0: (1551.8, 36.35)}
+#: Learners of the push-length experiment: the paper's, and ours that does better.
+PUSH_LENGTH_LEARNERS = ("stmq", "stmq-local")
 EPSILONS = (0.05, 0.1, 0.2, 0.3)
 #: STM-Q memory sizes M_max tried to choose the default (the paper does not give it).
 MEMORIES = (4, 8, 15, 30)
@@ -46,9 +48,10 @@ def specs_epsilon(runs: int, episodes: int) -> list[RunSpec]:
 
 
 def specs_push_length(runs: int, episodes: int) -> list[RunSpec]:
-    return [RunSpec("push-length", f"{length:g}", "stmq", seed, episodes,
+    return [RunSpec("push-length", f"{length:g}", learner, seed, episodes,
                     {"push_long_push_mm": length})
-            for length in PAPER_PUSH_LENGTH for seed in _seeds(runs)]
+            for learner in PUSH_LENGTH_LEARNERS for length in PAPER_PUSH_LENGTH
+            for seed in _seeds(runs)]
 
 
 def specs_memory(runs: int, episodes: int) -> list[RunSpec]:
@@ -98,19 +101,26 @@ def write_csv(results: list[RunResult], path: Path) -> None:
 
 
 def _plot_curves(groups: dict[str, np.ndarray], path: Path, title: str, legend: str) -> None:
+    _plot_panels({title: groups}, path, legend)
+
+
+def _plot_panels(panels: dict[str, dict[str, np.ndarray]], path: Path, legend: str) -> None:
+    """One log-scale panel of mean steps per episode for each title, side by side."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
-    for name, steps in groups.items():
-        episodes = np.arange(1, steps.shape[1] + 1)
-        ax.plot(episodes, steps.mean(axis=0), label=f"{legend} {name}")
-    ax.set_yscale("log")
-    ax.set_xlabel("episode")
-    ax.set_ylabel(f"steps (mean of {next(iter(groups.values())).shape[0]} runs)")
-    ax.set_title(title)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    fig, axes = plt.subplots(1, len(panels), figsize=(7 * len(panels), 4.5), dpi=110,
+                             sharey=True, squeeze=False)
+    for ax, (title, groups) in zip(axes[0], panels.items()):
+        for name, steps in groups.items():
+            episodes = np.arange(1, steps.shape[1] + 1)
+            ax.plot(episodes, steps.mean(axis=0), label=f"{legend} {name}")
+        ax.set_yscale("log")
+        ax.set_xlabel("episode")
+        ax.set_ylabel(f"steps (mean of {next(iter(groups.values())).shape[0]} runs)")
+        ax.set_title(title)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -148,19 +158,33 @@ def report_memory(results: list[RunResult], out: Path) -> str:
 
 
 def report_push_length(results: list[RunResult], out: Path) -> str:
-    groups = group_steps(results)
-    _plot_curves(groups, out / "push-length.png", "STM-Q, steps per episode by long push length",
-                 "L (mm) =")
+    by_learner = {learner: group_steps([r for r in results if r.spec.learner == learner])
+                  for learner in dict.fromkeys(r.spec.learner for r in results)}
+    _plot_panels({f"{learner}, steps per episode by long push length": groups
+                  for learner, groups in by_learner.items()}, out / "push-length.png", "L (mm) =")
+    header = ["L (mm)", "runs"]
+    for learner in by_learner:
+        paper = learner == "stmq"  # the paper's figures are for its own learner
+        header += [f"{learner}: first episode", *(["paper"] if paper else []), "50th episode",
+                   *(["paper"] if paper else []), "mean of last 10"]
     lines = ["## push-length: first and 50th episode against the long push length (paper Fig. 7)",
-             "", "| L (mm) | runs | first episode | paper | 50th episode | paper | mean of last 10 |",
-             "|---|---|---|---|---|---|---|"]
-    for name, steps in sorted(groups.items(), key=lambda kv: float(kv[0])):
+             "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lengths = sorted({g for groups in by_learner.values() for g in groups}, key=float)
+    for name in lengths:
         paper_first, paper_50 = PAPER_PUSH_LENGTH.get(float(name), (math.nan, math.nan))
-        n_ep = steps.shape[1]
-        fiftieth = f"{steps[:, 49].mean():.1f}" if n_ep >= 50 else "-"
-        tail = steps[:, max(0, n_ep - 10):].mean()
-        lines.append(f"| {name} | {steps.shape[0]} | {steps[:, 0].mean():.1f} | {paper_first:g} | "
-                     f"{fiftieth} | {paper_50:g} | {tail:.1f} |")
+        runs = max(groups[name].shape[0] for groups in by_learner.values() if name in groups)
+        row = [name, str(runs)]
+        for learner, groups in by_learner.items():
+            steps = groups.get(name)
+            n_ep = 0 if steps is None else steps.shape[1]
+            first = "-" if steps is None else f"{steps[:, 0].mean():.1f}"
+            fiftieth = f"{steps[:, 49].mean():.1f}" if n_ep >= 50 else "-"
+            tail = "-" if steps is None else f"{steps[:, max(0, n_ep - 10):].mean():.1f}"
+            if learner == "stmq":
+                row += [first, f"{paper_first:g}", fiftieth, f"{paper_50:g}", tail]
+            else:
+                row += [first, fiftieth, tail]
+        lines.append("| " + " | ".join(row) + " |")
     return "\n".join([*lines, "", "![push length](push-length.png)", ""])
 
 

@@ -40,12 +40,21 @@ def test_local_workers_and_a_dask_cluster_on_loopback_give_the_same_numbers():
 def test_experiment_writes_csv_plot_and_report(tmp_path):
     summary = run_experiment("push-length", runs=1, episodes=2, out=tmp_path,
                              executor=LocalExecutor(workers=2), overrides=QUICK)
-    assert summary["runs"] == 4
+    assert summary["runs"] == 8  # the paper's STM-Q and our stmq-local, at four push lengths
+    assert set(summary["results"]) == {f"{learner}/{length}/seed1" for learner in ("stmq", "stmq-local")
+                                       for length in ("0.2", "0.3", "0.4", "1")}
     rows = list(csv.DictReader((tmp_path / "push-length.csv").open()))
-    assert len(rows) == 8 and {r["group"] for r in rows} == {"0.2", "0.3", "0.4", "1"}
+    assert len(rows) == 16 and {r["group"] for r in rows} == {"0.2", "0.3", "0.4", "1"}
+    assert {r["learner"] for r in rows} == {"stmq", "stmq-local"}
     assert (tmp_path / "push-length.png").stat().st_size > 10_000
     report = (tmp_path / "report.md").read_text()
-    assert "83157" in report and "| 0.2 |" in report
+    assert "| stmq: first episode | paper |" in report and "| stmq-local: first episode |" in report
+    row = next(line for line in report.splitlines() if line.startswith("| 0.2 |"))
+    cells = row.strip("|").split("|")
+    assert len(cells) == 10 and cells[3].strip() == "83157"
+    first_stmq = sum(int(r["steps"]) for r in rows
+                     if (r["learner"], r["group"], r["episode"]) == ("stmq", "0.2", "1"))
+    assert float(cells[2]) == first_stmq
     # running it again replaces its section instead of adding another
     run_experiment("push-length", runs=1, episodes=2, out=tmp_path,
                    executor=LocalExecutor(workers=1), overrides=QUICK)
