@@ -126,15 +126,20 @@ def _plot_panels(panels: dict[str, dict[str, np.ndarray]], path: Path, legend: s
     plt.close(fig)
 
 
+def _episode_figures(steps: np.ndarray) -> tuple[str, str, str]:
+    """First episode, 50th episode ("-" if fewer) and mean of the last 10, means over runs."""
+    n_ep = steps.shape[1]
+    fiftieth = f"{steps[:, 49].mean():.1f}" if n_ep >= 50 else "-"
+    return (f"{steps[:, 0].mean():.1f}", fiftieth, f"{steps[:, max(0, n_ep - 10):].mean():.1f}")
+
+
 def _episode_table(groups: dict[str, np.ndarray], label: str) -> list[str]:
     lines = [f"| {label} | runs | first episode | 50th episode | mean of last 10 | all pushes |",
              "|---|---|---|---|---|---|"]
     for name, steps in groups.items():
-        n_ep = steps.shape[1]
-        fiftieth = f"{steps[:, 49].mean():.1f}" if n_ep >= 50 else "-"
-        tail = steps[:, max(0, n_ep - 10):].mean()
-        lines.append(f"| {name} | {steps.shape[0]} | {steps[:, 0].mean():.1f} | {fiftieth} | "
-                     f"{tail:.1f} | {steps.sum(axis=1).mean():.0f} |")
+        first, fiftieth, tail = _episode_figures(steps)
+        lines.append(f"| {name} | {steps.shape[0]} | {first} | {fiftieth} | {tail} | "
+                     f"{steps.sum(axis=1).mean():.0f} |")
     return lines
 
 
@@ -164,26 +169,17 @@ def report_push_length(results: list[RunResult], out: Path) -> str:
                   for learner, groups in by_learner.items()}, out / "push-length.png", "L (mm) =")
     header = ["L (mm)", "runs"]
     for learner in by_learner:
-        paper = learner == "stmq"  # the paper's figures are for its own learner
-        header += [f"{learner}: first episode", *(["paper"] if paper else []), "50th episode",
-                   *(["paper"] if paper else []), "mean of last 10"]
+        paper = ["paper"] if learner == "stmq" else []  # the paper's figures are its learner's
+        header += [f"{learner}: first episode", *paper, "50th episode", *paper, "mean of last 10"]
     lines = ["## push-length: first and 50th episode against the long push length (paper Fig. 7)",
              "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lengths = sorted({g for groups in by_learner.values() for g in groups}, key=float)
-    for name in lengths:
-        paper_first, paper_50 = PAPER_PUSH_LENGTH.get(float(name), (math.nan, math.nan))
-        runs = max(groups[name].shape[0] for groups in by_learner.values() if name in groups)
-        row = [name, str(runs)]
+    for name in sorted(next(iter(by_learner.values())), key=float):
+        paper_first, paper_50 = PAPER_PUSH_LENGTH[float(name)]
+        row = [name, str(next(iter(by_learner.values()))[name].shape[0])]
         for learner, groups in by_learner.items():
-            steps = groups.get(name)
-            n_ep = 0 if steps is None else steps.shape[1]
-            first = "-" if steps is None else f"{steps[:, 0].mean():.1f}"
-            fiftieth = f"{steps[:, 49].mean():.1f}" if n_ep >= 50 else "-"
-            tail = "-" if steps is None else f"{steps[:, max(0, n_ep - 10):].mean():.1f}"
-            if learner == "stmq":
-                row += [first, f"{paper_first:g}", fiftieth, f"{paper_50:g}", tail]
-            else:
-                row += [first, fiftieth, tail]
+            first, fiftieth, tail = _episode_figures(groups[name])
+            row += ([first, f"{paper_first:g}", fiftieth, f"{paper_50:g}", tail]
+                    if learner == "stmq" else [first, fiftieth, tail])
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join([*lines, "", "![push length](push-length.png)", ""])
 
