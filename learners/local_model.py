@@ -76,21 +76,19 @@ first episode (44 % over six seeds) is still a random walk: a reward enters the 
 the walk passes within ``radius_px`` of a pixel from which an observed displacement lands on
 the goal.
 
-The ``efficiency`` experiment (real pushes until the greedy policy's mean pushes to the goal
-from uniform random starts, evaluated on the simulator's dense empirical model every 500
-pushes, is within 10 % of the optimum, 20.60 here): stmq-local 9,000, 10,500, 43,500, 23,500
-and 13,000 pushes (seeds 1-5, median 13,000; first episodes as above). STM-Q did not get within
-10 % in 50,000 pushes (seeds 1-3: 167-180 mean pushes at best) nor, seed 1, in 300,000 (42.4 at
-best), so stmq-local needs more than 20 times fewer pushes. The criterion is harsh on *traps*:
-a greedy action that in truth leaves the part where it is (the pusher misses it) while the
-model says it moves (borrowed outcomes from across the edge of the pusher's reach) or knows
-nothing better (a state with no model takes action 0). With the traps counted as they should be
-(a start that can reach a trap never arrives: ``efficiency.policy_steps`` counts the outcomes
-into such states as arrivals), stmq-local got within 10 % after 42,500, 39,500, 45,500, 23,500
-and 36,500 pushes, its curve jumping back up whenever one trap near the goal appears.
+The ``efficiency`` experiment (real pushes until the greedy policy, ties at random, is within
+10 % of the optimum, 20.60 mean pushes from uniform starts, evaluated exactly on the
+simulator's dense empirical model every 500 pushes, each start counting E[min(T, 1000)]):
+stmq-local 42,500, 39,500 and 45,500 pushes (seeds 1-3). STM-Q did not get within 10 % in
+50,000 (best 79.2, 67.5, 82.1) nor, seed 1, in 300,000 (41.8 at best), so stmq-local needs at
+least 7 times fewer pushes. Its weak point is *traps* near the goal: a greedy action that in
+truth leaves the part where it is (the pusher misses it) while borrowed outcomes from across the
+edge of the pusher's reach say it moves. Each one sends the evaluated mean up until the pair has
+outcomes of its own.
 
-Choosing radius_px and borrow (efficiency, seeds 1-3, 50,000-push budget; an earlier summation
-order, so individual runs differ from those above): radius 3 px, borrow 8: 28,000, 15,000,
+Choosing radius_px and borrow (efficiency, seeds 1-3, 50,000-push budget, under an earlier
+evaluation, with greedy ties to action 0 and traps counted otherwise; so the figures rank the
+settings but differ from those above): radius 3 px, borrow 8: 28,000, 15,000,
 29,500 pushes; borrow 15 (= M_max): 9,500, 8,500, 22,500; borrow 30 (always borrowing): 15,500,
 not reached, 21,500. At borrow 15: radius 2 px 23,500, 20,000, 29,000; 4 px 16,500, 12,000,
 7,000; 6 px not reached twice, 5,000 (but first episodes of 44-438). Borrowing only for untried

@@ -135,20 +135,24 @@ class ProgressSink:
             now = time.perf_counter()
             if now - self._last_refresh > (0.25 if self.bar.mininterval < 1 else 10.0):
                 self._last_refresh = now
-                rate = self._steps / max(now - self._t0, 1e-9)
                 self.bar.set_postfix_str(f"episode {event.record.episode + 1}: "
-                                         f"{event.record.step + 1} steps, {rate:.0f} pushes/s")
+                                         f"{event.record.step + 1} steps, "
+                                         f"{self._rate(now):.0f} pushes/s")
         elif isinstance(event, EpisodeEnded) and self.bar is not None:
             self.bar.update(1)
         elif isinstance(event, SessionEnded) and self.bar is not None:
             # The last refresh may be many episodes old (every 10 s off a terminal): end on the
             # session's own figures instead.
-            rate = self._steps / max(time.perf_counter() - self._t0, 1e-9)
             last = event.steps_per_episode[-1] if event.steps_per_episode else 0
+            rate = self._rate(time.perf_counter())
             self.bar.set_postfix_str(f"{self._steps} pushes, {rate:.0f} pushes/s, "
                                      f"last episode {last} steps", refresh=False)
             self.bar.close()
             self.bar = None
+
+    def _rate(self, now: float) -> float:
+        """Pushes per second of wall time since the session started."""
+        return self._steps / max(now - self._t0, 1e-9)
 
     def checkpoint_state(self) -> None:
         return None

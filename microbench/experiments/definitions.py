@@ -173,9 +173,10 @@ def report_push_length(results: list[RunResult], out: Path) -> str:
         header += [f"{learner}: first episode", *paper, "50th episode", *paper, "mean of last 10"]
     lines = ["## push-length: first and 50th episode against the long push length (paper Fig. 7)",
              "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for name in sorted(next(iter(by_learner.values())), key=float):
+    runs = {name: steps.shape[0] for name, steps in next(iter(by_learner.values())).items()}
+    for name in sorted(runs, key=float):
         paper_first, paper_50 = PAPER_PUSH_LENGTH[float(name)]
-        row = [name, str(next(iter(by_learner.values()))[name].shape[0])]
+        row = [name, str(runs[name])]
         for learner, groups in by_learner.items():
             first, fiftieth, tail = _episode_figures(groups[name])
             row += ([first, f"{paper_first:g}", fiftieth, f"{paper_50:g}", tail]
