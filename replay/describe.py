@@ -25,7 +25,7 @@ def describe(paths: str | Path | Sequence[str | Path]) -> dict:
         "session_id": rec.session_id,
         "segments": [str(p) for p in rec.paths],
         "superseded": [str(s.path) for s in rec.superseded],
-        "schema_version": S.SCHEMA_VERSION,
+        "schema_version": int(rec.session.get("schema_version", S.SCHEMA_VERSION)),
         "learner": rec.learner,
         "seed": rec.seed,
         "configuration": rec.config_toml,

@@ -13,7 +13,7 @@ Contract
   such a file is read quietly up to the cut (a `TruncatedRecordingWarning` names it, and
   `Recording.truncations` lists it); with False, `open_recording` raises `RecordingError`.
 - Corrupted data (bad CRC, malformed record), a foreign file (not MCAP, not microbench, or
-  another SCHEMA_VERSION) and messages that do not decode raise `RecordingError` naming the
+  a schema version not in READABLE_SCHEMA_VERSIONS) and messages that do not decode raise `RecordingError` naming the
   file, the offset or topic, and what to do. Nothing else escapes from the libraries below.
 - Iterating a Recording yields, in log-time order (segment by segment; within a segment the
   writer guarantees file order is log-time order): `drivers.types.Frame`, `PushRecord`,
@@ -152,10 +152,11 @@ def _read_head(path: Path) -> Segment:
         version = int(session.get("schema_version", ""))
     except ValueError:
         version = None
-    if version != S.SCHEMA_VERSION:
+    if version not in S.READABLE_SCHEMA_VERSIONS:
+        readable = ", ".join(str(v) for v in S.READABLE_SCHEMA_VERSIONS)
         raise RecordingError(
             f"written with recording schema version {session.get('schema_version')!r}; this "
-            f"microbench reads version {S.SCHEMA_VERSION}: read it with the microbench release "
+            f"microbench reads versions {readable}: read it with the microbench release "
             "that wrote it (see its microbench.versions metadata)", path=path,
         )
     try:

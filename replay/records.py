@@ -19,12 +19,15 @@ from drivers.types import PushReport
 class PushRecord:
     """A push as recorded: the bench's report and the step it belongs to.
 
-    Logged at `report.end_time_ns`.
+    `lost`: the learner never got its outcome (the part not found after it, or the push
+    aborted by a stop request); a push of the same episode and step follows. Logged at
+    `report.end_time_ns`.
     """
 
     episode: int
     step: int
     report: PushReport
+    lost: bool = False
 
     @property
     def time_ns(self) -> int:

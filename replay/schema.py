@@ -6,7 +6,11 @@ other topics carry our own `microbench.*` messages (replay/proto). Each schema i
 with its full protobuf FileDescriptorSet, which is what viewers decode with.
 
 `SCHEMA_VERSION` is written in the `microbench.session` metadata record of every file; a
-reader refuses a file of another version. Bump it when a message changes incompatibly.
+reader reads the versions in `READABLE_SCHEMA_VERSIONS` and refuses any other. Bump it when a
+message changes; drop a version from the readable ones only when it changed incompatibly.
+Version 2 added `Push.lost` (a push whose outcome the learner never got, followed by the frame
+the part was found in again, and a bare frame within an episode where a resumed session looked
+again); version 1 files read as version 2 files without lost pushes.
 
 Conversion functions raise `ValueError` (or protobuf's DecodeError, a subclass of Exception)
 on bad data; the reader turns those into `RecordingError` naming the file, offset and topic.
@@ -28,7 +32,8 @@ from drivers.types import Action, Frame, PushReport
 from .proto import microbench_recording_pb2 as pb
 from .records import EpisodeRecord, PushRecord, SnapshotRecord, StepRecord, q_sha256
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_SCHEMA_VERSIONS = (1, 2)
 
 TOPIC_FRAME = "/camera/image"
 TOPIC_PUSH = "/bench/push"
@@ -204,7 +209,7 @@ def compressed_image_to_frame(msg: CompressedImage, sequence: int) -> Frame:
 # --------------------------------------------------------------------------- our messages
 
 
-def push_to_message(report: PushReport, episode: int, step: int) -> pb.Push:
+def push_to_message(report: PushReport, episode: int, step: int, lost: bool = False) -> pb.Push:
     a = report.action
     return pb.Push(
         episode=int(episode),
@@ -225,6 +230,7 @@ def push_to_message(report: PushReport, episode: int, step: int) -> pb.Push:
         start_time_ns=int(report.start_time_ns),
         end_time_ns=int(report.end_time_ns),
         moved_px=report.moved_px,
+        lost=bool(lost),
     )
 
 
@@ -250,7 +256,7 @@ def message_to_push(msg: pb.Push) -> PushRecord:
         end_time_ns=msg.end_time_ns,
         moved_px=msg.moved_px,
     )
-    return PushRecord(episode=msg.episode, step=msg.step, report=report)
+    return PushRecord(episode=msg.episode, step=msg.step, report=report, lost=bool(msg.lost))
 
 
 _STEP_FIELDS = tuple(StepRecord.__dataclass_fields__)

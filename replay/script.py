@@ -8,7 +8,19 @@ learner snapshot. `iter_script(recording)` groups those messages back into:
     ResetFrame(frame)                   the part was placed and observed (sim, hil)
     ResetPush(push, frame)              a reset push (a bench that cannot place the part)
     Step(push, frame, record)           one learner step
+    LostPush(push, frame)               a push whose outcome the learner never got (push.lost):
+                                        the part not found after it, or a stop request aborted
+                                        it; `frame` is the one the part was found in again
+                                        (after an aborted push: when the session was resumed)
+    Reobserved(frame)                   within an episode, the part observed again without a
+                                        push: a session resumed on a physical bench looks first
     EpisodeEnd(record, snapshot)        (snapshot None if the file ends between the two)
+
+`LostPush` is a `ResetPush` and `Reobserved` a `ResetFrame` (subclasses): neither is a learner
+step, and both say where the part is for what follows, so a reader that only follows the part
+(open-loop replay, the empirical model) treats them alike; strict replay tells them apart.
+A bare frame is a `ResetFrame` at the start of a file or after an episode's end, a `Reobserved`
+within an episode.
 
 It streams (frames are decoded one at a time, nothing is kept) and keeps the reader's
 promises: a truncated file ends the script at its last complete step, damage raises
@@ -47,12 +59,22 @@ class Step:
 
 
 @dataclass(frozen=True)
+class LostPush(ResetPush):
+    pass
+
+
+@dataclass(frozen=True)
+class Reobserved(ResetFrame):
+    pass
+
+
+@dataclass(frozen=True)
 class EpisodeEnd:
     record: EpisodeRecord
     snapshot: SnapshotRecord | None
 
 
-ScriptItem = ResetFrame | ResetPush | Step | EpisodeEnd
+ScriptItem = ResetFrame | ResetPush | Step | LostPush | Reobserved | EpisodeEnd
 
 
 def iter_script(recording: Recording) -> Iterator[ScriptItem]:
@@ -61,6 +83,7 @@ def iter_script(recording: Recording) -> Iterator[ScriptItem]:
     push: PushRecord | None = None
     frame: Frame | None = None
     episode: EpisodeRecord | None = None
+    in_episode = False  # between an episode's first item and its end
     for item in recording:
         if isinstance(item, SnapshotRecord):
             if episode is not None:
@@ -72,6 +95,11 @@ def iter_script(recording: Recording) -> Iterator[ScriptItem]:
             episode = None
         if isinstance(item, PushRecord):
             if push is not None:
+                if push.lost:
+                    raise RecordingError(
+                        f"episode {push.episode} step {push.step}: a lost push without the frame "
+                        "the part was found in again; the file is not a session recording",
+                        path=where)
                 if push.step >= 0:
                     raise RecordingError(
                         f"episode {push.episode} step {push.step}: a push without its frame and "
@@ -81,15 +109,20 @@ def iter_script(recording: Recording) -> Iterator[ScriptItem]:
                                      "frame after it", path=where)
             push, frame = item, None
         elif isinstance(item, Frame):
+            in_episode_before = in_episode
+            in_episode = True
             if push is None:
-                yield ResetFrame(item)
+                yield Reobserved(item) if in_episode_before else ResetFrame(item)
+            elif push.lost:
+                yield LostPush(push, item)
+                push = None
             elif push.step < 0:
                 yield ResetPush(push, item)
                 push = None
             else:
                 frame = item
         elif isinstance(item, StepRecord):
-            if push is None or frame is None:
+            if push is None or frame is None or push.lost:
                 raise RecordingError(
                     f"episode {item.episode} step {item.step}: a step record without the push "
                     "and frame before it; the file is not a session recording", path=where)
@@ -101,6 +134,7 @@ def iter_script(recording: Recording) -> Iterator[ScriptItem]:
             push = frame = None
         elif isinstance(item, EpisodeRecord):
             episode = item
+            in_episode = False
     if episode is not None:
         yield EpisodeEnd(episode, None)
     # a push (and frame) without its step record: the step in flight when the file was cut

@@ -19,9 +19,17 @@ session; only the devices are replaced by the recording:
 - time is the recording's: `clock_ns()` is the log time of the last item handed out, and
   `virtual_time` is True (nothing blocks).
 
+- a lost push (`LostPush`: the part not found after it, or aborted by a stop request) is
+  checked like any push, then `push` raises `PartNotFound` (with the recorded report), as the
+  bench did: the loop spends the learner's choice on it and observes again, and `observe()`
+  hands out the frame the part was found in again;
+- where the recording observed the part again within an episode (`Reobserved`: the session
+  was resumed on a physical bench), `observation_stale` is True and `observe()` hands out that
+  frame, so that the loop takes the state the resumed session took.
+
 The recording is streamed (one frame decoded at a time), so a day-long session replays in
-constant memory. Not replayable: pushes whose outcome the part-lost path swallowed (the loop
-records nothing of them): the replay then diverges at the next step.
+constant memory. Recordings of schema version 1 hold no lost push (the loop of that version
+recorded nothing of them): such a recording diverges at the step after one.
 """
 
 from __future__ import annotations
@@ -37,7 +45,7 @@ from drivers.types import Action, Frame, Location, Observation, PushReport
 
 from .errors import ReplayDivergence
 from .reader import Recording
-from .script import EpisodeEnd, ResetFrame, ResetPush, Step, iter_script
+from .script import EpisodeEnd, LostPush, Reobserved, ResetFrame, ResetPush, Step, iter_script
 from .settings import bench_settings_from_toml
 
 
@@ -64,6 +72,7 @@ class StrictReplayBench:
         self._consumed = 0
         self._items = None
         self._peeked = None
+        self._handout: Observation | None = None  # the frame after a lost push, for observe()
         self._open()
         first = self._peek()
         self._can_place = isinstance(first, ResetFrame)
@@ -123,13 +132,25 @@ class StrictReplayBench:
     def can_place_part(self) -> bool:
         return self._can_place
 
+    @property
+    def observation_stale(self) -> bool:
+        """True where the recording observed the part again before the next push."""
+        return self._handout is None and isinstance(self._peek(), Reobserved)
+
     def observe(self) -> Observation:
-        """The last observation handed out; before any, one synthesized from the recorded
-        centroid of the first step (a bench that cannot place the part records no frame
-        before its first push)."""
+        """After a lost push, the frame the part was found in again; where the recording
+        observed the part again (`Reobserved`), that frame; else the last observation handed
+        out; before any, one synthesized from the recorded centroid of the first step (a
+        bench that cannot place the part records no frame before its first push)."""
+        if self._handout is not None:
+            observation, self._handout = self._handout, None
+            return observation
+        item = self._peek()
+        if isinstance(item, Reobserved):
+            self._take()
+            return self._locate(item.frame, None, self._episode, -1)
         if self.last_observation is not None:
             return self.last_observation
-        item = self._peek()
         if isinstance(item, ResetFrame):
             return self._locate(self._take().frame, None, self._episode, -1)
         if isinstance(item, Step):
@@ -149,7 +170,7 @@ class StrictReplayBench:
 
     def reset_part(self, x_mm: float, y_mm: float) -> Observation:
         item = self._peek()
-        if not isinstance(item, ResetFrame):
+        if not isinstance(item, ResetFrame) or isinstance(item, Reobserved):
             raise self._unexpected(item, "placed the part for a new episode")
         self._take()
         return self._locate(item.frame, None, self._episode, -1)
@@ -169,6 +190,9 @@ class StrictReplayBench:
                 recorded_action=recorded, chosen_action=action.index, path=self.path)
         self._take()
         self._time_ns = max(self._time_ns, int(push.report.end_time_ns))
+        if isinstance(item, LostPush):
+            self._handout = self._locate(item.frame, None, push.episode, push.step)
+            raise PartNotFound("the recording lost the part after this push", report=push.report)
         if isinstance(item, Step):
             after = self._locate(item.frame, (item.record.next_x_px, item.record.next_y_px),
                                  push.episode, push.step)
@@ -184,6 +208,12 @@ class StrictReplayBench:
                 recorded_action=None, chosen_action=chosen, path=self.path,
                 detail=f"the recording ends after {self.steps_replayed} steps, the session "
                        f"{what}: replay at most the recorded episodes")
+        if isinstance(item, Reobserved):
+            return ReplayDivergence(
+                episode=self._episode, step=-1, global_step=self.steps_replayed, recorded_action=None,
+                chosen_action=chosen, path=self.path,
+                detail=f"after {self.steps_replayed} steps the recording observed the part again "
+                       f"(a resumed session), the session {what}")
         if isinstance(item, ResetFrame):
             return ReplayDivergence(
                 episode=self._episode, step=-1, global_step=self.steps_replayed, recorded_action=None,

@@ -525,7 +525,7 @@ class SessionRecorder:
     # field is set each time, so nothing of the previous record remains
     # (tests/replay/test_writer_format.py compares the bytes with schema.py's).
 
-    def _push_bytes(self, report: PushReport, episode: int, step: int) -> bytes:
+    def _push_bytes(self, report: PushReport, episode: int, step: int, lost: bool = False) -> bytes:
         m = self._push_message
         a = report.action
         m.episode = int(episode)
@@ -546,6 +546,7 @@ class SessionRecorder:
         m.start_time_ns = int(report.start_time_ns)
         m.end_time_ns = int(report.end_time_ns)
         m.moved_px = report.moved_px
+        m.lost = bool(lost)
         return m.SerializeToString()
 
     def _step_bytes(self, rec: StepRecord) -> bytes:
@@ -591,9 +592,10 @@ class SessionRecorder:
         self._add(S.TOPIC_FRAME, encoded[0], encoded[1],
                   time_ns if log_time_ns is None else log_time_ns, sequence)
 
-    def write_push(self, report: PushReport, *, episode: int, step: int) -> None:
-        """Record a push of step `step` of episode `episode`, logged at its end_time_ns."""
-        data = self._push_bytes(report, episode, step)
+    def write_push(self, report: PushReport, *, episode: int, step: int, lost: bool = False) -> None:
+        """Record a push of step `step` of episode `episode`, logged at its end_time_ns;
+        `lost`: the learner never got its outcome (see `PushRecord`)."""
+        data = self._push_bytes(report, episode, step, lost)
         self._add(S.TOPIC_PUSH, (data,), len(data), report.end_time_ns,
                   self._counts[S.TOPIC_PUSH] % _UINT32)
 
@@ -717,7 +719,10 @@ class SessionRecorder:
         self._flush()
 
     def position(self) -> RecorderPosition:
-        """What a checkpoint needs to continue the session (see RecorderPosition)."""
+        """What a checkpoint needs to continue the session (see RecorderPosition). Flushes
+        first, so that the file holds every message the position counts."""
+        if not self._closed:
+            self._flush()
         return RecorderPosition(
             segment=self.segment,
             message_counts=dict(self._counts),

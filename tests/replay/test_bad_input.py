@@ -76,7 +76,8 @@ def test_another_schema_version(tmp_path, monkeypatch):
     monkeypatch.setattr(S, "SCHEMA_VERSION", S.SCHEMA_VERSION + 1)
     path = write_session(tmp_path / "future.mcap").path
     monkeypatch.undo()
-    with pytest.raises(RecordingError, match=r"future.mcap: written with recording schema version '2'"):
+    with pytest.raises(RecordingError,
+                       match=rf"future.mcap: written with recording schema version '{S.SCHEMA_VERSION + 1}'"):
         open_recording(path)
     with pytest.raises(RecordingError, match="schema version"):
         recover(path, tmp_path / "fixed.mcap")

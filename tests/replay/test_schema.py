@@ -29,7 +29,7 @@ def test_topics_and_names():
     assert S.schema_name(S.TOPIC_FRAME, "png") == "foxglove.CompressedImage"
     assert S.schema_name(S.TOPIC_STEP) == "microbench.Step"
     assert S.schema_name(S.TOPIC_SNAPSHOT) == "microbench.LearnerSnapshot"
-    assert SCHEMA_VERSION == 1
+    assert SCHEMA_VERSION == 2 and S.READABLE_SCHEMA_VERSIONS == (1, 2)
 
 
 def test_numeric_fields_are_plain_scalars():

@@ -260,8 +260,9 @@ def test_push_and_step_bytes_are_schemas_whatever_came_before(tmp_path):
     for _ in range(3000):
         report = _random_push(rng)
         episode, step = int(rng.choice([0, 7])), int(rng.integers(-5, 50))
-        assert rec._push_bytes(report, episode, step) == \
-            S.push_to_message(report, episode, step).SerializeToString()
+        lost = bool(rng.integers(2))
+        assert rec._push_bytes(report, episode, step, lost) == \
+            S.push_to_message(report, episode, step, lost).SerializeToString()
         record = _random_step(rng)
         assert rec._step_bytes(record) == S.step_to_message(record).SerializeToString()
     rec.close()
