@@ -5,15 +5,22 @@ hardware-in-the-loop and real benches push alike. Safety lives here, below every
 targets are checked against the soft limits before anything moves, a pusher whose axis
 misses the part runs only to its travel limit, and any exception (Ctrl-C included) stops
 every axis before it propagates.
+
+Two ways to stop: `stop()` halts every axis now and nothing more (the error path, after
+which a caller may retry: `observe()` stops before a lost part is looked for again);
+`abort()` also latches: a push in progress commands no further move and raises
+`PushAborted`, and so does every later push until `clear_abort()` (Ctrl-C, SIGTERM).
 """
 
 from __future__ import annotations
 
 import math
+import threading
+import time
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
-from .errors import DeviceError, LimitError
+from .errors import DeviceError, DeviceTimeout, LimitError, PartNotFound, PushAborted
 from .geometry import BenchGeometry
 from .locator import PartLocator
 from .motion import NS_PER_S
@@ -42,6 +49,18 @@ class PushConfig:
         return self.long_push_mm if action.long else self.short_push_mm
 
 
+#: The longest `push` waits for a frame taken after the push ended, when the camera has no
+#: `timeout_s` of its own.
+FRESH_FRAME_TIMEOUT_S = 1.0
+
+
+class _Aborted(Exception):
+    """Inside `_push`: the bench was aborted; `reached` is where the phase in progress stopped."""
+
+    def __init__(self, reached: float | None) -> None:
+        self.reached = reached
+
+
 class GenericBench:
     """Bench contract over a camera, three stages, a geometry and a locator.
 
@@ -50,6 +69,11 @@ class GenericBench:
     and never block (the event loop then calls `push` directly instead of in a thread).
     `device_state`, a pair (save, restore), lets a checkpoint capture and restore the devices'
     own state (the simulated world); a physical bench has none: its state is the world itself.
+
+    `observation_stale` is True when `last_observation` may no longer show where the part is:
+    after `load_state_dict` on a bench without virtual time (the part is wherever the world
+    left it, not where the checkpoint saw it) and after a push that failed. The next push then
+    observes first, and `observe()` makes it False again.
     """
 
     def __init__(self, camera: Camera, stages: Sequence[Stage], geometry: BenchGeometry,
@@ -73,10 +97,23 @@ class GenericBench:
         self._device_state = device_state
         self.last_observation: Observation | None = None
         self._closed = False
+        self._stale = False
+        self._aborted = threading.Event()
+        # Held while a move is checked against the abort flag and commanded, and by abort()
+        # around its stop: a move commanded before the abort is halted by it, none after.
+        self._motion_lock = threading.RLock()
 
     # --- contract ---------------------------------------------------------------------
     def clock_ns(self) -> int:
         return self._clock_ns()
+
+    @property
+    def observation_stale(self) -> bool:
+        return self._stale
+
+    @property
+    def aborted(self) -> bool:
+        return self._aborted.is_set()
 
     def observe(self) -> Observation:
         try:
@@ -85,8 +122,34 @@ class GenericBench:
         except DeviceError:
             self.stop()
             raise
+        return self._observed(frame, location)
+
+    def _observed(self, frame, location) -> Observation:
         self.last_observation = Observation(frame=frame, location=location)
+        self._stale = False
         return self.last_observation
+
+    def _observe_after(self, end_ns: int) -> Observation:
+        """Observe in a frame taken at or after `end_ns` (a push's end). A camera may hand
+        out older frames first (one waiting in its slot, one read ahead): they show the part
+        before the push or the tip mid-retract, and are skipped. Waits at most the camera's
+        `timeout_s` (DeviceTimeout, every axis stopped)."""
+        timeout_s = float(getattr(self.camera, "timeout_s", FRESH_FRAME_TIMEOUT_S))
+        deadline = time.monotonic() + timeout_s
+        try:
+            frame = self.camera.grab()
+            while frame.time_ns < end_ns:
+                if time.monotonic() >= deadline:
+                    raise DeviceTimeout(
+                        f"{self.name}: no frame taken after the push ended within {timeout_s:g} s "
+                        f"(the last one is {(end_ns - frame.time_ns) / NS_PER_S:.3f} s older); "
+                        "every axis was stopped - check that the camera delivers live frames")
+                frame = self.camera.grab()
+            location = self.locator.locate(frame)
+        except DeviceError:
+            self.stop()
+            raise
+        return self._observed(frame, location)
 
     @property
     def can_place_part(self) -> bool:
@@ -100,18 +163,40 @@ class GenericBench:
         return self.observe()
 
     def push(self, action: Action) -> tuple[PushReport, Observation]:
+        """Push (see `protocols.Bench`) and observe in a frame taken after the push ended.
+
+        Raises `PartNotFound` with the push's `report` when the part is not found after it,
+        and `PushAborted` (with the report of what was done) when `abort()` stopped it or had
+        been called before."""
         if not isinstance(action, Action):
             action = Action.from_index(int(action))
-        before = self.last_observation or self.observe()
+        before = self.last_observation
+        if before is None or self._stale:
+            before = self.observe()
+        report = None
         try:
             report = self._push(action, before)
-            after = self.observe()
-        except BaseException:
+            after = self._observe_after(report.end_time_ns)
+        except BaseException as exc:
             self.stop()
+            self._stale = True  # the part may have moved
+            if isinstance(exc, PartNotFound) and exc.report is None and report is not None:
+                exc.report = _with_moved(report, math.nan)
             raise
         moved = math.hypot(after.location.x_px - before.location.x_px,
                            after.location.y_px - before.location.y_px)
         return _with_moved(report, moved), after
+
+    def _move(self, stage: Stage, target: float, velocity: float) -> float:
+        """One phase of a push: command the move unless aborted, wait, check again."""
+        with self._motion_lock:
+            if self._aborted.is_set():
+                raise _Aborted(None)
+            stage.move_to(target, velocity)
+        reached = stage.wait(self.push_config.move_timeout_s)
+        if self._aborted.is_set():  # the abort's HLT ended the wait
+            raise _Aborted(reached)
+        return reached
 
     def _push(self, action: Action, before: Observation) -> PushReport:
         cfg = self.push_config
@@ -132,27 +217,41 @@ class GenericBench:
                     "geometry (check the calibration)")
         for target in (approach, push_target, home):
             stage.check_target(target)
-        start = self.clock_ns()
-        t0 = start
-        stage.move_to(approach, cfg.fast_velocity_mm_s)
-        reached_approach = stage.wait(cfg.move_timeout_s)
-        t1 = self.clock_ns()
-        if contact_mm is not None:
-            stage.move_to(push_target, cfg.push_velocity_mm_s)
-            reached_push = stage.wait(cfg.move_timeout_s)
-        else:
-            reached_push = reached_approach
-        t2 = self.clock_ns()
-        stage.move_to(home, cfg.fast_velocity_mm_s)
-        reached_home = stage.wait(cfg.move_timeout_s)
-        t3 = self.clock_ns()
-        return PushReport(
-            action=action, contact=contact_mm is not None,
-            commanded_approach_mm=approach, commanded_push_mm=push_target,
-            commanded_retract_mm=home, reached_approach_mm=reached_approach,
-            reached_push_mm=reached_push, reached_retract_mm=reached_home,
-            approach_s=(t1 - t0) / NS_PER_S, push_s=(t2 - t1) / NS_PER_S,
-            retract_s=(t3 - t2) / NS_PER_S, start_time_ns=start, end_time_ns=t3)
+        reached = [math.nan, math.nan, math.nan]  # approach, push, retract
+        marks = [self.clock_ns()]  # the start, then the end of each phase done
+
+        def report() -> PushReport:
+            ends = marks + [self.clock_ns()] if len(marks) < 4 else marks
+            durations = [(ends[i + 1] - ends[i]) / NS_PER_S if i + 1 < len(ends) else 0.0
+                         for i in range(3)]
+            return PushReport(
+                action=action, contact=contact_mm is not None,
+                commanded_approach_mm=approach, commanded_push_mm=push_target,
+                commanded_retract_mm=home, reached_approach_mm=reached[0],
+                reached_push_mm=reached[1], reached_retract_mm=reached[2],
+                approach_s=durations[0], push_s=durations[1], retract_s=durations[2],
+                start_time_ns=marks[0], end_time_ns=ends[-1])
+
+        try:
+            reached[0] = self._move(stage, approach, cfg.fast_velocity_mm_s)
+            marks.append(self.clock_ns())
+            if contact_mm is not None:
+                reached[1] = self._move(stage, push_target, cfg.push_velocity_mm_s)
+            else:
+                reached[1] = reached[0]
+            marks.append(self.clock_ns())
+            reached[2] = self._move(stage, home, cfg.fast_velocity_mm_s)
+            marks.append(self.clock_ns())
+        except BaseException as exc:
+            if not self._aborted.is_set():
+                raise
+            if isinstance(exc, _Aborted) and exc.reached is not None:
+                reached[len(marks) - 1] = exc.reached
+            raise PushAborted(
+                f"{self.name}: {action} aborted on request (stop requested); every axis was "
+                "stopped and nothing more moves until clear_abort()",
+                report=_with_moved(report(), math.nan)) from (None if isinstance(exc, _Aborted) else exc)
+        return report()
 
     def state_dict(self) -> dict:
         """JSON-able state for a checkpoint: the last location (the next push aims at it)
@@ -171,6 +270,23 @@ class GenericBench:
             self._device_state[1](state["devices"])
         if "last_location" in state:
             self.last_observation = Observation.from_state(state, _image_or_blank(last_image, self.geometry))
+        # Simulation restores the world with the state; a physical part is wherever the world
+        # left it (pushes after the checkpoint, a hand): look again before aiming at it.
+        self._stale = not self.virtual_time
+
+    def abort(self) -> None:
+        """Stop every axis and refuse every further move until `clear_abort()`.
+
+        For Ctrl-C and SIGTERM (`Session.request_stop`), from any thread: a push in progress
+        commands no further move after this stop and raises `PushAborted`; a move being
+        commanded as this is called is sent, then halted."""
+        self._aborted.set()
+        with self._motion_lock:
+            self.stop()
+
+    def clear_abort(self) -> None:
+        """Allow moves again after `abort()`."""
+        self._aborted.clear()
 
     def stop(self) -> None:
         for stage in self.stages:

@@ -43,11 +43,29 @@ class NotReferencedError(DeviceError):
 
 
 class PartNotFound(DeviceError):
-    """The part could not be located in a frame; `reason` says why."""
+    """The part could not be located in a frame; `reason` says why.
 
-    def __init__(self, reason: str) -> None:
+    Raised by a push (the part not found in the frame after it), `report` is that push's
+    `PushReport` (its `moved_px` NaN): the stages did move. None when no push was made.
+    """
+
+    def __init__(self, reason: str, report=None) -> None:
         self.reason = reason
+        self.report = report
         super().__init__(f"part not found: {reason}")
+
+
+class PushAborted(DeviceError):
+    """A push was stopped on request (`GenericBench.abort()`: Ctrl-C, SIGTERM): every axis
+    was halted and no further move is commanded until `clear_abort()`.
+
+    `report` is the `PushReport` of what was done: the phases not reached have NaN positions
+    and zero durations, `end_time_ns` is when the push stopped, `moved_px` is NaN.
+    """
+
+    def __init__(self, message: str, report=None) -> None:
+        self.report = report
+        super().__init__(message)
 
 
 class BackendError(DeviceError, LookupError):

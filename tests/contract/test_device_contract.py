@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.errors import LimitError
+from drivers.errors import LimitError, PushAborted
 from drivers.protocols import Bench, Camera, Stage
 from drivers.types import Action, Frame, Observation, PushReport
 
@@ -77,3 +77,35 @@ def test_push_returns_a_report_and_a_new_observation(bench):
     assert report.reached_retract_mm == pytest.approx(bench.push_config.home_mm, abs=1e-3)
     for stage in bench.stages:
         assert stage.on_target
+
+
+def test_the_observation_after_a_push_is_of_a_frame_taken_after_it_ended(bench):
+    bench.observe()
+    for action in (Action(0, True), Action(1, False)):
+        report, observation = bench.push(action)
+        assert observation.frame.time_ns >= report.end_time_ns
+        assert bench.last_observation is observation and not bench.observation_stale
+
+
+def test_stop_does_not_latch_abort_does_until_cleared(bench):
+    bench.observe()
+    bench.stop()  # the error path (a lost part is looked for again after it): pushes go on
+    report, _ = bench.push(Action(0, True))
+    assert report.reached_retract_mm == pytest.approx(bench.push_config.home_mm, abs=1e-3)
+    positions = [stage.position_mm for stage in bench.stages]
+    bench.abort()
+    assert bench.aborted
+    for _ in range(2):  # refused, every time, before anything moves
+        with pytest.raises(PushAborted, match="aborted on request") as caught:
+            bench.push(Action(1, True))
+        partial = caught.value.report
+        assert partial is not None and partial.action == Action(1, True)
+        assert np.isnan(partial.reached_approach_mm) and np.isnan(partial.moved_px)
+        assert partial.end_time_ns >= partial.start_time_ns
+    bench.camera.grab()  # let time pass
+    assert [stage.position_mm for stage in bench.stages] == pytest.approx(positions, abs=1e-6)
+    assert bench.observation_stale  # after a failed push the next one observes first
+    bench.clear_abort()
+    report, observation = bench.push(Action(1, True))
+    assert not bench.aborted and report.contact in (True, False)
+    assert report.reached_retract_mm == pytest.approx(bench.push_config.home_mm, abs=1e-3)
