@@ -31,7 +31,10 @@ class SessionStarted:
 
 @dataclass(frozen=True)
 class FrameObserved:
-    """Every observation: episode resets and the frame after each push."""
+    """Every observation: episode resets, the frame after each push, the frame a lost part
+    was found in again (`step` that of the lost push) and, on a session resumed on a bench
+    without virtual time, the part observed again before the first push (`step` the next
+    step's)."""
 
     frame: Frame
     observation: Observation
@@ -41,11 +44,17 @@ class FrameObserved:
 
 @dataclass(frozen=True)
 class PushDone:
-    """A push; `step` is negative for the pushes of a reset (-n .. -1)."""
+    """A push; `step` is negative for the pushes of a reset (-n .. -1).
+
+    `lost`: the learner never got its outcome (the part was not found after it, or a stop
+    request aborted it); the learner chose it, so a step of the same number follows. The
+    frame the part was found in again follows as a `FrameObserved` of the same step (for an
+    aborted push: when the session is resumed)."""
 
     report: PushReport
     episode: int
     step: int
+    lost: bool = False
 
 
 @dataclass(frozen=True)

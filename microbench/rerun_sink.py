@@ -260,8 +260,9 @@ class SessionLogger:
         rec.log(PART + "/outline", rr.LineStrips2D(
             [_circle(x, y, g.part_radius_mm * g.px_per_mm)], colors=[PART_COLOUR], radii=0.15))
 
-    def push(self, report: PushReport, *, episode: int, step: int) -> None:
-        """A push; `step` is the step within the episode (negative for a reset's pushes)."""
+    def push(self, report: PushReport, *, episode: int, step: int, lost: bool = False) -> None:
+        """A push; `step` is the step within the episode (negative for a reset's pushes);
+        `lost`: its outcome never reached the learner (part not found, or aborted)."""
         self.episode = int(episode)
         self._at(time_ns=report.end_time_ns)
         rec, g = self.rec, self.geometry
@@ -274,13 +275,15 @@ class SessionLogger:
         rec.log(stage_entity(i, "reached"), rr.Scalars(
             [report.reached_approach_mm, report.reached_push_mm, report.reached_retract_mm]))
         what = "contact" if report.contact else "miss"
+        if lost:
+            what += ", outcome lost (not learnt)"
         where = f"reset push {-step}" if step < 0 else f"step {step}"
         rec.log(PUSH_LOG, rr.TextLog(
             f"episode {episode} {where}: {a} - {what}, moved {report.moved_px:.2f} px; "
             f"stage {i} approach {report.reached_approach_mm:.3f} mm, push "
             f"{report.reached_push_mm:.3f} mm (commanded {report.commanded_push_mm:.3f}), "
             f"retract {report.reached_retract_mm:.3f} mm",
-            level="INFO" if report.contact else "WARN"))
+            level="INFO" if report.contact and not lost else "WARN"))
         ppm = g.px_per_mm
         axis = g.pushers[i]
         path = np.array([_px(*axis.tip_px(report.reached_approach_mm, ppm)),
@@ -288,7 +291,8 @@ class SessionLogger:
         colour = CONTACT_COLOUR if report.contact else MISS_COLOUR
         rec.log(PUSH_PATH, rr.LineStrips2D([path], colors=[colour], radii=0.5,
                                            labels=[f"{a}: {what}"]))
-        self.tips_mm[i] = float(report.reached_retract_mm)
+        if math.isfinite(report.reached_retract_mm):  # NaN: an aborted push never retracted
+            self.tips_mm[i] = float(report.reached_retract_mm)
         tip_r = max(g.tip_radius_mm * ppm, 0.5)
         n = len(g.pushers)
         rec.log(TIPS, rr.Points2D(
@@ -412,7 +416,7 @@ class RerunSink:
             loc = event.observation.location
             log.frame(event.frame, (loc.x_px, loc.y_px), episode=event.episode)
         elif isinstance(event, PushDone):
-            log.push(event.report, episode=event.episode, step=event.step)
+            log.push(event.report, episode=event.episode, step=event.step, lost=event.lost)
         elif isinstance(event, StepDone):
             log.step(event.record)
             self._steps_since_flush += 1

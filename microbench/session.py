@@ -6,10 +6,18 @@ Sinks (recorder, progress bar, Rerun) receive every event; the loop does not kno
 attached.
 
 Crash safety: a checkpoint (learner, counters, every generator, the bench's own state, each
-sink's state) is written atomically at each episode end and every
-`session.checkpoint_every_steps` steps. `Session.resume` continues from one. SIGINT and SIGTERM
-stop every axis, let the sinks flush, write a checkpoint of the last complete step and return
-with `interrupted=True`.
+sink's state) is written atomically when the session starts (a resumed one then points at its
+new recording segment), at each episode end and every `session.checkpoint_every_steps` steps.
+It is always one of a complete step: an error in the middle of a step (after the learner
+chose, before the step's events were all handled) writes none, and the last one stays.
+`Session.restore` continues from one; on a bench without virtual time the part is observed
+again before the first push. SIGINT and SIGTERM abort the bench (the push in flight stops and
+no axis moves again; that push is recorded as lost, never learnt), let the sinks flush, write
+a checkpoint and return with `interrupted=True`.
+
+A push whose outcome was lost (the part not found after it, or aborted) never reaches the
+learner, but its `act()` was spent: it is announced as `PushDone(lost=True)`, with the frame
+the part was found in again, so that the recording replays strictly.
 
 Episode resets: a bench that can place the part (simulation) starts each episode from a state
 drawn uniformly among all but the goal; any other bench is reset by `session.reset_pushes`
@@ -21,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import json
 import signal
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +61,7 @@ class Progress:
     episode_return: float = 0.0
     steps_per_episode: list[int] = field(default_factory=list)
     reached_goal: list[bool] = field(default_factory=list)
+    reset_step: int = 0  # pushes done of the reset in progress (a reset by pushes resumes there)
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -79,6 +89,16 @@ class SessionInterrupted(Exception):
     """Raised inside the loop when a stop was requested; never escapes `run`."""
 
 
+class _PushLost(Exception):
+    """A push whose outcome the learner never gets. `recorded`: it was announced (PushDone
+    lost=True), so the step is complete; `interrupted`: a stop was requested (the push was
+    aborted), else the part has been found again."""
+
+    def __init__(self, recorded: bool, interrupted: bool) -> None:
+        self.recorded = recorded
+        self.interrupted = interrupted
+
+
 class Session:
     """One learning session of `learner` on `bench` for `task`, configured by `config`."""
 
@@ -99,6 +119,10 @@ class Session:
         self._resumed = False
         self._last_checkpoint_step = 0
         self._pending_checkpoint: tuple[int, bytes] | None = None  # (global step, npz bytes)
+        # True from the learner's act() (or a reset's first draw) until the step's events are
+        # all handled: a checkpoint then would pair a moved learner or world with the
+        # previous step's counters, so none is written.
+        self._mid_step = False
 
     # --- resume -------------------------------------------------------------------------
     def restore(self, checkpoint: Checkpoint) -> dict:
@@ -143,8 +167,10 @@ class Session:
                                      self.progress.global_step))
 
     def _final_checkpoint(self) -> bytes:
-        """The checkpoint of the session's end (for the recording's attachment)."""
-        if self._pending_checkpoint and self._pending_checkpoint[0] == self.progress.global_step:
+        """The checkpoint of the session's end (for the recording's attachment); in the
+        middle of a step, the last one written."""
+        if self._pending_checkpoint and (self._mid_step or
+                                         self._pending_checkpoint[0] == self.progress.global_step):
             return self._pending_checkpoint[1]
         return self.make_checkpoint().to_bytes()
 
@@ -158,11 +184,17 @@ class Session:
         self.request_stop()
 
     def request_stop(self) -> None:
-        """Ask the loop to stop after the step in flight (the signal handlers call this, and
-        sinks that end a session early, such as the efficiency experiment's monitor)."""
+        """Ask the loop to stop (the signal handlers call this, and sinks that end a session
+        early, such as the efficiency experiment's monitor). On a bench without virtual time
+        the bench is aborted: every axis stops now and the push in flight moves no more (it is
+        recorded as lost); with virtual time the step in flight completes first."""
         self._stop_requested = True
         if not getattr(self.bench, "virtual_time", False):
-            self.bench.stop()
+            abort = getattr(self.bench, "abort", None)
+            if abort is not None:
+                abort()
+            else:
+                self.bench.stop()
 
     # --- devices --------------------------------------------------------------------------
     async def _call(self, fn, *args):
@@ -170,16 +202,40 @@ class Session:
             return fn(*args)
         return await asyncio.to_thread(fn, *args)
 
-    async def _push(self, action: Action):
-        """Push and observe; a push whose outcome was not seen raises `_PushLost` after the
-        part has been found again (or `PartNotFound` when it stays lost)."""
+    async def _push(self, action: Action, step: int):
+        """Push and observe. A push whose outcome was not seen raises `_PushLost` once the part
+        has been found again (`PartNotFound` when it stays lost), a push stopped on request
+        `_PushLost(interrupted=True)`; both are announced first (`_announce_lost`)."""
         try:
             return await self._call(self.bench.push, action)
-        except PartNotFound:
+        except PartNotFound as exc:
             if self._stop_requested:
-                raise
-            await self._observe_again()
-            raise _PushLost() from None
+                raise _PushLost(self._announce_lost(exc, step), True) from None
+            observation = await self._observe_again()
+            raise _PushLost(self._announce_lost(exc, step, observation), False) from None
+        except Exception as exc:
+            if self._stop_requested:
+                raise _PushLost(self._announce_lost(exc, step), True) from None
+            raise
+
+    def _announce_lost(self, exc: Exception, step: int, observation: Observation | None = None) -> bool:
+        """Announce a push whose outcome the learner never gets (PushDone lost=True) and the
+        frame the part was found in again, if any; False when the bench said nothing of the
+        push (no report: whether it moved is unknown)."""
+        report = getattr(exc, "report", None)
+        if report is None:
+            return False
+        p = self.progress
+        self._emit(PushDone(report, p.episode, step, lost=True))
+        if observation is not None:
+            self._emit(FrameObserved(observation.frame, observation, p.episode, step))
+        return True
+
+    def _observation_stale(self) -> bool:
+        """Whether the bench's last observation may no longer show the part (see
+        `GenericBench.observation_stale`; a replay bench says so where the recording looked
+        again)."""
+        return bool(getattr(self.bench, "observation_stale", False))
 
     async def _observe_again(self) -> Observation:
         retries = self.config.session.part_lost_retries
@@ -192,27 +248,46 @@ class Session:
         raise AssertionError("unreachable")
 
     async def _reset(self) -> Observation:
+        """The episode's start: the part placed and observed (the caller ends the unit that
+        begins here), or `reset_pushes` random long pushes, each a unit of its own
+        (`progress.reset_step` counts them, so that a resumed reset continues)."""
         p = self.progress
         if self.bench.can_place_part:
+            self._mid_step = True
             state = self.task.random_start_state(self.rng)
             x_mm, y_mm = self.task.start_position_mm(state, self.rng)
             observation = await self._call(self.bench.reset_part, x_mm, y_mm)
-        else:
-            observation = self.bench.last_observation or await self._observe_again()
-            n = self.config.session.reset_pushes
-            for k in range(n):
-                action = Action(stage=int(self.rng.integers(3)), long=True)
-                try:
-                    report, observation = await self._push(action)
-                except _PushLost:
-                    observation = self.bench.last_observation
-                    continue
-                self._emit(PushDone(report, p.episode, k - n))
-                self._emit(FrameObserved(observation.frame, observation, p.episode, k - n))
-                if self._stop_requested:
-                    raise SessionInterrupted
+            self._emit(FrameObserved(observation.frame, observation, p.episode, -1))
             return observation
-        self._emit(FrameObserved(observation.frame, observation, p.episode, -1))
+        observation = self.bench.last_observation
+        n = self.config.session.reset_pushes
+        for k in range(p.reset_step, n):
+            if self._stop_requested:
+                raise SessionInterrupted
+            if observation is None or self._observation_stale():
+                self._mid_step = True
+                observation = await self._observe_again()
+                if k > 0:  # within a reset (resumed): recorded, as the frame its pushes aim at
+                    self._emit(FrameObserved(observation.frame, observation, p.episode, k - n))
+            self._mid_step = True
+            action = Action(stage=int(self.rng.integers(3)), long=True)
+            try:
+                report, observation = await self._push(action, k - n)
+            except _PushLost as lost:
+                if lost.interrupted and not lost.recorded:
+                    raise SessionInterrupted from None  # still mid-step: no checkpoint
+                p.reset_step = k + 1
+                self._mid_step = False
+                if lost.interrupted:
+                    raise SessionInterrupted from None
+                observation = self.bench.last_observation
+                continue
+            self._emit(PushDone(report, p.episode, k - n))
+            self._emit(FrameObserved(observation.frame, observation, p.episode, k - n))
+            p.reset_step = k + 1
+            self._mid_step = False
+        if observation is None or self._observation_stale():
+            observation = await self._observe_again()
         return observation
 
     # --- the loop ----------------------------------------------------------------------
@@ -226,6 +301,7 @@ class Session:
                 previous[sig] = signal.signal(sig, lambda _signum, _frame: self._stop_on_signal())
             except ValueError:  # not the main thread
                 pass
+        restore_wakeup = self._wake_loop_on_signals() if previous else None
         wall = time.perf_counter()
         cfg = self.config
         self._emit(SessionStarted(
@@ -235,6 +311,10 @@ class Session:
             config_toml=config_to_toml(cfg), seed=cfg.seed))
         interrupted = False
         try:
+            # At once: a crash before the first periodic checkpoint can then be resumed, and a
+            # resumed session's checkpoint names its own recording segment (a second crash
+            # resumes from there, not from the segment before).
+            self._checkpoint()
             while self.progress.episode < cfg.session.episodes:
                 await self._run_episode()
         except SessionInterrupted:
@@ -242,20 +322,24 @@ class Session:
         except BaseException:
             self.bench.stop()  # every axis first, then keep what was learnt
             try:
-                self._checkpoint()
+                if not self._mid_step:  # else the last checkpoint is the last complete step
+                    self._checkpoint()
             except Exception:  # noqa: BLE001 - the original error matters more
                 pass
             raise
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+            if restore_wakeup is not None:
+                restore_wakeup()
         self.bench.stop()
-        if interrupted and self._stopped_by_signal and not self.checkpoint_path:
-            # Stopped by a signal without a checkpoint file: keep the work in one anyway.
-            self.checkpoint_path = f"microbench-interrupted-{self.session_id[:8]}.ckpt.npz"
-        if interrupted or (self.checkpoint_path
-                           and self._last_checkpoint_step != self.progress.global_step):
-            self._checkpoint()
+        if not self._mid_step:  # else the last checkpoint is the last complete step
+            if interrupted and self._stopped_by_signal and not self.checkpoint_path:
+                # Stopped by a signal without a checkpoint file: keep the work in one anyway.
+                self.checkpoint_path = f"microbench-interrupted-{self.session_id[:8]}.ckpt.npz"
+            if interrupted or (self.checkpoint_path
+                               and self._last_checkpoint_step != self.progress.global_step):
+                self._checkpoint()
         q = np.array(self.learner.values(), dtype=np.float64, copy=True)
         self._emit(SessionEnded(steps_per_episode=list(self.progress.steps_per_episode), q=q,
                                 interrupted=interrupted, checkpoint_npz=self._final_checkpoint(),
@@ -265,6 +349,36 @@ class Session:
                              interrupted=interrupted, wall_s=time.perf_counter() - wall,
                              global_step=self.progress.global_step)
 
+    def _wake_loop_on_signals(self):
+        """On a bench without virtual time the loop sleeps in the selector while a push runs
+        in a thread. A signal that comes just before the selector starts waiting would run its
+        handler (the abort) only when the push is over; the wakeup fd wakes the selector, so
+        the handler runs at once. Returns what restores the previous state (None: nothing
+        done, on a bench with virtual time, which never waits in the selector for long)."""
+        if getattr(self.bench, "virtual_time", False):
+            return None
+        loop = asyncio.get_running_loop()
+        receive, send = socket.socketpair()
+        receive.setblocking(False)
+        send.setblocking(False)
+
+        def drain() -> None:
+            try:
+                while receive.recv(4096):
+                    pass
+            except OSError:  # nothing more to read
+                pass
+
+        loop.add_reader(receive.fileno(), drain)
+        previous = signal.set_wakeup_fd(send.fileno(), warn_on_full_buffer=False)
+
+        def restore() -> None:
+            signal.set_wakeup_fd(previous)
+            loop.remove_reader(receive.fileno())
+            receive.close()
+            send.close()
+        return restore
+
     async def _run_episode(self) -> None:
         p = self.progress
         cfg = self.config
@@ -272,7 +386,8 @@ class Session:
         if not p.in_episode:
             observation = await self._reset()
             p.state = p.start_state = task.state_of(observation.location)
-            p.step, p.episode_return, p.in_episode = 0, 0.0, True
+            p.step, p.episode_return, p.in_episode, p.reset_step = 0, 0.0, True, 0
+            self._mid_step = False
         gamma = cfg.learner.gamma
         every = cfg.session.checkpoint_every_steps
         before = self.bench.last_observation
@@ -280,18 +395,28 @@ class Session:
         while not terminal and p.step < cfg.session.max_steps_per_episode:
             if self._stop_requested:
                 raise SessionInterrupted
+            if self._observation_stale():
+                # Resumed on a physical bench: the part is where the world left it, not where
+                # the checkpoint saw it. The learner gets the state it is in.
+                self._mid_step = True
+                before = await self._observe_again()
+                p.state = task.state_of(before.location)
+                self._emit(FrameObserved(before.frame, before, p.episode, p.step))
+                self._mid_step = False
+            self._mid_step = True
             action_index = learner.act(p.state)
             action = Action.from_index(action_index)
             try:
-                report, after = await self._push(action)
-            except _PushLost:
+                report, after = await self._push(action, p.step)
+            except _PushLost as lost:
+                if lost.interrupted:
+                    if lost.recorded:  # the act() spent on it is in the recording
+                        self._mid_step = False
+                    raise SessionInterrupted from None
                 before = self.bench.last_observation
                 p.state = task.state_of(before.location)
+                self._mid_step = False
                 continue
-            except Exception:
-                if self._stop_requested:
-                    raise SessionInterrupted from None
-                raise
             next_state = task.state_of(after.location)
             reward = task.reward(next_state)
             terminal = task.is_terminal(next_state)
@@ -312,11 +437,13 @@ class Session:
             p.step += 1
             p.global_step += 1
             before = after
+            self._mid_step = False
             if p.global_step - self._last_checkpoint_step >= every and not terminal:
                 self._checkpoint()
             if not getattr(self.bench, "virtual_time", False) or p.step % 256 == 0:
                 await asyncio.sleep(0)  # let signal handlers and other tasks run
         reached = terminal
+        self._mid_step = True
         q = learner.values()
         now = int(self.bench.clock_ns())
         episode_record = EpisodeRecord(index=p.episode, steps=p.step,
@@ -329,8 +456,5 @@ class Session:
         p.in_episode = False
         self._emit(EpisodeEnded(episode_record, SnapshotRecord(
             episode=episode_record.index, global_step=p.global_step, q=q, time_ns=now)))
+        self._mid_step = False
         self._checkpoint()
-
-
-class _PushLost(Exception):
-    """A push whose outcome was not seen; the transition never reaches the learner."""

@@ -53,14 +53,16 @@ class RecorderSink:
         push, frame = self._push, self._frame
         self._push = self._frame = None
         if push is not None:
-            self.recorder.write_push(push.report, episode=push.episode, step=push.step)
+            self.recorder.write_push(push.report, episode=push.episode, step=push.step,
+                                     lost=push.lost)
         if frame is not None:
             self.recorder.write_frame(frame.frame)
 
     def handle(self, event) -> None:
         rec = self.recorder
         kind = type(event)
-        if kind is PushDone and event.step >= 0 and self._push is None and self._frame is None:
+        if (kind is PushDone and event.step >= 0 and not event.lost and self._push is None
+                and self._frame is None):
             self._push = event
             return
         if (kind is FrameObserved and event.step >= 0 and self._push is not None
@@ -83,7 +85,7 @@ class RecorderSink:
         if isinstance(event, FrameObserved):
             rec.write_frame(event.frame)
         elif isinstance(event, PushDone):
-            rec.write_push(event.report, episode=event.episode, step=event.step)
+            rec.write_push(event.report, episode=event.episode, step=event.step, lost=event.lost)
         elif isinstance(event, StepDone):
             rec.write_step(event.record)
         elif isinstance(event, EpisodeEnded):

@@ -1,0 +1,125 @@
+"""The session loop on the hil bench (the real PI driver over ptys to the emulator): Ctrl-C in
+the middle of a push stops every axis and nothing moves after it; the aborted push is neither
+learnt nor recorded as a step; the session resumes and its recording replays strictly."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from pathlib import Path
+
+import pytest
+
+from microbench.checkpoint import Checkpoint
+from microbench.config import load_config
+from microbench.events import PushDone
+from microbench.learn import learn
+from microbench.replay_cmd import run_replay
+from replay import find_segments, open_recording
+from replay.script import LostPush, ResetPush, Step, iter_script
+
+from pi_helpers import wait_until
+
+TINY = Path(__file__).resolve().parents[2] / "recordings" / "tiny-capped.toml"
+MOTION = {"MOV", "MVR", "FRF", "FNL", "FPL", "SVO", "VEL"}  # commands that move or arm an axis
+
+
+class _CtrlCDuringPush:
+    """Sends SIGINT to the main thread from inside push number `at` (counted from 0, reset
+    pushes included), once its approach move has been commanded (in the worker thread's first
+    `wait`), and lets the push go on only once the halts have reached the controllers: Ctrl-C
+    in the middle of a move. `placing=False` makes the bench reset by pushes, as a physical
+    one does."""
+
+    name = "ctrl-c"
+
+    def __init__(self, at: int | None, placing: bool = True) -> None:
+        self.at = at
+        self.placing = placing
+        self.pushes_done = 0
+        self.fired = False
+        self.sent_before: dict[int, int] = {}  # emulated controller -> commands received before
+        self.bench = None
+
+    def hook(self, session) -> None:
+        self.bench = session.bench
+        if not self.placing:
+            self.bench._placer = None
+        for stage in self.bench.stages:
+            stage.wait = self._wrap(stage.wait)
+
+    def _wrap(self, wait):
+        def wrapped(*args, **kwargs):
+            if self.pushes_done == self.at and not self.fired:
+                self.fired = True
+                controllers = self.bench.emulator.controllers
+                for c in controllers:
+                    self.sent_before[c.address] = len(c.received)
+                signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+                # go on once the stop has reached every controller (its HLTs)
+                wait_until(lambda: all(
+                    any(line.startswith("HLT") for line in c.received[self.sent_before[c.address]:])
+                    for c in controllers), timeout_s=30.0)
+            return wait(*args, **kwargs)
+        return wrapped
+
+    def handle(self, event) -> None:
+        if isinstance(event, PushDone):
+            self.pushes_done += 1
+
+    def checkpoint_state(self):
+        return None
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("placing", [True, False], ids=["placed", "reset-by-pushes"])
+def test_ctrl_c_in_a_push_moves_nothing_after_the_abort_and_the_session_resumes(tmp_path, placing):
+    config = load_config(TINY).replace(backend="hil", seed=3, session_episodes=2,
+                                       session_max_steps_per_episode=8, session_reset_pushes=3)
+    rec, ckpt = tmp_path / "run.mcap", tmp_path / "run.ckpt.npz"
+    # placed: in the push of step 5; reset by pushes: in the second push of the second reset
+    at = 5 if placing else 3 + 8 + 1
+    ctrl_c = _CtrlCDuringPush(at, placing)
+    first = learn(config, record=str(rec), checkpoint=str(ckpt), progress=False,
+                  extra_sinks=[ctrl_c], session_hook=ctrl_c.hook)
+    assert ctrl_c.fired
+    assert first.result.interrupted
+    # the aborted push was not learnt, and the checkpoint is of the steps before it
+    steps_before = 5 if placing else 8
+    assert first.result.global_step == steps_before
+    assert Checkpoint.load(ckpt).meta["progress"]["global_step"] == steps_before
+    # no motion command reached any controller after the Ctrl-C, only the halts
+    for c in ctrl_c.bench.emulator.controllers:
+        after = c.received[ctrl_c.sent_before[c.address]:]
+        assert not [line for line in after if line.split()[0] in MOTION], after
+        assert any(line.startswith("HLT") for line in after), after
+    # recorded: the steps before, and the aborted push as lost (the learner or the reset
+    # chose it), not as a step
+    recording = open_recording(rec)
+    assert [s.global_step for s in recording.steps()] == list(range(steps_before))
+    pushes = [(p.episode, p.step, p.lost) for p in recording.pushes()]
+    if placing:
+        assert pushes == [(0, k, False) for k in range(5)] + [(0, 5, True)]
+    else:
+        assert pushes[-3:] == [(0, 7, False), (1, -3, False), (1, -2, True)]
+
+    # resumed (a new bench: the part observed again before the first push), to the end
+    resumed = _CtrlCDuringPush(None, placing)
+    out = learn(config, resume=str(ckpt), progress=False, session_hook=resumed.hook)
+    assert not out.result.interrupted and out.result.steps_per_episode == [8, 8]
+    segments = find_segments(rec)
+    assert len(segments) == 2
+    items = list(iter_script(open_recording(segments)))
+    assert [s.record.global_step for s in items if isinstance(s, Step)] == list(range(16))
+    lost = [i for i, item in enumerate(items) if isinstance(item, LostPush)]
+    assert len(lost) == 1  # closed by the frame the resumed session looked at the part in
+    following = items[lost[0] + 1]
+    assert isinstance(following, Step if placing else ResetPush)
+    if placing:
+        assert following.record.frame_sequence == items[lost[0]].frame.sequence
+    # the two segments replay strictly: the choice spent on the aborted push included
+    out = run_replay([str(rec)], mode="strict")
+    assert out["ok"] and out["divergences"] == 0 and out["states_match"] and out["q_match"], out
+    assert out["steps"] == 16

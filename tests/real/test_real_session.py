@@ -1,0 +1,139 @@
+"""Sessions on the real backend (emulated C-863 daisy chain on a pty, OpenCV camera on a video
+file): the observation after a push is of a frame taken after the push ended, so that the
+recording works; a resumed session looks at the part before its first push."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+
+import pytest
+
+import drivers.opencv_camera as oc
+from drivers.bench import PushConfig
+from microbench.config import Config, SessionConfig
+from microbench.events import FrameObserved, StepDone
+from microbench.learn import learn
+from microbench.replay_cmd import run_replay
+from replay import find_segments, open_recording
+from replay.script import ResetPush, Step, iter_script
+
+from real_helpers import emulated_chain, real_config, write_video
+
+PUSH = PushConfig(fast_velocity_mm_s=4.0, push_velocity_mm_s=2.0, move_timeout_s=10.0)
+
+
+class _LiveCamera:
+    """A capture that delivers a frame every 1/30 s and loops its video, as a live camera
+    does: its reader thread reads ahead (`every` mode) or keeps the newest frame (`latest`),
+    so the frame waiting when a push ends was taken before it ended."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+
+    def isOpened(self):  # noqa: N802
+        return self.inner.isOpened()
+
+    def read(self):
+        time.sleep(1 / 30)  # the frame rate, not a timing assertion
+        ok, image = self.inner.read()
+        if not ok:
+            self.inner.set(oc.cv2.CAP_PROP_POS_FRAMES, 0)
+            ok, image = self.inner.read()
+        return ok, image
+
+    def set(self, *args):
+        return self.inner.set(*args)
+
+    def get(self, *args):
+        return self.inner.get(*args)
+
+    def release(self):
+        self.inner.release()
+
+
+@pytest.fixture
+def chain():
+    server = emulated_chain()
+    try:
+        yield server
+    finally:
+        server.close()
+
+
+@pytest.mark.parametrize("mode", ["latest", "every"])
+def test_a_recorded_session_observes_after_each_push_ended(tmp_path, monkeypatch, chain, mode):
+    video = str(write_video(tmp_path / "still.avi", [(64.0, 80.0)] * 400))
+    real_open = oc.open_capture
+    monkeypatch.setattr(oc, "open_capture", lambda source: _LiveCamera(real_open(source)))
+    real = real_config(chain.port(1), video, reference_on_start=True)
+    real = dataclasses.replace(real, camera=dataclasses.replace(real.camera, mode=mode))
+    config = Config(backend="real", push=PUSH, real=real,
+                    session=SessionConfig(episodes=1, max_steps_per_episode=5, reset_pushes=1))
+    path = tmp_path / "real.mcap"
+    out = learn(config, record=str(path), progress=False)
+    assert out.result.global_step == 5
+    items = list(iter_script(open_recording(path)))
+    pushes = [item for item in items if isinstance(item, (ResetPush, Step))]
+    assert [type(item) for item in pushes] == [ResetPush] + [Step] * 5
+    for item in pushes:
+        assert item.frame.time_ns >= item.push.report.end_time_ns
+    steps = [item.record for item in items if isinstance(item, Step)]
+    # each step starts from the frame the step before ended on
+    assert [s.frame_sequence for s in steps[1:]] == [s.next_frame_sequence for s in steps[:-1]]
+
+
+class _Steps:
+    name = "steps"
+
+    def __init__(self, stop_at=None):
+        self.steps, self.frames, self.stop_at, self.session = [], [], stop_at, None
+
+    def handle(self, event):
+        if isinstance(event, FrameObserved):
+            self.frames.append(event)
+        elif isinstance(event, StepDone):
+            self.steps.append(event)
+            if self.stop_at is not None and event.record.global_step + 1 == self.stop_at:
+                self.session.request_stop()
+
+    def checkpoint_state(self):
+        return None
+
+    def close(self):
+        pass
+
+
+def test_a_resumed_session_observes_the_part_before_its_first_push(tmp_path, chain):
+    video = tmp_path / "camera.avi"
+    write_video(video, [(64.0, 80.0)] * 400)  # the part where the first session left it
+    config = Config(backend="real", push=PUSH,
+                    real=real_config(chain.port(1), str(video), reference_on_start=True),
+                    session=SessionConfig(episodes=1, max_steps_per_episode=6, reset_pushes=0))
+    rec, ckpt = tmp_path / "run.mcap", tmp_path / "run.ckpt.npz"
+    first = _Steps(stop_at=2)
+    out = learn(config, record=str(rec), checkpoint=str(ckpt), progress=False,
+                extra_sinks=[first], session_hook=lambda s: setattr(first, "session", s))
+    assert out.result.interrupted and out.result.global_step == 2
+    assert (round(first.steps[-1].after.location.x_px), round(first.steps[-1].after.location.y_px)) == (64, 80)
+
+    write_video(tmp_path / "moved.avi", [(50.0, 70.0)] * 400)  # moved while the bench was down
+    shutil.move(tmp_path / "moved.avi", video)
+    resumed = _Steps()
+    learn(config, resume=str(ckpt), progress=False, extra_sinks=[resumed])
+    look = resumed.frames[0]  # before any push: the part where it is now
+    assert (round(look.observation.location.x_px), round(look.observation.location.y_px)) == (50, 70)
+    step = resumed.steps[0]
+    assert step.record.global_step == 2
+    assert (round(step.record.x_px), round(step.record.y_px)) == (50, 70)
+    assert step.record.frame_sequence == look.frame.sequence
+
+    # the look is recorded, and the two segments replay strictly (the replay takes it too)
+    items = list(iter_script(open_recording(find_segments(rec))))
+    assert [type(item).__name__ for item in items] == \
+        ["Step", "Step", "Reobserved"] + ["Step"] * 4 + ["EpisodeEnd"]
+    assert items[2].frame.sequence == step.record.frame_sequence
+    out = run_replay([str(rec)], mode="strict")
+    assert out["ok"] and out["divergences"] == 0 and out["states_match"], out
+    assert out["steps"] == 6
