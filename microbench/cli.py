@@ -101,7 +101,7 @@ def _write_snapshot(path: Path, config, observation) -> None:
 @click.option("--learner", help="Learner name (see `microbench learners`).")
 @click.option("--episodes", type=click.IntRange(1), help="Episodes to learn (default 50).")
 @click.option("--seed", type=click.IntRange(0), help="Seed of the world, the learner and the resets.")
-@click.option("--epsilon", type=float, help="Exploration rate (default 0.1).")
+@click.option("--epsilon", type=float, help="Exploration rate (default: the learner's own, 0.1 for the paper's learners).")
 @click.option("--gamma", type=float, help="Discount factor (default 0.9).")
 @click.option("--alpha", type=float, help="Learning rate of Q-learning and Dyna-Q.")
 @click.option("--memory", type=click.IntRange(1), help="STM-Q memory size M_max.")

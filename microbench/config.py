@@ -3,7 +3,8 @@
 Every table of the file is one dataclass; every key one field. Unknown tables and keys, values
 of the wrong kind and values outside their range fail on load with a `ConfigError` that names
 the file, the key, the value and what is allowed. An absent key keeps its default, and the
-defaults reproduce the paper's setting. `microbench config --defaults` prints them all.
+defaults reproduce the paper's setting. `microbench config` prints them all; the
+learner keys left unset keep each learner's own defaults.
 """
 
 from __future__ import annotations
@@ -36,11 +37,17 @@ class LearnerConfig:
 
     name: str = setting("stmq", doc="learner name (see `microbench learners`)")
     gamma: float = setting(0.9, 0.0, 0.999999, "discount factor")
-    epsilon: float = setting(0.1, 0.0, 1.0, "exploration rate of epsilon-greedy action choice")
+    epsilon: float | None = setting(
+        None, 0.0, 1.0, "exploration rate of epsilon-greedy action choice; unset: the learner's "
+        "own (0.1, the paper's; 0 for stmq-mbie, which explores by optimism)")
     alpha: float = setting(0.1, 0.0, 1.0, "learning rate (Q-learning, Dyna-Q)")
     memory: int = setting(0, 0, 10_000, "STM-Q memory size M_max; 0 for the learner's default")
-    planning_steps: int = setting(50, 0, 1_000_000, "Dyna-Q planning updates per real step")
-    q0: float = setting(0.0, -1e6, 1e6, "initial value of every Q(x, u)")
+    planning_steps: int | None = setting(
+        None, 0, 1_000_000, "planning updates per real step (Dyna-Q, prioritized sweeping); unset: "
+        "the learner's own (20)")
+    q0: float | None = setting(
+        None, -1e6, 1e6, "initial value of every Q(x, u); unset: the learner's own (0; 1, "
+        "optimistic, for stmq-mbie)")
 
     def __post_init__(self) -> None:
         check_ranges(self, "learner.")
@@ -104,6 +111,7 @@ _SECTIONS = ("geometry", "push", "locator", "sim", "hil", "real", "task", "learn
 def _coerce(value: Any, f: dataclasses.Field, key: str, where: str) -> Any:
     """Check a TOML value against the field's declared type (annotations are strings here)."""
     kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+    kind = kind.removesuffix(" | None")
     bad = ConfigError(f"{where}: {key} = {value!r} is not allowed; expected {allowed_text(f)}")
     if kind.startswith("tuple"):
         if not isinstance(value, list):
@@ -195,14 +203,18 @@ def load_config(path: str | Path | None) -> Config:
 
 
 def config_to_toml(config: Config) -> str:
-    """The configuration as TOML text, every key written (the recording keeps this)."""
+    """The configuration as TOML text, every key written (the recording keeps this) except
+    the unset ones (None: "the learner's own default"), which TOML cannot spell and which
+    read back as unset when absent."""
     lines = [f'backend = "{config.backend}"', f"seed = {config.seed}"]
     for section in _SECTIONS:
         obj = getattr(config, section)
         lines.append("")
         lines.append(f"[{section}]")
         for f in dataclasses.fields(obj):
-            lines.append(f"{f.name} = {toml_value(getattr(obj, f.name))}")
+            value = getattr(obj, f.name)
+            if value is not None:
+                lines.append(f"{f.name} = {toml_value(value)}")
     return "\n".join(lines) + "\n"
 
 
@@ -216,7 +228,11 @@ def config_docs(config: Config) -> str:
         lines.append(f"[{section}]")
         for f in dataclasses.fields(obj):
             doc = f.metadata.get("doc", "")
-            lines.append(f"{f.name} = {toml_value(getattr(obj, f.name))}   # {doc}; {allowed_text(f)}")
+            value = getattr(obj, f.name)
+            if value is None:
+                lines.append(f"# {f.name} = (unset)   # {doc}; {allowed_text(f)}")
+            else:
+                lines.append(f"{f.name} = {toml_value(value)}   # {doc}; {allowed_text(f)}")
     return "\n".join(lines) + "\n"
 
 

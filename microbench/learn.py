@@ -22,7 +22,9 @@ _PARAM_KEYS = ("gamma", "epsilon", "alpha", "memory", "planning_steps", "q0")
 
 
 def learner_params(config: Config, task: PushTask) -> dict:
-    """The parameters of `config.learner` that its learner accepts (memory 0: its default).
+    """The parameters of `config.learner` that its learner accepts; an unset key (None, or
+    memory 0) leaves the learner's own default, so `stmq-mbie` keeps its optimistic q0 = 1
+    and epsilon = 0, and Dyna-Q its 20 planning updates.
 
     `stmq-goal` gets its initial values from each state's distance to the goal pixel, in units
     of half the long push's length in pixels (the typical progress a push makes); `stmq-local`
@@ -34,7 +36,7 @@ def learner_params(config: Config, task: PushTask) -> dict:
     params = {}
     for key in _PARAM_KEYS:
         value = getattr(config.learner, key)
-        if key not in accepted or (key == "memory" and value == 0):
+        if key not in accepted or value is None or (key == "memory" and value == 0):
             continue
         if key == "q0" and config.learner.name == "stmq-goal":
             continue

@@ -58,29 +58,89 @@ def sample_chunk(chunk: ModelChunk) -> tuple[tuple[int, ...], np.ndarray]:
     return chunk.states, out
 
 
-def model_key(config_toml: str, samples: int) -> str:
-    return hashlib.sha256(f"{samples}\n{config_toml}".encode()).hexdigest()[:16]
+#: Bump when the table's layout or its sampling protocol changes.
+MODEL_FORMAT = 2
+#: The code a table depends on: the simulated bench, the push and the task's states and
+#: starts (with `sample_chunk` and `build_model` themselves). Its digest is part of the cache
+#: key, so a table sampled by other code is never served.
+_SAMPLING_SOURCES = ("drivers/sim", "drivers/bench.py", "drivers/geometry.py",
+                     "drivers/locator.py", "drivers/pixel_grid.py", "drivers/motion.py",
+                     "microbench/task.py")
+#: The configuration sections that shape the world (the learner and session do not).
+_WORLD_SECTIONS = ("geometry", "push", "locator", "sim", "task")
 
 
-def model_path(cache_dir: Path, samples: int, overrides: dict | None = None) -> Path:
-    """Where `build_model` caches the table of this configuration and sample count."""
+def sampling_code_digest() -> str:
+    """sha256 over the source of `_SAMPLING_SOURCES`, `sample_chunk`, `build_model` and the
+    pymunk version."""
+    import inspect
+
+    import pymunk
+    root = Path(__file__).resolve().parents[2]
+    digest = hashlib.sha256(f"pymunk {pymunk.version}\n".encode())
+    for name in _SAMPLING_SOURCES:
+        path = root / name
+        for file in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+            digest.update(f"{file.relative_to(root)}\n".encode())
+            digest.update(file.read_bytes())
+    for function in (sample_chunk, build_model):
+        digest.update(inspect.getsource(function).encode())
+    return digest.hexdigest()
+
+
+def model_provenance(samples: int, overrides: dict | None = None, chunk_states: int = 128) -> str:
+    """What a table is a function of, as canonical JSON: the format, the sample count, the
+    chunking (it sets the seeds), the world's configuration and the sampling code's digest."""
+    import json
+    import tomllib
+
     from ..config import Config, config_to_toml
-    config = Config().replace(**dict(overrides or {}))
-    return Path(cache_dir) / f"model-{model_key(config_to_toml(config), samples)}.npz"
+    written = tomllib.loads(config_to_toml(Config().replace(**dict(overrides or {}))))
+    world = {section: written[section] for section in _WORLD_SECTIONS}
+    return json.dumps({"format": MODEL_FORMAT, "samples": samples, "chunk_states": chunk_states,
+                       "world": world, "code": sampling_code_digest()}, sort_keys=True)
+
+
+def model_path(cache_dir: Path, samples: int, overrides: dict | None = None,
+               chunk_states: int = 128) -> Path:
+    """Where `build_model` caches the table of this configuration and sample count."""
+    key = hashlib.sha256(model_provenance(samples, overrides, chunk_states).encode()).hexdigest()
+    return Path(cache_dir) / f"model-{key[:16]}.npz"
+
+
+def _load_cached(path: Path, provenance: str) -> np.ndarray | None:
+    """The cached table if `path` holds one with this provenance; None (and a warning for a
+    file that cannot be read) otherwise, so the table is sampled again."""
+    import logging
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            if "provenance" in npz.files and str(npz["provenance"]) == provenance:
+                return npz["next_states"]
+    except Exception as exc:  # noqa: BLE001 - a corrupt zip raises any of several types
+        logging.getLogger(__name__).warning("%s: unreadable model cache (%s); sampling it again",
+                                            path, exc)
+    return None
 
 
 def build_model(executor, *, samples: int, cache_dir: Path, overrides: dict | None = None,
                 chunk_states: int = 128, progress=None) -> np.ndarray:
-    """`next_states` (n_states x 6 x samples, int32) of the simulator, from cache if present."""
+    """`next_states` (n_states x 6 x samples, int32) of the simulator, from cache if present.
+
+    The cache file holds the table's provenance (`model_provenance`) and is used only when it
+    matches; it is written to a temporary name and renamed, so an interrupted build leaves
+    no file that a later run would read."""
+    import os
+    import tempfile
+
     from ..config import Config
     from ..task import PushTask
     from drivers.geometry import BenchGeometry
     overrides = dict(overrides or {})
     config = Config().replace(**overrides)
-    path = model_path(cache_dir, samples, overrides)
-    if path.exists():
-        with np.load(path, allow_pickle=False) as npz:
-            return npz["next_states"]
+    provenance = model_provenance(samples, overrides, chunk_states)
+    path = model_path(cache_dir, samples, overrides, chunk_states)
+    if path.exists() and (cached := _load_cached(path, provenance)) is not None:
+        return cached
     task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
     states = list(range(task.n_states))
     chunks = [ModelChunk(tuple(states[i:i + chunk_states]), samples, 1000 + i // chunk_states,
@@ -91,7 +151,14 @@ def build_model(executor, *, samples: int, cache_dir: Path, overrides: dict | No
         if progress is not None:
             progress(done, len(chunks))
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, next_states=next_states)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, next_states=next_states, provenance=np.str_(provenance))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
     return next_states
 
 
@@ -347,6 +414,12 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
         for r in results:
             for pushes, mean in r["curve"]:
                 w.writerow([r["learner"], r["seed"], pushes, round(mean, 3), round(optimum, 3)])
+    with (out / "efficiency-runs.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["learner", "seed", "first_episode", "pushes", "pushes_to_near_optimal"])
+        for r in results:
+            w.writerow([r["learner"], r["seed"], r["first_episode"], r["pushes"],
+                        r["pushes_to_near_optimal"] or ""])
     _plot_efficiency(results, optimum, out / "efficiency.png")
     lines = ["## efficiency: real pushes until the greedy policy is within 10 % of the optimum", "",
              f"Dense empirical model of the simulator: every state x action tried {samples} times "
@@ -371,6 +444,9 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
 
 
 def _plot_efficiency(results: list[dict], optimum: float, path: Path) -> None:
+    """Each learner's mean over its runs. A run stops once it is within tolerance; its policy
+    then stays as it was, so its last value is carried to the end of the longest run, and a
+    dot marks where each run got within tolerance."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -380,10 +456,14 @@ def _plot_efficiency(results: list[dict], optimum: float, path: Path) -> None:
         curves = [r["curve"] for r in results if r["learner"] == learner and r["curve"]]
         if not curves:
             continue
-        pushes = [p for p, _ in curves[0]]
-        length = min(len(c) for c in curves)
-        means = np.mean([[m for _, m in c[:length]] for c in curves], axis=0)
-        ax.plot(pushes[:length], means, label=learner)
+        longest = max(curves, key=len)
+        pushes = [p for p, _ in longest]
+        values = [[m for _, m in c] + [c[-1][1]] * (len(longest) - len(c)) for c in curves]
+        (line,) = ax.plot(pushes, np.mean(values, axis=0), label=learner)
+        reached = [(r["pushes_to_near_optimal"], r["curve"][-1][1]) for r in results
+                   if r["learner"] == learner and r["pushes_to_near_optimal"]]
+        if reached:
+            ax.plot(*zip(*reached), "o", ms=4, color=line.get_color())
     ax.axhline(optimum, color="k", lw=1, ls="--", label="optimum")
     ax.axhline(1.1 * optimum, color="k", lw=0.8, ls=":", label="optimum + 10 %")
     ax.set_yscale("log")

@@ -9,6 +9,7 @@ from drivers.geometry import BenchGeometry
 from drivers.types import N_ACTIONS, Location
 from microbench.config import (Config, ConfigError, config_from_dict, config_to_toml,
                                load_config)
+from microbench.learn import build_learner
 from microbench.task import PushTask
 
 
@@ -20,7 +21,34 @@ def test_defaults_give_the_papers_setting():
     short_px = config.push.short_push_mm * config.geometry.px_per_mm
     assert 0.5 <= short_px <= 2.0
     assert config.push.long_push_mm == 1.0
-    assert config.learner.gamma == 0.9 and config.learner.epsilon == 0.1
+    stmq = build_learner(config, task)
+    assert stmq.gamma == 0.9 and stmq.epsilon == 0.1
+
+
+@pytest.mark.parametrize("name, expected", [
+    ("stmq", {"epsilon": 0.1, "q0": 0.0}),
+    ("qlearning", {"epsilon": 0.1, "q0": 0.0, "alpha": 0.1}),
+    ("stmq-mbie", {"epsilon": 0.0, "q0": 1.0}),   # optimism, not epsilon, explores
+    ("dynaq", {"epsilon": 0.1, "planning_steps": 20}),
+    ("prioritized", {"planning_steps": 20}),
+])
+def test_unset_learner_keys_leave_each_learners_own_defaults(name, expected):
+    config = Config().replace(learner_name=name)
+    task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
+    params = build_learner(config, task).params
+    assert {k: params[k] for k in expected} == expected
+
+
+def test_learner_keys_that_are_set_reach_every_learner(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('[learner]\nname = "stmq-mbie"\nepsilon = 0.2\nq0 = 0.5\n')
+    config = load_config(path)
+    task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
+    params = build_learner(config, task).params
+    assert (params["epsilon"], params["q0"]) == (0.2, 0.5)
+    written = config_to_toml(config)
+    assert "epsilon = 0.2" in written and "planning_steps" not in written  # unset stays unset
+    assert load_config(path) == config
 
 
 def test_toml_round_trip(tmp_path):

@@ -201,3 +201,30 @@ def test_capped_steps_charge_a_trap_by_its_probability():
     nxt[0, 0] = [2, 0, 0, 0]
     assert capped_policy_steps(nxt, policy, goal=2)[0] == pytest.approx(4.0)
     assert policy_steps(nxt, policy, goal=2)[0] == pytest.approx(4.0)
+
+
+def test_the_model_cache_serves_only_a_table_of_the_same_world_and_code(tmp_path, monkeypatch):
+    import numpy as np
+
+    from microbench.experiments import efficiency
+    with LocalExecutor(workers=1) as executor:
+        built = efficiency.build_model(executor, samples=1, cache_dir=tmp_path, overrides=TINY)
+        (cached,) = tmp_path.glob("model-*.npz")
+        assert not list(tmp_path.glob("*.tmp*"))  # written under a temporary name, then renamed
+        # the learner and the session do not shape the world: the same file serves them
+        assert efficiency.model_path(tmp_path, 1, {**TINY, "learner_name": "dynaq"}) == cached
+        assert efficiency.model_path(tmp_path, 1, {**TINY, "push_long_push_mm": 0.4}) != cached
+        # a table whose recorded provenance is another code's is not served, even under this name
+        with np.load(cached, allow_pickle=False) as npz:
+            provenance = str(npz["provenance"])
+        np.savez(cached, next_states=np.zeros_like(built),
+                 provenance=np.str_(provenance.replace('"format": 2', '"format": 1')))
+        assert np.array_equal(efficiency.build_model(executor, samples=1, cache_dir=tmp_path,
+                                                     overrides=TINY), built)
+        # a truncated file (a build killed while writing) is sampled again, not read
+        cached.write_bytes(cached.read_bytes()[:100])
+        assert np.array_equal(efficiency.build_model(executor, samples=1, cache_dir=tmp_path,
+                                                     overrides=TINY), built)
+        # changed sampling code gets another file
+        monkeypatch.setattr(efficiency, "sampling_code_digest", lambda: "other code")
+        assert efficiency.model_path(tmp_path, 1, TINY) != cached
