@@ -7,8 +7,10 @@ the cameras OpenCV can open. For a newcomer's first question: is everything plug
 
 Serial ports come from pyserial's `serial.tools.list_ports.comports()` plus every `--port`
 (pseudo-terminals, which it does not list). Each is asked `*IDN?` (drivers.pi.discovery:
-`identify`); with `--addresses N`, also `<a> *IDN?` for daisy-chain addresses 1..N. A silent
-port is sent a stop byte, as every fault of the GCS layer is. Cameras: indices 0..N-1
+`identify_port`); with `--addresses N`, also `<a> *IDN?` for daisy-chain addresses 1..N. A
+port without a controller says why: cannot open (permission denied: the `dialout` group;
+busy: another program holds it; no such device), no answer, or garbage (the baud rate). A
+silent port is sent a stop byte, as every fault of the GCS layer is. Cameras: indices 0..N-1
 (`--cameras N`), each opened and read once in a worker thread that is given up after
 `--camera-timeout-s`, so a misbehaving driver cannot hang the command.
 """
@@ -32,12 +34,17 @@ def list_serial_ports() -> list[dict]:
 
 
 def probe_port(port: str, baud: int, timeout_s: float, addresses: int) -> dict:
-    """What answers on `port`: the unaddressed `*IDN?` and each daisy-chain address."""
+    """What answers on `port`: the unaddressed `*IDN?` (`idn`, or None and `problem`: why
+    not, with what to do) and each daisy-chain address (`chain`; not asked when the port
+    cannot be opened)."""
     from drivers.errors import DeviceError
-    from drivers.pi.discovery import identify
+    from drivers.pi.discovery import identify_port
     from drivers.pi.gcs import GCSConnection
-    result: dict = {"idn": identify(port, baud, timeout_s), "chain": {}}
-    if addresses:
+    answer = identify_port(port, baud, timeout_s)
+    result: dict = {"idn": answer.idn, "chain": {}}
+    if answer.problem:
+        result["problem"] = answer.problem
+    if addresses and answer.opened:
         try:
             with GCSConnection(port, baud, timeout_s, daisy_chain=True) as conn:
                 for address in range(1, addresses + 1):
@@ -100,7 +107,7 @@ def devices(extra_ports, baud, timeout_s, addresses, no_scan, cameras, camera_ti
     say(f"serial ports ({len(ports)}):")
     for p in ports:
         p.update(probe_port(p["port"], baud, timeout_s, addresses))
-        what = f"PI controller: {p['idn']}" if p["idn"] else "no PI controller answers *IDN?"
+        what = f"PI controller: {p['idn']}" if p["idn"] else f"no PI controller: {p.get('problem')}"
         say(f"  {p['port']}  {p['description']}  -> {what}")
         for address, answer in p.get("chain", {}).items():
             say(f"      address {address}: {answer or 'no answer'}")

@@ -1,23 +1,59 @@
-"""Finding PI controllers: ask a port who is there."""
+"""Finding PI controllers: ask a port who is there, and say why nobody answered."""
 
 from __future__ import annotations
 
-from ..errors import DeviceError
-from .gcs import DEFAULT_BAUD, GCSConnection
+from dataclasses import dataclass
+
+from ..errors import DeviceConnectionError, DeviceError, DeviceTimeout
+from .gcs import DEFAULT_BAUD, GCSConnection, GCSProtocolError
+from .ports import PortOpenError
 
 
-def identify(port: str, baud: int = DEFAULT_BAUD, timeout_s: float = 0.5) -> str | None:
-    """The `*IDN?` answer of the PI controller on `port`, or None.
+@dataclass(frozen=True)
+class PortAnswer:
+    """What a port said to `*IDN?`: `idn`, the controller's identification, or None and
+    `problem`, why not, with what to do (one phrase). `opened` is False when the port could
+    not be opened at all (then asking daisy-chain addresses is pointless)."""
 
-    None when the port cannot be opened, stays silent for `timeout_s`, or answers
-    something that is not GCS. Never raises for a port that is simply not a PI controller,
-    so `microbench devices` can try every serial port. Note that a silent port gets a stop
-    byte (0x18) after the timeout, as every fault of the GCS layer does.
+    idn: str | None
+    problem: str | None = None
+    opened: bool = True
+
+
+def identify_port(port: str, baud: int = DEFAULT_BAUD, timeout_s: float = 0.5) -> PortAnswer:
+    """Ask `port` for `*IDN?`. Never raises a `DeviceError`, so `microbench devices` can try
+    every serial port; the reasons it reports:
+
+    - "cannot open: ..." (permission denied, busy, no such device: see `ports`);
+    - "no answer ... within T s" (not a PI controller, off, another baud rate, a chain);
+    - "garbage ..." (almost always a baud-rate mismatch);
+    - "the port failed ..." (it vanished while asked).
+
+    A silent or garbling port gets a stop byte (0x18), as every fault of the GCS layer does.
     """
     try:
         with GCSConnection(port, baud, timeout_s) as conn:
             lines = conn.query("*IDN?")
-    except DeviceError:
-        return None
+    except PortOpenError as exc:
+        return PortAnswer(None, f"cannot open: {exc.summary}", opened=False)
+    except DeviceTimeout:
+        return PortAnswer(None, (
+            f"no answer to *IDN? within {timeout_s:g} s: not a PI controller, switched off, or at "
+            f"another baud rate than {baud} (--baud); controllers of a daisy chain answer with "
+            "--addresses N"))
+    except GCSProtocolError:
+        return PortAnswer(None, (
+            f"garbage in the answer to *IDN?: check the baud rate ({baud}, --baud; the controller's "
+            "DIP switches) and the cable"))
+    except DeviceConnectionError as exc:
+        return PortAnswer(None, f"the port failed: {exc}")
+    except DeviceError as exc:
+        return PortAnswer(None, str(exc))
     answer = " ".join(line.strip() for line in lines).strip()
-    return answer or None
+    return PortAnswer(answer) if answer else PortAnswer(None, "an empty answer to *IDN?")
+
+
+def identify(port: str, baud: int = DEFAULT_BAUD, timeout_s: float = 0.5) -> str | None:
+    """The `*IDN?` answer of the PI controller on `port`, or None (see `identify_port` for
+    why). Never raises for a port that is simply not a PI controller."""
+    return identify_port(port, baud, timeout_s).idn

@@ -40,6 +40,7 @@ import serial
 
 from ..errors import DeviceConnectionError, DeviceError, DeviceTimeout
 from .codes import STOPPED_BY_COMMAND, controller_error
+from .ports import port_open_error
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +109,13 @@ class GCSConnection:
     Every call ends within its timeout (default `timeout_s`): silence raises `DeviceTimeout`,
     garbage `GCSProtocolError` (both after stopping every reachable axis), a vanished port
     `DeviceConnectionError`.
+
+    The port is opened exclusively (pyserial `exclusive=True`, an advisory `flock` on
+    POSIX): while this connection is open, every other exclusive open of the port (any
+    microbench process, or this one) fails; a program that takes no lock can still open
+    it. An open that fails raises `ports.PortOpenError` (a `DeviceConnectionError`) whose
+    advice depends on the errno: permission denied, busy (another program holds the
+    port), no such device.
     """
 
     def __init__(
@@ -118,7 +126,7 @@ class GCSConnection:
         *,
         daisy_chain: bool = False,
         targets: Iterable[int] = (),
-        serial_factory: Callable[..., serial.Serial] = serial.Serial,
+        serial_factory: Callable[..., serial.Serial] | None = None,
     ) -> None:
         if not timeout_s > 0:
             raise ValueError(f"timeout_s {timeout_s!r} must be positive")
@@ -132,8 +140,9 @@ class GCSConnection:
         self._broken: str | None = None
         self._closed = False
         self._refs = 1
+        factory = serial_factory or serial.Serial  # looked up now: tests may patch serial.Serial
         try:
-            self._ser = serial_factory(
+            self._ser = factory(
                 port=port,
                 baudrate=self.baud,
                 bytesize=serial.EIGHTBITS,
@@ -144,12 +153,10 @@ class GCSConnection:
                 xonxoff=False,
                 rtscts=False,
                 dsrdtr=False,
+                exclusive=True,  # another session or `microbench devices` cannot open it
             )
         except (serial.SerialException, OSError, ValueError) as exc:
-            raise DeviceConnectionError(
-                f"cannot open PI controller port {port!r} at {baud} baud: {exc}; check the "
-                "cable and the --port path (`microbench emulate pi` prints emulated ones)"
-            ) from exc
+            raise port_open_error(port, self.baud, exc) from exc
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> "GCSConnection":

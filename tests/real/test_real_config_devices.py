@@ -75,3 +75,33 @@ def test_devices_scans_pyserial_ports_without_hanging():
     result = CliRunner().invoke(devices, ["--cameras", "1", "--timeout-s", "0.1"])
     assert result.exit_code == 0, result.output
     assert "serial ports" in result.output and "cameras" in result.output
+
+
+def test_devices_says_why_a_port_has_no_controller(monkeypatch):
+    import serial
+
+    from drivers.pi.emulator import EmulatorServer
+    from drivers.pi.gcs import GCSConnection
+    from microbench.devices_cmd import devices
+    server = EmulatorServer.create(1).start()
+    try:
+        with GCSConnection(server.port(), timeout_s=0.3):  # a session holds the port
+            busy = CliRunner().invoke(devices, ["--no-scan", "--port", server.port(), "--addresses", "2",
+                                                "--cameras", "0", "--json"])
+        assert busy.exit_code == 0, busy.output
+        row = json.loads(busy.output.strip().splitlines()[-1])["serial_ports"][0]
+        assert row["idn"] is None and row["chain"] == {}  # the session's port was left alone
+        assert "busy" in row["problem"] and "another program" in row["problem"]
+        assert not any(line in ("#24", "*IDN?") for line in server.controller().received)
+    finally:
+        server.close()
+
+    def denied(**kwargs):
+        raise serial.SerialException(13, f"could not open port {kwargs['port']}: Permission denied")
+
+    monkeypatch.setattr(serial, "Serial", denied)
+    result = CliRunner().invoke(devices, ["--no-scan", "--port", "/dev/ttyUSB0", "--cameras", "0"])
+    assert result.exit_code == 0, result.output
+    line = next(x for x in result.output.splitlines() if "/dev/ttyUSB0" in x)
+    assert "no PI controller: cannot open: permission denied" in line
+    assert "sudo usermod -aG dialout $USER" in line
