@@ -22,6 +22,11 @@ PARAM_OUT_OF_RANGE = 17
 ILLEGAL_AXIS = 23
 WRONG_PARAM_COUNT = 24
 REFERENCING_FAILED = 45
+#: A following (position) error: the controller stopped the axis and switched its servo off.
+#: Listed as -1024 in PIPython's table (which also lists 1024 with the same meaning).
+MOTION_ERROR = -1024
+#: Position (following) errors that stop an axis during a move (PIPython's `gcserror` texts).
+MOTION_ERRORS = frozenset({MOTION_ERROR, 1024, 504, 604})
 
 MEANINGS: dict[int, str] = {
     NO_ERROR: "No error",
@@ -44,7 +49,19 @@ MEANINGS: dict[int, str] = {
     31: "Axis has no reference sensor",
     REFERENCING_FAILED: "Referencing failed",
     53: "Command is not allowed while the affected axis is in motion.",
+    504: "Strut following error occurred, e.g. caused by overload or encoder failure",
+    506: "Servo loop was unstable due to wrong parameter setting and switched off to avoid damage.",
+    604: "Position error of any axis in the system is too high",
+    MOTION_ERROR: "Motion error: position error too large, servo is switched off automatically",
+    1024: "Motion error: position error too large, servo is switched off automatically",
+    1025: "Maximum motor output reached",
 }
+
+_MOTION_ADVICE = (
+    "the axis stopped on a position (following) error, usually a blocked or overloaded "
+    "carriage; free the carriage, then reference again (`microbench calibrate`, or "
+    "reference_on_start = true) before moving"
+)
 
 #: What a user can do about the common codes; appended to the error's context.
 ADVICE: dict[int, str] = {
@@ -53,6 +70,11 @@ ADVICE: dict[int, str] = {
     VEL_OUT_OF_LIMITS: "use a velocity between 0 and the stage's maximum",
     STOPPED_BY_COMMAND: "a stop (STP/HLT/#24) ended the move; move again if intended",
     INVALID_AXIS_IDENTIFIER: "use an axis listed by SAI?",
+    **{code: _MOTION_ADVICE for code in MOTION_ERRORS},
+    506: "the servo loop was switched off as unstable: check the controller's servo parameters "
+         "for this stage type, then reference again",
+    1025: "the motor is at its maximum output: check for a blocked carriage or a too high "
+          "velocity or load",
 }
 
 

@@ -17,10 +17,15 @@ What it does emulate:
 - `TMN?` / `TMX?` and targets outside them (error 7), `VEL` beyond the maximum (error 8);
 - `STP`, `HLT`, `#24` (error 10; after a stop the target is the position where it stopped);
 - the error register: the last error, returned and cleared by `ERR?`; a line with any invalid
-  part is not executed; an invalid query sets the error and is not answered.
+  part is not executed; an invalid query sets the error and is not answered;
+- injected faults (`EmulatorServer` and the controller's methods): a stalled axis (`stall`:
+  stops but reports moving), a following error (`motion_error`: the axis stops, its servo
+  goes off and the error register is set to -1024, as a DC-motor controller does on a
+  blocked carriage), dropped or garbled answers, a hung or vanished line.
 
 What it does not emulate (so do not test the driver's handling of these against it):
-acceleration / jerk, servo-loop settling and following errors, parameters (`SPA?`),
+acceleration / jerk, servo-loop settling, following errors arising from the motion itself
+(only the injected `motion_error`), parameters (`SPA?`),
 macros, data recorder, wave generator, limit-switch *signals* while moving, baud rates (a
 pty has none), and the exact wording of a real controller's `HLP?`. Its error choices for
 malformed lines (1, 2, 15, 17, 24) follow the GCS manual's meanings; a real controller may
@@ -105,6 +110,7 @@ class _Axis:
         self.velocity_mm_s = cfg.velocity_mm_s
         self.target_mm = 0.0  # commanded target, in reported coordinates
         self.stalled = False
+        self.off_target = False  # after motion_error(on_target=False): ONT? 0 until servo on
         self.pending_mm: float | None = None  # physical target of a move a stall holds up
         self.pending_velocity_mm_s = cfg.velocity_mm_s
 
@@ -202,6 +208,26 @@ class PIControllerEmulator:
                     target, axis.pending_mm = axis.pending_mm, None
                     self._set_motion(axis, Motion(axis.motion.position_mm(now), now, target,
                                                   axis.pending_velocity_mm_s))
+        self._fire()
+
+    def motion_error(self, axis_id: str, on_target: bool = True) -> None:
+        """Fault: a following error (blocked carriage) on a moving or still axis. The axis
+        stops where it is, its servo is switched off (it stays referenced, but moving needs
+        `SVO 1` again: error 5) and the error register is set to -1024
+        (`codes.MOTION_ERROR`). `on_target=False`: `ONT?` keeps answering 0 until the servo
+        is switched on again, so a driver that only polls `ONT?` would wait for ever."""
+        with self._lock:
+            now = self._update()
+            axis = self._axis(axis_id)
+            axis.pending_mm = None
+            axis.referencing = False
+            if axis.motion.is_moving(now):
+                self._set_motion(axis, axis.motion.stopped_at(now))
+            if axis.referenced:
+                axis.target_mm = axis.position_mm(now)
+            axis.servo = False
+            axis.off_target = not on_target
+            self._error = codes.MOTION_ERROR
         self._fire()
 
     # ------------------------------------------------------------------ commands
@@ -363,6 +389,7 @@ class PIControllerEmulator:
             raise _GCSFault(codes.PARAM_OUT_OF_RANGE)
         for axis, value in pairs:
             axis.servo = bool(value)
+            axis.off_target = axis.off_target and not axis.servo
             if not axis.servo and axis.is_moving(now):
                 axis.pending_mm = None
                 axis.referencing = False
@@ -417,7 +444,8 @@ class PIControllerEmulator:
         return _lines([f"{a.id}={a.position_mm(now):.7f}" for a in self._query_axes(args)])
 
     def _qont(self, args: list[str], now: int) -> str:
-        return _lines([f"{a.id}={int(not a.is_moving(now))}" for a in self._query_axes(args)])
+        return _lines([f"{a.id}={int(not a.is_moving(now) and not a.off_target)}"
+                       for a in self._query_axes(args)])
 
     def _vel(self, args: list[str], now: int) -> None:
         pairs = self._pairs(args)
@@ -767,6 +795,11 @@ class EmulatorServer:
     def stall(self, axis_id: str = "1", controller: int = 1, stalled: bool = True) -> None:
         """The axis stops moving but reports moving (see `PIControllerEmulator.stall`)."""
         self.controller(controller).stall(axis_id, stalled)
+
+    def motion_error(self, axis_id: str = "1", controller: int = 1, on_target: bool = True) -> None:
+        """A following error: axis stopped, servo off, error -1024 (see
+        `PIControllerEmulator.motion_error`)."""
+        self.controller(controller).motion_error(axis_id, on_target)
 
 
 # ---------------------------------------------------------------------- command line

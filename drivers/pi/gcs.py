@@ -278,6 +278,7 @@ class GCSConnection:
         """Query `ERR?`: the controller's last error code (0: none), which this clears."""
         with self.lock:
             answer = self.query_one("ERR?", target)
+            self._stale_error.discard(target)  # read: nothing stale is left to clear
             try:
                 return int(answer.strip())
             except ValueError:

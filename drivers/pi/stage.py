@@ -8,10 +8,12 @@
     stages = [PIStage.open("/dev/ttyUSB0", axis="1", target=t) for t in (1, 2, 3)]
 
 Every motion command is checked with `ERR?` in the same locked exchange, so a rejected
-line raises `ControllerError(code, meaning)` and nothing of it was executed. Line faults
-(timeouts, garbage) stop every axis on the port before they propagate (see `gcs`); a move
-or referencing that does not finish in time stops every axis on the port and raises
-`DeviceTimeout`.
+line raises `ControllerError(code, meaning)` and nothing of it was executed. `wait()` reads
+`ERR?` on every poll too, so an error the controller sets on its own during a move (-1024:
+a following error switched the servo off) stops every axis on the port and raises a
+`ControllerError` naming the stage and the move. Line faults (timeouts, garbage) stop every
+axis on the port before they propagate (see `gcs`); a move or referencing that does not
+finish in time stops every axis on the port and raises `DeviceTimeout`.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import time
 
 from ..errors import BackendError, DeviceError, DeviceTimeout
 from ..protocols import Stage
-from .codes import STOPPED_BY_COMMAND, controller_error
+from .codes import STOPPED_BY_COMMAND, controller_error, meaning
 from .gcs import DEFAULT_BAUD, DEFAULT_TIMEOUT_S, GCSConnection, GCSProtocolError, open_shared
 
 log = logging.getLogger(__name__)
@@ -39,9 +41,10 @@ class PIStage(Stage):
     on a shared `GCSConnection`.
 
     On construction it identifies the controller (`*IDN?`), checks the axis exists
-    (`SAI?`), clears a stale error and reads the travel range: `limits_mm` is the
-    intersection of `TMN?`/`TMX?` and `soft_limits_mm`. Raises `BackendError` when the axis
-    does not exist or the intersection is empty, and the connection's errors otherwise.
+    (`SAI?`), clears a pending error (logging it as a warning) and reads the travel range:
+    `limits_mm` is the intersection of `TMN?`/`TMX?` and `soft_limits_mm`. Raises
+    `BackendError` when the axis does not exist or the intersection is empty, and the
+    connection's errors otherwise.
 
     Timeouts: each exchange `connection.timeout_s`; `wait()` `move_timeout_s`;
     `reference()` `reference_timeout_s`. Polls every `poll_interval_s`.
@@ -75,6 +78,7 @@ class PIStage(Stage):
         self.poll_interval_s = float(poll_interval_s)
         self._owns_connection = owns_connection
         self._closed = False
+        self._move_target_mm: float | None = None  # the last commanded target (messages)
         connection.register_target(self.target)
         try:
             self.idn = connection.query_one("*IDN?", self.target)
@@ -84,7 +88,10 @@ class PIStage(Stage):
                     f"{self.name}: controller {self.idn!r} has no axis {self.axis!r}; its axes "
                     f"are {axes} (SAI?) - fix the stage's axis in the configuration"
                 )
-            connection.read_error(self.target)  # start from a clean error register
+            pending = connection.read_error(self.target)  # start from a clean error register
+            if pending:
+                log.warning("%s: the controller had error %d pending at open (%s); cleared it",
+                            self.name, pending, meaning(pending))
             low = self._value("TMN?")
             high = self._value("TMX?")
             if soft_limits_mm is not None:
@@ -182,10 +189,11 @@ class PIStage(Stage):
                 code = self.connection.read_error(self.target)
                 raise ReferencingFailed(
                     f"{self.name}: {self.reference_mode} ended but the axis is not referenced "
-                    f"(ERR? {code}); check the stage's reference/limit switch and cabling"
+                    f"(ERR? {code}: {meaning(code)}); check the stage's reference/limit switch "
+                    "and cabling"
                 )
             if time.monotonic() >= deadline:
-                self._timeout_stop()
+                self._stop_every_axis()
                 raise DeviceTimeout(
                     f"{self.name}: referencing ({self.reference_mode}) did not finish within "
                     f"{self.reference_timeout_s:g} s; every axis on {self.connection.port} was "
@@ -198,18 +206,28 @@ class PIStage(Stage):
             if velocity_mm_s is not None:
                 self.set_velocity(velocity_mm_s)
             self._command(f"MOV {self.axis} {target_mm:.6f}")
+            self._move_target_mm = float(target_mm)
 
     def wait(self, timeout_s: float | None = None) -> float:
-        """Poll `ONT?` until on target; return `POS?`.
+        """Poll `ONT?` and then `ERR?` until on target; return `POS?`.
 
-        Raises `DeviceTimeout` after `timeout_s` (default `move_timeout_s`), having stopped
-        every axis on the port.
+        Raises `ControllerError` at the first poll whose `ERR?` is not 0 (e.g. -1024, a
+        following error: the controller stopped the axis and switched its servo off; or 10,
+        someone else stopped it), having stopped every axis on the port; its message names
+        the stage, the move and the position. The error register is the controller's, so on
+        a multi-axis controller the error may belong to another of its axes. Raises
+        `DeviceTimeout` after `timeout_s` (default `move_timeout_s`), having stopped every
+        axis on the port.
         """
         timeout = self.move_timeout_s if timeout_s is None else float(timeout_s)
         deadline = time.monotonic() + timeout
-        while not self.on_target:
+        while True:
+            arrived = self.on_target
+            self._check_error_while_moving()  # after ONT?: an error before arrival is seen
+            if arrived:
+                break
             if time.monotonic() >= deadline:
-                self._timeout_stop()
+                self._stop_every_axis()
                 raise DeviceTimeout(
                     f"{self.name}: not on target within {timeout:g} s (position "
                     f"{self._safe_position()}); every axis on {self.connection.port} was stopped. "
@@ -262,11 +280,22 @@ class PIStage(Stage):
                 f"{self.name}: {query} answered {line!r}, expected '{self.axis}=<number>'"
             ) from None
 
-    def _timeout_stop(self) -> None:
+    def _check_error_while_moving(self) -> None:
+        code = self.connection.read_error(self.target)
+        if not code:
+            return
+        self._stop_every_axis()
+        move = ("the wait for on-target" if self._move_target_mm is None
+                else f"the move to {self._move_target_mm:g} mm")
+        raise controller_error(
+            code, f"{self.name}: during {move}, at position {self._safe_position()}; every axis "
+                  f"on {self.connection.port} was stopped")
+
+    def _stop_every_axis(self) -> None:
         try:
             self.connection.stop_all()
         except DeviceError as exc:
-            log.error("%s: stop after timeout failed: %s", self.name, exc)
+            log.error("%s: stopping every axis failed: %s", self.name, exc)
 
     def _safe_position(self) -> str:
         try:
