@@ -25,6 +25,12 @@ Safety (below every learner, in addition to `GenericBench`'s):
   `reference_bench` raises `NotReferencedError` (Stage.move_to checks FRF? and SVO?) and
   nothing moves. A referenced controller stays referenced until it is powered off, so one
   `microbench calibrate` (which references) serves later sessions.
+- `reference_bench` references one stage at a time and retracts it before the next one
+  moves, so at most one tip is ever inside the barrier. A reference move goes wherever the
+  switch is: FRF to the reference switch (mid-travel on many stages, i.e. inside the
+  barrier), FNL/FPL to a limit switch. Use the limit switch on the retract side (FNL, or FPL
+  when `reversed`); a stage that referencing leaves past its retract position is logged as a
+  warning.
 - `RealBench.observe` stops every axis on any camera or locator error before it propagates
   (a camera that stops delivering raises `DeviceTimeout` within `real.camera.timeout_s`).
 - `stop()` reaches every axis; each port is also sent its stop-all on close.
@@ -122,18 +128,37 @@ class RealBench(GenericBench):
         reference_bench(self, retract=retract)
 
 
+#: A stage referenced more than this past its retract position (bench mm) is reported.
+INSIDE_TOLERANCE_MM = 1e-3
+
+
 def reference_bench(bench: GenericBench, retract: bool = True) -> None:
-    """Reference (and servo) every stage in pusher order, then retract each to the push
-    configuration's home. On any error every axis is stopped before it propagates."""
+    """Reference (and servo) each stage in pusher order and move it back to the push
+    configuration's home, waiting for it before the next stage is referenced, so that at
+    most one tip is ever inside the barrier. `retract=False` leaves a stage where
+    referencing put it, unless that is past home (then it is retracted all the same).
+
+    A stage that referencing left past home (bench position > home: its tip inside the
+    barrier) is logged as a warning naming the pusher: its reference switch is not on the
+    retract side, use FNL (FPL when `reversed`). On any error every axis is stopped before
+    it propagates."""
+    cfg = bench.push_config
     try:
         for stage in bench.stages:
             stage.reference()
-        if retract:
-            home = bench.push_config.home_mm
-            for stage in bench.stages:
-                stage.move_to(home, bench.push_config.fast_velocity_mm_s)
-            for stage in bench.stages:
-                stage.wait(bench.push_config.move_timeout_s)
+            reached = stage.position_mm
+            inside = reached > cfg.home_mm + INSIDE_TOLERANCE_MM
+            if inside:
+                mode = getattr(getattr(stage, "inner", stage), "reference_mode", "its reference mode")
+                log.warning(
+                    "%s: referencing (%s) drove the tip to bench %+.3f mm, %.3f mm past its retract "
+                    "position %g mm, into the barrier; retracting it before the next stage moves. "
+                    "Reference on the limit switch of the retract side: reference_mode = \"FNL\" "
+                    "(\"FPL\" when reversed = true)",
+                    stage.name, mode, reached, reached - cfg.home_mm, cfg.home_mm)
+            if retract or inside:
+                stage.move_to(cfg.home_mm, cfg.fast_velocity_mm_s)
+                stage.wait(cfg.move_timeout_s)
     except BaseException:
         bench.stop()
         raise

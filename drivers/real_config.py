@@ -109,7 +109,11 @@ class PusherConfig:
     high_mm: float = setting(6.0, -1000.0, 1000.0, "soft limit, high end (controller mm)")
     zero_mm: float = setting(0.0, -1000.0, 1000.0, "controller position the bench calls 0 mm")
     reversed: bool = setting(False, doc="positive controller travel retracts the tip")
-    reference_mode: str = setting("FRF", doc="how to reference", choices=("FRF", "FNL", "FPL"))
+    reference_mode: str = setting(
+        "FRF", doc="how to reference: FRF drives to the reference switch wherever it lies (often "
+                   "mid-travel, inside the barrier); FNL/FPL to the negative/positive limit switch - "
+                   "use the retract side's (FNL, or FPL when reversed)",
+        choices=("FRF", "FNL", "FPL"))
 
     def __post_init__(self) -> None:
         check_ranges(self)

@@ -4,8 +4,9 @@
     microbench calibrate --backend hil --out /tmp/hil-cal.json --json
 
 The procedure is `drivers.calibration.calibrate` (its docstring says what is measured and
-how). It starts from the `[geometry]` design. On the real backend the stages are referenced
-first (always: calibration moves every stage), and the configured calibration file is not
+how). It starts from the `[geometry]` design. On the real backend every stage is referenced
+once first (always: calibration moves every stage; by the bench's build when
+`reference_on_start = true`, else here), and the configured calibration file is not
 loaded; when the part must be moved by hand the command asks for it (pass `--no-prompt` to
 leave it where it is). With `--json` the last line is one JSON object: `out`, `px_per_mm`,
 `residuals`, `pushers`.
@@ -20,7 +21,8 @@ import click
 
 
 def open_for_calibration(config, backend: str, seed: int):
-    """The bench to calibrate, its stages referenced, and the design geometry as the guess."""
+    """The bench to calibrate, each stage referenced exactly once (and retracted), and the
+    design geometry as the guess."""
     from drivers.backends import open_bench, parse_spec
     from drivers.geometry import BenchGeometry
     guess = BenchGeometry.from_design(config.geometry)
@@ -28,11 +30,12 @@ def open_for_calibration(config, backend: str, seed: int):
     if name == "real":
         from drivers.real import build_real_bench, reference_bench
         bench = build_real_bench(config.bench, seed, geometry=guess)
-        try:
-            reference_bench(bench)
-        except BaseException:
-            bench.close()
-            raise
+        if not bench.config.reference_on_start:  # otherwise the build has just referenced
+            try:
+                reference_bench(bench)
+            except BaseException:
+                bench.close()
+                raise
     else:
         bench = open_bench(backend, config.bench, seed=seed)
         for stage in bench.stages:

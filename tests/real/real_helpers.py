@@ -53,11 +53,14 @@ def emulated_chain() -> EmulatorServer:
 
 
 def real_config(port: str, source: str, *, reference_on_start: bool = False,
-                timeout_s: float = 0.5, calibration: str = "") -> RealConfig:
+                timeout_s: float = 0.5, calibration: str = "",
+                reference_mode: str = "FRF") -> RealConfig:
+    """Pushers 0..2 on addresses 1..3, soft limits 3.5..10.5 and zero_mm 4.0 (controller mm):
+    with the default FRF the reference switch (7.5 mm) lies 3.5 mm past the retract position."""
     return RealConfig(
         ports=(PortConfig(port=port, daisy_chain=True, timeout_s=0.5),),
         pushers=tuple(PusherConfig(port=port, address=a, axis="1", low_mm=3.5, high_mm=10.5,
-                                   zero_mm=4.0) for a in (1, 2, 3)),
+                                   zero_mm=4.0, reference_mode=reference_mode) for a in (1, 2, 3)),
         camera=CameraConfig(source=source, timeout_s=timeout_s),
         calibration=calibration, reference_on_start=reference_on_start,
         reference_timeout_s=20.0, poll_interval_s=0.001)

@@ -1,0 +1,127 @@
+"""Referencing the real bench on emulated C-863 chains: one stage at a time, each retracted
+before the next one moves (never two tips inside the barrier); a reference switch inside the
+barrier is reported; the shipped example references on the retract side; `microbench
+calibrate` references once."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import pytest
+
+from drivers.backends import BenchSettings, open_bench
+from drivers.bench import PushConfig
+from drivers.real import reference_bench
+
+from real_helpers import emulated_chain, real_config, write_video
+
+pytestmark = pytest.mark.timeout(60)
+PUSH = PushConfig(fast_velocity_mm_s=4.0, push_velocity_mm_s=2.0, move_timeout_s=10.0)
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "real_bench.toml"
+ZERO_MM = 4.0  # real_config's zero_mm: the retracted position, in controller (physical) mm
+REFERENCE_COMMANDS = ("FRF", "FNL", "FPL")
+
+
+@pytest.fixture
+def chain():
+    server = emulated_chain()
+    try:
+        yield server
+    finally:
+        server.close()
+
+
+@pytest.fixture
+def video(tmp_path):
+    return str(write_video(tmp_path / "still.avi", [(64.0, 80.0)] * 50))
+
+
+def record_motions(server) -> list:
+    """Every motion the emulated axes start, in order: (controller address, Motion)."""
+    events: list = []
+    for controller in server.controllers:
+        controller.listener = lambda address, _axis, motion: events.append((address, motion))
+    return events
+
+
+def references(server) -> list[list[str]]:
+    return [[line for line in c.received if line.split(" ")[0] in REFERENCE_COMMANDS]
+            for c in server.controllers]
+
+
+def test_each_stage_is_retracted_before_the_next_is_referenced(chain, video, caplog):
+    events = record_motions(chain)
+    bench = open_bench("real", BenchSettings(push=PUSH, real=real_config(chain.port(1), video)))
+    try:
+        with caplog.at_level(logging.WARNING, logger="drivers.real"):
+            reference_bench(bench)
+        assert bench.referenced
+        assert [s.position_mm for s in bench.stages] == pytest.approx([0.0] * 3, abs=1e-3)
+    finally:
+        bench.close()
+    moves = [(address, m) for address, m in events if m.target_mm != m.start_mm]
+    # FRF to the switch at 7.5 mm (3.5 mm into the barrier), then back to 4.0 mm, per stage
+    assert [(a, round(m.target_mm, 3)) for a, m in moves] == [
+        (1, 7.5), (1, ZERO_MM), (2, 7.5), (2, ZERO_MM), (3, 7.5), (3, ZERO_MM)]
+    for (_, retract), (_, next_reference) in zip(moves[1::2], moves[2::2]):
+        assert retract.end_ns <= next_reference.start_ns  # back out before the next one moves
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    for pusher in range(3):
+        message = next(m for m in warnings if m.startswith(f"pusher {pusher} "))
+        assert "(FRF)" in message and "+3.500 mm" in message and 'reference_mode = "FNL"' in message
+
+
+def test_the_retract_side_limit_switch_never_enters_the_barrier(chain, video, caplog):
+    events = record_motions(chain)
+    settings = BenchSettings(push=PUSH, real=real_config(chain.port(1), video, reference_mode="FNL"))
+    bench = open_bench("real", settings)
+    try:
+        with caplog.at_level(logging.WARNING, logger="drivers.real"):
+            reference_bench(bench)
+        assert bench.referenced
+        assert [s.position_mm for s in bench.stages] == pytest.approx([0.0] * 3, abs=1e-3)
+    finally:
+        bench.close()
+    assert max(m.target_mm for _, m in events) <= ZERO_MM + 1e-9
+    assert not [r for r in caplog.records if "referencing" in r.getMessage()]
+    assert references(chain) == [["FNL 1"]] * 3
+
+
+def test_the_example_configuration_references_on_the_retract_side(chain, tmp_path, caplog):
+    from microbench.config import load_config
+    config = load_config(EXAMPLE)
+    assert {p.reference_mode for p in config.real.pushers if not p.reversed} == {"FNL"}
+    assert {p.reference_mode for p in config.real.pushers if p.reversed} <= {"FPL"}
+    video = str(write_video(tmp_path / "v.avi", [(64.0, 64.0)] * 5))
+    real = dataclasses.replace(
+        config.real, calibration="",
+        ports=tuple(dataclasses.replace(p, port=chain.port(1)) for p in config.real.ports),
+        pushers=tuple(dataclasses.replace(p, port=chain.port(1)) for p in config.real.pushers),
+        camera=dataclasses.replace(config.real.camera, source=video, width_px=0, height_px=0, roi=()))
+    events = record_motions(chain)
+    with caplog.at_level(logging.WARNING, logger="drivers.real"):
+        bench = open_bench("real", dataclasses.replace(config.bench, real=real))  # reference_on_start
+    try:
+        assert bench.referenced
+    finally:
+        bench.close()
+    zero = {i + 1: p.zero_mm for i, p in enumerate(config.real.pushers)}
+    assert all(m.target_mm <= zero[address] + 1e-9 for address, m in events)  # no tip ever went in
+    assert not [r for r in caplog.records if "referencing" in r.getMessage()]
+
+
+@pytest.mark.parametrize("on_start", [True, False])
+def test_calibrate_references_each_stage_once(chain, video, on_start):
+    from microbench.calibrate import open_for_calibration
+    from microbench.config import Config
+    config = Config(backend="real", push=PUSH,
+                    real=real_config(chain.port(1), video, reference_on_start=on_start))
+    bench, _ = open_for_calibration(config, "real", 0)
+    try:
+        assert bench.referenced
+    finally:
+        bench.close()
+    assert references(chain) == [["FRF 1"]] * 3
+
