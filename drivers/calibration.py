@@ -127,8 +127,11 @@ def calibrate(bench, guess: BenchGeometry, *, step_mm: float = 0.2, steps: int =
     sideways offset in `offsets` (in units of the contact width: a head-on series and two
     glancing ones, which fix the axis's sideways position). `place(pusher, x_px, y_px)` is
     asked to put the part there when the bench cannot place it itself. Each stage retracts to
-    the push configuration's home after each series; the bench is stopped on any error.
-    Raises `CalibrationError` when a pusher gave too few contacts.
+    the push configuration's home after each series that ends normally. On any error or
+    interrupt (Ctrl-C included) every axis is stopped and nothing more is commanded - no
+    retract, which on a blocked carriage would time out a second time - and the original
+    error propagates; the tip stays where it stopped. Raises `CalibrationError` when a
+    pusher gave too few contacts.
     """
     say = log or (lambda _msg: None)
     estimate = guess
@@ -188,7 +191,9 @@ def _entry_point_mm(estimate: BenchGeometry, pusher: int, margin_mm: float,
 def _probe_pusher(bench, estimate: BenchGeometry, pusher: int, step_mm: float, steps: int,
                   place: PlaceCallback | None, settle_grabs: int, say,
                   offset_mm: float = 0.0) -> list[tuple[float, float, float]]:
-    """One probe series; returns the contact samples (stage mm, x px, y px)."""
+    """One probe series; returns the contact samples (stage mm, x px, y px). The stage
+    retracts to home only when the series ends normally (a lost part ends it normally); on
+    an error the caller (`calibrate`) stops every axis and commands nothing more."""
     stage = bench.stages[pusher]
     cfg = bench.push_config
     low, high = stage.limits_mm
@@ -208,30 +213,28 @@ def _probe_pusher(bench, estimate: BenchGeometry, pusher: int, step_mm: float, s
     approach = max(low, cfg.home_mm, contact - 2 * step_mm)
     samples: list[tuple[float, float, float]] = []
     previous = (loc.x_px, loc.y_px)
-    try:
-        stage.move_to(approach, cfg.fast_velocity_mm_s)
-        stage.wait(cfg.move_timeout_s)
-        for k in range(1, steps + 3):
-            target = contact - step_mm + k * step_mm
-            if target > high:
-                break
-            stage.move_to(target, cfg.push_velocity_mm_s)
-            reached = stage.wait(cfg.move_timeout_s)
-            try:
-                obs = _observe(bench, settle_grabs)
-            except PartNotFound:
-                break
-            here = (obs.location.x_px, obs.location.y_px)
-            if math.dist(here, previous) > 0.5:  # it moved in this step: the tip touches it
-                samples.append((float(reached), here[0], here[1]))
-            elif samples:
-                break  # the part slid off the tip, or the tip bends against the barrier
-            previous = here
-            if len(samples) >= steps:
-                break
-    finally:
-        stage.move_to(cfg.home_mm, cfg.fast_velocity_mm_s)
-        stage.wait(cfg.move_timeout_s)
+    stage.move_to(approach, cfg.fast_velocity_mm_s)
+    stage.wait(cfg.move_timeout_s)
+    for k in range(1, steps + 3):
+        target = contact - step_mm + k * step_mm
+        if target > high:
+            break
+        stage.move_to(target, cfg.push_velocity_mm_s)
+        reached = stage.wait(cfg.move_timeout_s)
+        try:
+            obs = _observe(bench, settle_grabs)
+        except PartNotFound:
+            break
+        here = (obs.location.x_px, obs.location.y_px)
+        if math.dist(here, previous) > 0.5:  # it moved in this step: the tip touches it
+            samples.append((float(reached), here[0], here[1]))
+        elif samples:
+            break  # the part slid off the tip, or the tip bends against the barrier
+        previous = here
+        if len(samples) >= steps:
+            break
+    stage.move_to(cfg.home_mm, cfg.fast_velocity_mm_s)
+    stage.wait(cfg.move_timeout_s)
     say(f"pusher {pusher} (offset {offset_mm:+.3f} mm): {len(samples)} contact steps")
     return samples
 
