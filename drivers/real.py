@@ -33,7 +33,9 @@ Safety (below every learner, in addition to `GenericBench`'s):
   warning.
 - `RealBench.observe` stops every axis on any camera or locator error before it propagates
   (a camera that stops delivering raises `DeviceTimeout` within `real.camera.timeout_s`).
-- `stop()` reaches every axis; each port is also sent its stop-all on close.
+- `stop()` and `close()` halt (HLT) every configured axis, each on its own controller. No
+  stop-all (#24) is sent: it would also stop axes of a multi-axis controller that no pusher
+  uses (and that this bench therefore never moves), and leave error 10 on every controller.
 """
 
 from __future__ import annotations

@@ -214,11 +214,20 @@ def emulate():
 @emulate.command("pi")
 @click.option("--axes", type=click.IntRange(1, 16), default=3, show_default=True)
 @click.option("--daisy-chain", is_flag=True, help="N single-axis C-863 controllers on one line.")
-@click.option("--time-scale", type=float, default=1.0, show_default=True, help="Virtual seconds per wall second.")
+@click.option("--time-scale", type=click.FloatRange(0, 1e6, min_open=True), default=1.0, show_default=True,
+              callback=lambda _ctx, _param, v: _not_nan(v),
+              help="Virtual seconds per wall second (positive).")
 def emulate_pi(axes, daisy_chain, time_scale):
     """Emulate PI GCS controllers; prints the device path of each, serves until Ctrl-C."""
     from drivers.pi.emulator import run_emulator
     run_emulator(axes=axes, daisy_chain=daisy_chain, time_scale=time_scale)
+
+
+def _not_nan(value: float) -> float:
+    """Click's FloatRange lets nan through; a clock cannot run at nan times wall time."""
+    if value != value:
+        raise click.BadParameter("nan is not a positive number")
+    return value
 
 
 @main.command()

@@ -848,6 +848,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not 1 <= args.axes <= 16:
         parser.error("--axes must be 1..16")
+    if not (math.isfinite(args.time_scale) and args.time_scale > 0):
+        parser.error("--time-scale must be a positive number (emulated seconds per wall second)")
     return run_emulator(args.axes, args.daisy_chain, time_scale=args.time_scale)
 
 

@@ -174,3 +174,18 @@ def test_python_dash_m_entry_point_stops_on_sigterm():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.parametrize("scale", ["0", "-1", "nan", "inf"])
+def test_a_time_scale_that_is_not_positive_is_refused_with_exit_2(scale, capsys):
+    from click.testing import CliRunner
+
+    from drivers.pi.emulator import main as emulator_main
+    from microbench.cli import main
+
+    result = CliRunner().invoke(main, ["emulate", "pi", "--time-scale", scale])
+    assert result.exit_code == 2 and "Invalid value for '--time-scale'" in result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit)
+    with pytest.raises(SystemExit) as info:
+        emulator_main(["--time-scale", scale])
+    assert info.value.code == 2 and "--time-scale must be a positive number" in capsys.readouterr().err

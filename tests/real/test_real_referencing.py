@@ -1,7 +1,7 @@
 """Referencing the real bench on emulated C-863 chains: one stage at a time, each retracted
 before the next one moves (never two tips inside the barrier); a reference switch inside the
 barrier is reported; the shipped example references on the retract side; `microbench
-calibrate` references once."""
+calibrate` references once; closing halts the configured axes only."""
 
 from __future__ import annotations
 
@@ -125,3 +125,11 @@ def test_calibrate_references_each_stage_once(chain, video, on_start):
         bench.close()
     assert references(chain) == [["FRF 1"]] * 3
 
+
+def test_close_halts_each_configured_axis_and_sends_no_stop_all(chain, video):
+    bench = open_bench("real", BenchSettings(push=PUSH, real=real_config(chain.port(1), video)))
+    marks = [len(c.received) for c in chain.controllers]
+    bench.close()
+    for controller, mark in zip(chain.controllers, marks):
+        sent = controller.received[mark:]
+        assert "HLT 1" in sent and set(sent) <= {"HLT 1", "ERR?"}, sent
