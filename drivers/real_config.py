@@ -169,7 +169,8 @@ class RealConfig:
         default_factory=tuple, metadata={"doc": "serial ports ([[real.ports]] tables)"})
     pushers: tuple[PusherConfig, ...] = field(
         default_factory=tuple, metadata={"doc": "the stages of pushers 0, 1, 2 ([[real.pushers]] tables)"})
-    camera: CameraConfig = field(default_factory=CameraConfig, metadata={"doc": "[real.camera] table"})
+    camera: CameraConfig = field(default_factory=CameraConfig,
+                                 metadata={"doc": "[real.camera] table", "allowed": "a [real.camera] table"})
     calibration: str = setting(
         "", doc="calibration file from `microbench calibrate` (relative to the working directory); "
                 "empty: the [geometry] design, uncalibrated")

@@ -32,18 +32,32 @@ def setting(default: Any, low: float | None = None, high: float | None = None, d
     return dataclasses.field(default=default, metadata=meta)
 
 
-def allowed_text(f: dataclasses.Field) -> str:
+def allowed_text(f: dataclasses.Field, key: str = "") -> str:
+    """What field `f` (at `key` in the TOML file, e.g. `real.ports`) accepts, in words: its
+    choices, its range ("a whole number in [0, 10]" for an int), or its kind."""
     meta = f.metadata
+    if meta.get("allowed"):
+        return meta["allowed"]
     if meta.get("choices"):
         return "one of " + ", ".join(repr(c) for c in meta["choices"])
+    kind = (f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type)))
+    kind = kind.removesuffix(" | None")
+    many = kind.startswith("tuple[")
+    element = kind[len("tuple["):].split(",")[0].strip(" ]") if many else kind
+    noun = {"int": "whole number", "float": "number"}.get(element, "number")
+    if many:
+        noun = f"list of {noun}s" if element in ("int", "float") else noun
     low, high = meta.get("low"), meta.get("high")
     if low is not None and high is not None:
-        return f"a number in [{low:g}, {high:g}]"
+        return f"a {noun} in [{low:g}, {high:g}]"
     if low is not None:
-        return f"a number >= {low:g}"
+        return f"a {noun} >= {low:g}"
     if high is not None:
-        return f"a number <= {high:g}"
-    return "a value of type " + str(f.type)
+        return f"a {noun} <= {high:g}"
+    if many and element not in ("int", "float", "str"):
+        return f"an array of tables ([[{key}]])" if key else "an array of tables ([[...]])"
+    return {"bool": "true or false", "str": "a string", "int": "a whole number",
+            "float": "a number"}.get(kind, f"a value of type {kind}")
 
 
 def _in_range(value: Any, low: float | None, high: float | None) -> bool:

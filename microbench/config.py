@@ -5,6 +5,11 @@ of the wrong kind and values outside their range fail on load with a `ConfigErro
 the file, the key, the value and what is allowed. An absent key keeps its default, and the
 defaults reproduce the paper's setting. `microbench config` prints them all; the
 learner keys left unset keep each learner's own defaults.
+
+Checks across keys run on load too (`check_config`): the backend and learner names are known
+ones, the learner's parameters are in its own ranges, the short push is shorter than the
+long one, the long push fits the stage travel from the farthest contact point, and the goal
+pixel is a state.
 """
 
 from __future__ import annotations
@@ -29,6 +34,10 @@ from .task import TaskConfig
 
 class ConfigError(ValueError):
     """The configuration file cannot be used; the message says where and why."""
+
+
+#: Generic `[learner]` keys -> the learner parameter of the same name, where the learner has it.
+LEARNER_PARAM_KEYS = ("gamma", "epsilon", "alpha", "memory", "planning_steps", "q0")
 
 
 @dataclass(frozen=True)
@@ -112,7 +121,11 @@ def _coerce(value: Any, f: dataclasses.Field, key: str, where: str) -> Any:
     """Check a TOML value against the field's declared type (annotations are strings here)."""
     kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
     kind = kind.removesuffix(" | None")
-    bad = ConfigError(f"{where}: {key} = {value!r} is not allowed; expected {allowed_text(f)}")
+    allowed = allowed_text(f, key)
+    if key == "learner.name":
+        from learners import LEARNERS
+        allowed = "a learner name, one of " + ", ".join(LEARNERS)
+    bad = ConfigError(f"{where}: {key} = {value!r} is not allowed; expected {allowed}")
     if kind.startswith("tuple"):
         if not isinstance(value, list):
             raise bad
@@ -171,8 +184,93 @@ def config_from_dict(data: dict, where: str = "<config>") -> Config:
             raise ConfigError(f"{where}: unknown key '{key}'; known: backend, seed, "
                               + ", ".join(f"[{s}]" for s in _SECTIONS))
     config = Config(**kwargs)
-    _check_goal(config, where)
+    check_config(config, where)
     return config
+
+
+def check_config(config: Config, where: str) -> None:
+    """The checks across keys (module docstring); `ConfigError` naming `where` and the keys."""
+    _check_backend(config, where)
+    _check_learner(config, where)
+    _check_push(config, where)
+    _check_goal(config, where)
+
+
+def _check_backend(config: Config, where: str) -> None:
+    import replay.backend  # noqa: F401 - registers the replay backend
+    from drivers.backends import backend_names, parse_spec
+    name, _ = parse_spec(config.backend)
+    known = backend_names()
+    if name not in known:
+        raise ConfigError(f"{where}: backend = {config.backend!r} is not a known backend; "
+                          f"expected one of {', '.join(sorted(known))} (replay:PATH.mcap)")
+
+
+def _check_learner(config: Config, where: str) -> None:
+    """learner.name is a learner, and the keys it takes are within its own ranges."""
+    from learners import LEARNERS
+    name = config.learner.name
+    if name not in LEARNERS:
+        raise ConfigError(f"{where}: learner.name = {name!r} is not a learner; expected one of "
+                          f"{', '.join(LEARNERS)} (see `microbench learners`)")
+    specs = LEARNERS[name].param_specs()
+    for key in LEARNER_PARAM_KEYS:
+        value = getattr(config.learner, key)
+        if key not in specs or value is None or (key == "memory" and value == 0):
+            continue
+        if key == "q0" and name == "stmq-goal":  # its q0 comes from the goal (learn.py)
+            continue
+        try:
+            specs[key].check(value)
+        except ValueError:
+            raise ConfigError(f"{where}: learner.{key} = {value!r} is not allowed for learner "
+                              f"{name!r}; expected {specs[key].allowed}") from None
+
+
+def max_contact_mm(geometry: GeometryConfig) -> float:
+    """The farthest stage position at which a pusher of `geometry`'s design first touches the
+    part, wherever its centre lies inside the barrier, plus one pixel for the locator's error.
+
+    The farthest contact of a pusher lies where the part touches the barrier (moving the part
+    along the pusher's axis, or away from it, only moves the contact farther), so the rim of the
+    disc the part's centre can reach is sampled every 0.05 degrees."""
+    import math
+
+    import numpy as np
+
+    from drivers.geometry import BenchGeometry
+    g = BenchGeometry.from_design(geometry)
+    r = g.centroid_radius_mm
+    angles = np.linspace(0.0, 2.0 * math.pi, 7200, endpoint=False)
+    xs, ys = r * np.cos(angles), r * np.sin(angles)
+    width = g.contact_width_mm
+    farthest = 0.0
+    for axis in g.pushers:
+        hx, hy = g.px_to_mm(*axis.home_px)
+        ux, uy = axis.direction
+        along = (xs - hx) * ux + (ys - hy) * uy
+        perp = np.abs((xs - hx) * uy - (ys - hy) * ux)
+        hit = (perp < width) & (along > 0.0)
+        if hit.any():
+            contact = along[hit] - np.sqrt(width * width - perp[hit] ** 2)
+            farthest = max(farthest, float(contact.max()))
+    return farthest + 1.0 / geometry.px_per_mm
+
+
+def _check_push(config: Config, where: str) -> None:
+    """The short push is shorter than the long one, and the long one fits the travel."""
+    push, geometry = config.push, config.geometry
+    if push.short_push_mm >= push.long_push_mm:
+        raise ConfigError(f"{where}: push.short_push_mm = {push.short_push_mm:g} is not shorter "
+                          f"than push.long_push_mm = {push.long_push_mm:g}; make the short push "
+                          "the shorter one")
+    room = geometry.travel_mm - max_contact_mm(geometry)
+    if push.long_push_mm > room:
+        raise ConfigError(
+            f"{where}: push.long_push_mm = {push.long_push_mm:g} is too long for "
+            f"geometry.travel_mm = {geometry.travel_mm:g} (at most {max(room, 0.0):.2f}: the "
+            "farthest contact point of this geometry leaves that much travel); shorten the push "
+            "or give the stages more travel")
 
 
 def _check_goal(config: Config, where: str) -> None:
@@ -192,9 +290,12 @@ def load_config(path: str | Path | None) -> Config:
         return Config()
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a byte-order mark is not TOML
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the configuration ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
+                          f"{exc.start}); save the configuration as UTF-8") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -230,9 +331,10 @@ def config_docs(config: Config) -> str:
             doc = f.metadata.get("doc", "")
             value = getattr(obj, f.name)
             if value is None:
-                lines.append(f"# {f.name} = (unset)   # {doc}; {allowed_text(f)}")
+                lines.append(f"# {f.name} = (unset)   # {doc}; {allowed_text(f, f'{section}.{f.name}')}")
             else:
-                lines.append(f"{f.name} = {toml_value(value)}   # {doc}; {allowed_text(f)}")
+                lines.append(f"{f.name} = {toml_value(value)}   # {doc}; "
+                             f"{allowed_text(f, f'{section}.{f.name}')}")
     return "\n".join(lines) + "\n"
 
 
