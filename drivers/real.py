@@ -37,7 +37,7 @@ import time
 
 from .bench import GenericBench
 from .calibration import CalibrationError, load_calibration
-from .errors import BackendError
+from .errors import BackendError, DeviceConnectionError
 from .geometry import BenchGeometry
 from .locator import PartLocator
 from .opencv_camera import OpenCVCamera
@@ -152,7 +152,22 @@ def bench_geometry(settings, calibration: str | None) -> BenchGeometry:
 
 
 def open_stage(cfg: RealConfig, pusher: int, p: PusherConfig, settings) -> BenchStage:
+    """Pusher `pusher`'s stage; a port that does not open raises `DeviceConnectionError`
+    naming the configuration's key (`real.ports`), not a command-line option."""
     port = next(q for q in cfg.ports if q.port == p.port)
+    try:
+        return _open_stage(cfg, pusher, p, port, settings)
+    except DeviceConnectionError as exc:
+        if not isinstance(exc.__cause__, (OSError, ValueError)):  # opened, then failed
+            raise
+        index = next(i for i, q in enumerate(cfg.ports) if q.port == p.port)
+        raise DeviceConnectionError(
+            f"pusher {pusher}: cannot open real.ports[{index}].port {p.port!r} at {port.baud} "
+            f"baud ({exc.__cause__}); check the cable and the port in [[real.ports]] "
+            "(`microbench devices` lists the ports)") from exc.__cause__
+
+
+def _open_stage(cfg: RealConfig, pusher: int, p: PusherConfig, port, settings) -> BenchStage:
     inner = PIStage.open(
         p.port, axis=p.axis, target=p.address or None, baud=port.baud, timeout_s=port.timeout_s,
         daisy_chain=port.daisy_chain, name=f"pusher {pusher} ({p.port}"

@@ -18,6 +18,10 @@ import sys
 
 import click
 
+from .exits import device_fail
+from .exits import fail as _fail
+from .outputs import OutputPathError, check_output_file, write_error_text
+
 
 def open_for_calibration(config, backend: str, seed: int):
     """The bench to calibrate, its stages referenced, and the design geometry as the guess."""
@@ -57,12 +61,13 @@ def calibrate(config_path, backend, out, seed, step_mm, steps, passes, no_prompt
     """Calibrate the bench from probe pushes and write the file the real backend loads."""
     from drivers.calibration import calibrate as run_calibration
     from drivers.calibration import save_calibration
-    from drivers.errors import DeviceError
+    from drivers.errors import BackendError, DeviceError
 
     from .config import ConfigError, load_config
     try:
         config = load_config(config_path)
-    except ConfigError as exc:
+        check_output_file(out, "--out")
+    except (ConfigError, OutputPathError) as exc:
         _fail(str(exc))
     backend = backend or config.backend
     seed = config.seed if seed is None else seed
@@ -75,16 +80,23 @@ def calibrate(config_path, backend, out, seed, step_mm, steps, passes, no_prompt
     interactive = not no_prompt and sys.stdin.isatty()
     try:
         bench, guess = open_for_calibration(config, backend, seed)
-    except (DeviceError, ValueError) as exc:
+    except BackendError as exc:  # the configuration does not fit the devices
+        _fail(str(exc))
+    except DeviceError as exc:
+        device_fail(exc, "every axis was stopped")
+    except ValueError as exc:
         _fail(str(exc))
     try:
         result = run_calibration(bench, guess, step_mm=step_mm, steps=steps, passes=passes,
                                  place=place if interactive else None, log=say)
     except DeviceError as exc:
-        _fail(f"{exc} (every axis was stopped)")
+        device_fail(exc, "every axis was stopped")
     finally:
         bench.close()
-    path = save_calibration(out, result, extra={"backend": backend})
+    try:
+        path = save_calibration(out, result, extra={"backend": backend})
+    except OSError as exc:
+        _fail(write_error_text(out, exc))
     residuals = result.residuals
     if as_json:
         click.echo(json.dumps({"out": str(path), "backend": backend, "px_per_mm": result.geometry.px_per_mm,
@@ -98,8 +110,3 @@ def calibrate(config_path, backend, out, seed, step_mm, steps, passes, no_prompt
                    f"direction ({p.direction[0]:+.4f}, {p.direction[1]:+.4f}), {p.contact_points} contacts, "
                    f"rms {p.contact_rms_px:.3f} px")
     click.echo(f"written to {path}; set real.calibration = \"{path}\" in the configuration")
-
-
-def _fail(message: str) -> None:
-    click.echo(f"error: {message}", err=True)
-    sys.exit(2)

@@ -14,13 +14,15 @@ of standard output is one JSON object: `frames`, `located`, `fps`, `dropped`, `w
 from __future__ import annotations
 
 import json
-import sys
 import time
-from pathlib import Path
 
 import click
 
 from drivers.errors import DeviceConnectionError, DeviceError, PartNotFound
+
+from .exits import device_fail
+from .exits import fail as _fail
+from .outputs import OutputPathError, check_image_file
 
 
 @click.command("camera")
@@ -35,7 +37,6 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
     """Grab frames from a camera, video, image sequence or URL and locate the part in each."""
     import dataclasses
 
-    from drivers.geometry import BenchGeometry
     from drivers.locator import PartLocator
     from drivers.opencv_camera import OpenCVCamera
 
@@ -49,10 +50,12 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
         if not timeout_s > 0:
             _fail("--timeout-s must be positive")
         cam_cfg = dataclasses.replace(cam_cfg, timeout_s=timeout_s)
-    geometry = BenchGeometry.from_design(config.geometry)
-    if config.real.calibration and Path(config.real.calibration).exists():
-        from drivers.calibration import load_calibration
-        geometry = load_calibration(config.real.calibration)
+    if snapshot:
+        try:
+            check_image_file(snapshot, "--snapshot")
+        except OutputPathError as exc:
+            _fail(str(exc))
+    geometry = _geometry(config)
     try:
         cam = OpenCVCamera(source, **cam_cfg.camera_kwargs())
     except (DeviceError, ValueError) as exc:
@@ -70,7 +73,7 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
                 ended = str(exc)
                 break
             except DeviceError as exc:
-                _fail(str(exc))
+                device_fail(exc)
             last = frame
             try:
                 loc = locator.locate(frame)
@@ -91,8 +94,12 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
         _fail(ended or "no frame grabbed")
     if snapshot and last is not None:
         import cv2
-        if not cv2.imwrite(str(snapshot), last.image):
-            _fail(f"could not write {snapshot}")
+        try:
+            written = cv2.imwrite(str(snapshot), last.image)
+        except cv2.error as exc:
+            _fail(f"{snapshot}: {exc.err}; give a .png file name")
+        if not written:
+            _fail(f"could not write {snapshot}; choose a writable folder")
     located = sum(p is not None for p in positions)
     fps = grabbed / elapsed if elapsed > 0 else None
     out = {"source": str(source), "frames": grabbed, "located": located,
@@ -111,6 +118,21 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
         click.echo(f"the source ignored: {', '.join(cam.unsupported)}")
 
 
-def _fail(message: str) -> None:
-    click.echo(f"error: {message}", err=True)
-    sys.exit(2)
+def _geometry(config):
+    """The calibrated geometry of `real.calibration`, or the `[geometry]` design when none is
+    configured or the file is missing (with a warning: the camera is checked before calibrating);
+    an unreadable file exits 2 naming it."""
+    from pathlib import Path
+
+    from drivers.calibration import CalibrationError, load_calibration
+    from drivers.geometry import BenchGeometry
+    if not config.real.calibration:
+        return BenchGeometry.from_design(config.geometry)
+    if not Path(config.real.calibration).exists():
+        click.echo(f"warning: real.calibration {config.real.calibration} does not exist; the part's "
+                   "size comes from the [geometry] design", err=True)
+        return BenchGeometry.from_design(config.geometry)
+    try:
+        return load_calibration(config.real.calibration)
+    except CalibrationError as exc:
+        _fail(f"real.calibration: {exc}")

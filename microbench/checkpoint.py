@@ -8,7 +8,9 @@ Layout (every entry a plain numpy array):
 - `last_frame`: the pixels of the last frame the bench saw (the next push aims at it).
 
 A write goes to a temporary file in the same folder, is flushed and fsync'ed, then renamed
-over the old checkpoint, so a checkpoint on disk is always a whole one.
+over the old checkpoint, so a checkpoint on disk is always a whole one. Its mode is that of any
+new file (0666 less the umask), not the temporary file's 0600, so whoever may read the
+recording beside it may resume the session.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import numpy as np
 
 FORMAT = "microbench-checkpoint"
 FORMAT_VERSION = 1
+_ZIP_MAGIC = b"PK\x03\x04"
 
 
 class CheckpointError(ValueError):
@@ -52,11 +55,17 @@ class Checkpoint:
 
     @classmethod
     def from_bytes(cls, data: bytes, where: str = "<bytes>") -> "Checkpoint":
+        if not data.startswith(_ZIP_MAGIC):
+            raise CheckpointError(f"{where}: not an .npz checkpoint (a microbench checkpoint is "
+                                  "the .npz file `learn` writes, e.g. run.ckpt.npz); check the path")
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as npz:
                 arrays = {k: npz[k] for k in npz.files}
         except Exception as exc:  # noqa: BLE001 - any decoding failure means a bad file
-            raise CheckpointError(f"{where}: not a readable checkpoint ({exc}); use the last good "
+            # numpy's own text for object arrays suggests unpickling: never name it here.
+            why = ("it holds Python objects, which are never unpickled" if "pickle" in str(exc)
+                   else f"{type(exc).__name__}: {exc}")
+            raise CheckpointError(f"{where}: not a readable checkpoint ({why}); use the last good "
                                   "checkpoint or start a new session") from None
         if str(arrays.get("format", "")) != FORMAT:
             raise CheckpointError(f"{where}: not a microbench checkpoint (no '{FORMAT}' marker)")
@@ -90,11 +99,19 @@ def _plain(value: np.ndarray):
     return value
 
 
+def _umask() -> int:
+    """The process's umask (read by setting it and putting it back at once)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_atomically(path: Path, data: bytes) -> None:
     """Write `data` to `path` so that `path` holds either the old or the new content."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

@@ -1,5 +1,6 @@
 """The `microbench` command line. Each command's help says what it does; with `--json` the
-last line of standard output is one JSON object (progress goes to standard error)."""
+last line of standard output is one JSON object (progress goes to standard error). Exit
+statuses and error lines: `microbench.exits`."""
 
 from __future__ import annotations
 
@@ -9,25 +10,18 @@ from pathlib import Path
 
 import click
 
-from .config import ConfigError, config_docs, load_config
 from .calibrate import calibrate
 from .camera_cmd import camera
+from .config import config_docs
 from .devices_cmd import devices
+from .exits import checked as _checked
+from .exits import config_or_fail as _load
+from .exits import device_fail, plain_warnings
+from .exits import fail as _fail
+from .learn_cmd import learn
+from .outputs import check_image_file, check_output_dir, check_output_file, write_error_text
 from .replay_cmd import replay
-from .view_cmd import rerun_options, rerun_sinks, view
-
-
-def _fail(message: str) -> None:
-    click.echo(f"error: {message}", err=True)
-    sys.exit(2)
-
-
-def _load(config_path: str | None, **overrides):
-    try:
-        config = load_config(config_path)
-        return config.replace(**overrides)
-    except (ConfigError, ValueError) as exc:
-        _fail(str(exc))
+from .view_cmd import view
 
 
 def _progress_bar(total: int, unit: str, quiet: bool):
@@ -40,6 +34,7 @@ def _progress_bar(total: int, unit: str, quiet: bool):
 @click.version_option(package_name="microbench")
 def main() -> None:
     """Reinforcement learning on a micropositioning push bench (real, sim, hil, replay)."""
+    plain_warnings()
 
 
 @main.command()
@@ -50,10 +45,14 @@ def main() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def sim(config_path, pushes, seed, snapshot, as_json):
     """Random pushes on the simulated bench: throughput, misses, states visited."""
+    from drivers.errors import DeviceError
+
     from .random_pushes import run_random_pushes
     config = _load(config_path, seed=seed)
     if config.backend != "sim":
         config = config.replace(backend="sim")
+    if snapshot:
+        _checked(check_image_file, snapshot, "--snapshot")
     bar = _progress_bar(pushes, "push", quiet=as_json)
     done = [0]
 
@@ -63,6 +62,9 @@ def sim(config_path, pushes, seed, snapshot, as_json):
 
     try:
         result = run_random_pushes(config, pushes, progress=progress)
+    except DeviceError as exc:
+        bar.close()
+        device_fail(exc)
     finally:
         bar.close()
     if snapshot:
@@ -90,65 +92,12 @@ def _write_snapshot(path: Path, config, observation) -> None:
     task = PushTask(geometry, config.task)
     picture = draw_overlay(observation.frame.image, geometry, observation.location, task.goal_px,
                            config.geometry.travel_mm)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), picture):
-        _fail(f"could not write the snapshot to {path} (is the folder writable, the name .png?)")
-
-
-@main.command()
-@click.option("--config", "config_path", type=click.Path(dir_okay=False), help="TOML configuration file.")
-@click.option("--backend", help="sim (default), hil, real, replay:PATH.")
-@click.option("--learner", help="Learner name (see `microbench learners`).")
-@click.option("--episodes", type=click.IntRange(1), help="Episodes to learn (default 50).")
-@click.option("--seed", type=click.IntRange(0), help="Seed of the world, the learner and the resets.")
-@click.option("--epsilon", type=float, help="Exploration rate (default: the learner's own, 0.1 for the paper's learners).")
-@click.option("--gamma", type=float, help="Discount factor (default 0.9).")
-@click.option("--alpha", type=float, help="Learning rate of Q-learning and Dyna-Q.")
-@click.option("--memory", type=click.IntRange(1), help="STM-Q memory size M_max.")
-@click.option("--long-push-mm", type=float, help="Long push length (default 1 mm).")
-@click.option("--short-push-mm", type=float, help="Short push length (default 0.05 mm, one pixel).")
-@click.option("--record", type=click.Path(dir_okay=False), help="Record the session to this MCAP file.")
-@click.option("--checkpoint", type=click.Path(dir_okay=False), help="Write checkpoints to this .npz file.")
-@click.option("--resume", type=click.Path(exists=True, dir_okay=False), help="Continue a session from its checkpoint.")
-@rerun_options
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
-def learn(config_path, backend, learner, episodes, seed, epsilon, gamma, alpha, memory,
-          long_push_mm, short_push_mm, record, checkpoint, resume, rerun, rerun_bind, as_json):
-    """Learn to bring the part to the goal pixel (the main job; simulated bench by default)."""
-    from drivers.errors import BackendError
-
-    from .checkpoint import CheckpointError
-    from .learn import learn as run_learn
-    config = _load(config_path, backend=backend, learner_name=learner, session_episodes=episodes,
-                   seed=seed, learner_epsilon=epsilon, learner_gamma=gamma, learner_alpha=alpha,
-                   learner_memory=memory, push_long_push_mm=long_push_mm,
-                   push_short_push_mm=short_push_mm)
-    if resume is None and checkpoint is None and record is not None:
-        checkpoint = str(Path(record).with_suffix(".ckpt.npz"))
     try:
-        outcome = run_learn(config, record=record, checkpoint=checkpoint, resume=resume,
-                            progress=not as_json, extra_sinks=rerun_sinks(rerun, rerun_bind))
-    except (CheckpointError, ConfigError, ValueError, FileExistsError, BackendError) as exc:
-        _fail(str(exc))
-    out = outcome.to_json()
-    steps = out["steps_per_episode"]
-    if out["interrupted"]:
-        click.echo(f"interrupted after {out['steps']} steps; every axis stopped. Resume with:\n"
-                   f"  microbench learn --resume {outcome.checkpoint}", err=True)
-    if as_json:
-        click.echo(json.dumps(out))
-        return
-    if steps:
-        tail = steps[-10:]
-        click.echo(f"{out['learner']} on {out['backend']} ({out['n_states']} states), seed {out['seed']}: "
-                   f"{len(steps)} episodes, {out['steps']} pushes, {out['steps_per_s']} pushes/s")
-        click.echo(f"  first episode {steps[0]} steps; mean of the last {len(tail)}: "
-                   f"{sum(tail) / len(tail):.1f} steps")
-    click.echo(f"  final Q sha256 {out['q_sha256']}")
-    if out["recording"]:
-        click.echo(f"  recording {out['recording']} (see `microbench info {out['recording']}`)")
-    if outcome.checkpoint:
-        click.echo(f"  checkpoint {outcome.checkpoint}")
+        written = cv2.imwrite(str(path), picture)
+    except cv2.error as exc:
+        _fail(f"{path}: {exc.err}; give a .png file name")
+    if not written:
+        _fail(f"could not write the snapshot to {path} (is the folder writable, the name .png?)")
 
 
 @main.command()
@@ -174,15 +123,35 @@ def info(paths, as_json):
 @main.command()
 @click.argument("src", type=click.Path(exists=True, dir_okay=False))
 @click.option("-o", "--out", "dst", required=True, type=click.Path(dir_okay=False), help="Repaired file.")
-def recover(src, dst):
+@click.option("-f", "--force", is_flag=True, help="Replace OUT if it exists.")
+def recover(src, dst, force):
     """Rewrite a truncated recording (a crash) into a valid, indexed one with every complete step."""
     from replay import RecordingError
     from replay import recover as do_recover
+    if Path(src).resolve() == Path(dst).resolve():
+        _fail(f"-o {dst} is the recording itself; write the repaired file elsewhere "
+              "(e.g. -o fixed.mcap)")
+    if Path(dst).exists() and not force:
+        _fail(f"{dst} exists; pass -f to replace it, or give another -o")
+    _checked(check_output_file, dst, "-o")
     try:
-        report = do_recover(src, dst)
-    except RecordingError as exc:
+        report = do_recover(src, dst, overwrite=force)
+    except (RecordingError, ValueError, FileExistsError) as exc:
         _fail(str(exc))
-    click.echo(str(report))
+    except OSError as exc:
+        _fail(write_error_text(dst, exc))
+    click.echo(_recovery_text(report))
+
+
+def _recovery_text(report) -> str:
+    """'kept 81 steps (84 frames, 2 episodes), dropped 0; cut at offset 149538: <why>'."""
+    from replay import schema as S
+    kept = report.kept
+    text = (f"{report.dst}: kept {report.steps_kept} steps ({kept.get(S.TOPIC_FRAME, 0)} frames, "
+            f"{kept.get(S.TOPIC_EPISODE, 0)} episodes), dropped {report.steps_dropped}")
+    if report.ended == "complete":
+        return text + f"; {report.src} ended properly"
+    return text + f"; {report.src} {report.ended} at offset {report.offset}: {report.reason}"
 
 
 @main.command()
@@ -221,30 +190,76 @@ def emulate_pi(axes, daisy_chain, time_scale):
     run_emulator(axes=axes, daisy_chain=daisy_chain, time_scale=time_scale)
 
 
+def _check_dask(ctx, param, value):
+    """A Dask scheduler address: SCHEME://HOST:PORT with a scheme the client speaks."""
+    if value is None:
+        return None
+    from .experiments.executor import DASK_SCHEMES
+    scheme, sep, rest = value.partition("://")
+    host, colon, port = rest.rpartition(":")
+    if not sep or scheme not in DASK_SCHEMES or not colon or not host or not port.isdigit():
+        raise click.BadParameter(f"{value!r} is not a scheduler address; give "
+                                 f"{'|'.join(DASK_SCHEMES)}://HOST:PORT, e.g. tcp://127.0.0.1:8786",
+                                 ctx=ctx, param=param)
+    return value
+
+
+def _check_experiment_options(ctx, name: str, world: str) -> None:
+    """Options the efficiency experiment does not take: a mistake for `efficiency`, a warning
+    for `all` (where the other experiments take them)."""
+    from click.core import ParameterSource
+    unused = [opt for opt, given in (
+        ("--world model", world == "model"),
+        ("--episodes", ctx.get_parameter_source("episodes") == ParameterSource.COMMANDLINE),
+        ("--model-samples", ctx.get_parameter_source("model_samples") == ParameterSource.COMMANDLINE),
+    ) if given]
+    if not unused:
+        return
+    text = (f"{', '.join(unused)} {'does' if len(unused) == 1 else 'do'} not apply to efficiency "
+            "(it learns on the simulator until each policy is near-optimal)")
+    if name == "efficiency":
+        _fail(f"{text}; drop {'it' if len(unused) == 1 else 'them'}")
+    click.echo(f"warning: {text}; efficiency runs without", err=True)
+
+
 @main.command()
 @click.argument("name", type=click.Choice(["epsilon", "push-length", "memory", "compare", "value-map", "efficiency", "all"]))
 @click.option("--runs", type=click.IntRange(1), default=20, show_default=True, help="Learnings per setting.")
-@click.option("--episodes", type=click.IntRange(1), default=50, show_default=True)
+@click.option("--episodes", type=click.IntRange(1), default=50, show_default=True,
+              help="Episodes of each learning (not for efficiency).")
 @click.option("--out", type=click.Path(file_okay=False), default="out", show_default=True,
               help="Folder for the CSV, the plots and report.md.")
 @click.option("--workers", type=click.IntRange(1), default=None, help="Local worker processes (default: the cores).")
-@click.option("--dask", "dask_address", help="Run on an existing Dask cluster, e.g. tcp://127.0.0.1:8786.")
+@click.option("--dask", "dask_address", callback=_check_dask,
+              help="Run on an existing Dask cluster, e.g. tcp://127.0.0.1:8786.")
 @click.option("--world", type=click.Choice(["sim", "model"]), default="sim", show_default=True,
               help="Learn on the simulator, or on its dense empirical model (built once into OUT, "
                    "then pushes cost microseconds; not for efficiency).")
 @click.option("--model-samples", type=click.IntRange(1), default=16, show_default=True,
               help="Tries of every action from every state for --world model.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
-def experiment(name, runs, episodes, out, workers, dask_address, world, model_samples, as_json):
+@click.pass_context
+def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, model_samples, as_json):
     """The paper's experiments: CSV data, a PNG plot and a section of OUT/report.md each."""
     from .experiments import EXPERIMENTS, make_executor, run_experiment
+    from .experiments.executor import ExecutorError
+    if name in ("efficiency", "all"):
+        _check_experiment_options(ctx, name, world)
+    _checked(check_output_dir, out, "--out")
     names = [*EXPERIMENTS, "efficiency"] if name == "all" else [name]
     summaries = []
-    with make_executor(workers=workers, dask=dask_address) as executor:
+    try:
+        executor = make_executor(workers=workers, dask=dask_address)
+    except ExecutorError as exc:
+        _fail(str(exc))
+    with executor:
         for each in names:
-            summary = run_experiment(each, runs=runs, episodes=episodes, out=out,
-                                     executor=executor, progress=not as_json, world=world,
-                                     model_samples=model_samples)
+            try:
+                summary = run_experiment(each, runs=runs, episodes=episodes, out=out,
+                                         executor=executor, progress=not as_json, world=world,
+                                         model_samples=model_samples)
+            except OSError as exc:
+                _fail(write_error_text(out, exc))
             summaries.append(summary)
             if not as_json:
                 where = f" ({summary['world']})" if "world" in summary else ""
@@ -265,6 +280,7 @@ def config_cmd(config_path):
     click.echo(config_docs(_load(config_path)), nl=False)
 
 
+main.add_command(learn)
 main.add_command(view)
 main.add_command(calibrate)
 main.add_command(camera)

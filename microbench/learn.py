@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import signal
 import uuid
 from dataclasses import dataclass
 
@@ -12,13 +13,23 @@ from drivers.backends import open_bench
 from learners import LEARNERS, distance_initial_values, make_learner
 
 from .checkpoint import Checkpoint
+from .config import LEARNER_PARAM_KEYS as _PARAM_KEYS
 from .config import Config, config_from_dict, config_to_toml
+from .events import SessionStarted
 from .session import Session, SessionResult
+from .session_files import (SessionFileError, check_new_session, check_resume_checkpoint,
+                            check_resumed_recording)
 from .sinks import ProgressSink, RecorderSink
 from .task import PushTask
 
-# Generic configuration keys -> the learner parameter they set, where the learner has it.
-_PARAM_KEYS = ("gamma", "epsilon", "alpha", "memory", "planning_steps", "q0")
+
+class LearnError(ValueError):
+    """A learning request that cannot run as asked; the message names the file or option
+    and says what to do."""
+
+
+class SessionComplete(LearnError):
+    """`--resume` of a session that has done all its episodes."""
 
 
 def learner_params(config: Config, task: PushTask) -> dict:
@@ -64,6 +75,7 @@ class LearnOutcome:
     recording: str | None
     checkpoint: str | None
     session_id: str
+    signal: int | None = None  # the signal that interrupted the session, if one did
 
     def to_json(self) -> dict:
         r = self.result
@@ -77,22 +89,89 @@ class LearnOutcome:
                 "session_id": self.session_id}
 
 
+class _SignalNoter:
+    """A sink that notes which signal stops the session: on `SessionStarted` (the session's
+    handlers are installed by then) it wraps them; they are put back when the session ends."""
+
+    name = "signals"
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+
+    def handle(self, event) -> None:
+        if not isinstance(event, SessionStarted):
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                handler = signal.getsignal(sig)
+                if callable(handler):
+                    signal.signal(sig, self._noting(handler))
+            except ValueError:  # not the main thread: the session installed none either
+                pass
+
+    def _noting(self, handler):
+        def noted(signum, frame):
+            self.signal = self.signal or signum
+            handler(signum, frame)
+        return noted
+
+    def checkpoint_state(self) -> None:
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+def _resumed_config(restored: Checkpoint, resume: str, episodes: int | None) -> Config:
+    """The checkpoint's configuration, with `episodes` (at least the episodes done) if given;
+    `SessionComplete` when no episode is left."""
+    config = config_from_dict(tomllib.loads(restored.meta["config_toml"]), f"{resume} (configuration)")
+    done = int(restored.meta["progress"]["episode"])
+    if episodes is not None:
+        if episodes < done:
+            raise LearnError(f"--episodes {episodes}: {resume} has done {done} episodes already; "
+                             f"give at least {done + 1} to go on")
+        config = config.replace(session_episodes=episodes)
+    total = config.session.episodes
+    if done >= total:
+        raise SessionComplete(f"{resume}: session already complete ({done}/{total} episodes); "
+                              f"pass --episodes N with N > {done} to extend it")
+    return config
+
+
 def learn(config: Config, *, record: str | None = None, checkpoint: str | None = None,
           resume: str | None = None, progress: bool = True, extra_sinks=(),
-          session_hook=None) -> LearnOutcome:
+          session_hook=None, episodes: int | None = None, force: bool = False) -> LearnOutcome:
     """Run a session (or resume one from `resume`, a checkpoint file) and return its outcome.
 
+    Files are checked before the bench opens (`session_files`): an existing recording,
+    segment or checkpoint is not replaced unless `force` (`SessionFileError`). A resumed
+    session takes its configuration and recording from the checkpoint (`record` must be
+    None) and may be extended to `episodes`; `SessionComplete` when nothing is left to do.
     `session_hook`, if given, is called with the `Session` before it runs (experiments use it
     to give a sink access to the learner and to `request_stop`)."""
     restored = None
     session_id = uuid.uuid4().hex
+    first = record
     if resume is not None:
+        if record is not None:
+            raise LearnError("--record cannot change on --resume: the session records where it "
+                             "did (the checkpoint keeps the path)")
         restored = Checkpoint.load(resume)
-        config = config_from_dict(tomllib.loads(restored.meta["config_toml"]), f"{resume} (configuration)")
         session_id = restored.meta["session_id"]
+        config = _resumed_config(restored, resume, episodes)
         checkpoint = checkpoint or resume
+        check_resume_checkpoint(checkpoint, resume, session_id, force)
+        recorder_state = restored.meta.get("sinks", {}).get("recorder")
+        first = (check_resumed_recording(recorder_state, resume, session_id, force)
+                 if recorder_state is not None else None)
+    else:
+        if episodes is not None:
+            config = config.replace(session_episodes=episodes)
+        check_new_session(record, checkpoint, force)
     bench = open_bench(config.backend, config.bench, seed=config.seed)
     sinks = []
+    noter = _SignalNoter()
     try:
         task = PushTask(bench.geometry, config.task)
         learner = build_learner(config, task)
@@ -100,12 +179,14 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
                           checkpoint_path=checkpoint)
         sink_states = session.restore(restored) if restored is not None else {}
         recorder_state = sink_states.get("recorder")
-        if recorder_state is not None or record:
-            sinks.append(RecorderSink(record or recorder_state["first_path"], session_id=session_id,
+        if first is not None:
+            sinks.append(RecorderSink(first, session_id=session_id,
                                       config_toml=config_to_toml(config), seed=config.seed,
-                                      learner=config.learner.name, resume_state=recorder_state))
+                                      learner=config.learner.name, resume_state=recorder_state,
+                                      overwrite=force, checkpoint_path=checkpoint))
         sinks.append(ProgressSink(enabled=progress))
         sinks.extend(extra_sinks)
+        sinks.append(noter)
         session.sinks = sinks
         if session_hook is not None:
             session_hook(session)
@@ -113,8 +194,13 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
         recording = str(sinks[0].path) if sinks and isinstance(sinks[0], RecorderSink) else None
         return LearnOutcome(result=result, config=config, n_states=task.n_states,
                             recording=recording, checkpoint=session.checkpoint_path,
-                            session_id=session_id)
+                            session_id=session_id,
+                            signal=noter.signal if result.interrupted else None)
     finally:
         for sink in sinks:
             sink.close()
         bench.close()
+
+
+__all__ = ["LearnError", "LearnOutcome", "SessionComplete", "SessionFileError", "build_learner",
+           "learn", "learner_params"]

@@ -277,6 +277,13 @@ def run_replay(paths, mode: str = "strict", learner: str | None = None,
             raise ValueError("strict replay uses the recorded seed and takes no fallback")
         return _strict(paths, learner=learner, episodes=episodes)
     if mode == "open-loop":
+        unused = [opt for opt, value in (("--episodes", episodes), ("--fallback", fallback))
+                  if value is not None]
+        if unused:
+            raise ValueError(f"open-loop replay feeds every recorded transition once and pushes "
+                             f"nothing: {' and '.join(unused)} "
+                             f"{'does' if len(unused) == 1 else 'do'} not apply; drop "
+                             f"{'it' if len(unused) == 1 else 'them'} (counterfactual takes both)")
         return _open_loop(paths, learner=learner, seed=seed)
     if mode == "counterfactual":
         return _counterfactual(paths, learner=learner, fallback=fallback, seed=seed,

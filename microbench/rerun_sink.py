@@ -36,6 +36,7 @@ by half a pixel (`_px`).
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -49,6 +50,7 @@ from drivers.geometry import BenchGeometry
 from drivers.types import Frame, Location, PushReport
 
 from .events import EpisodeEnded, FrameObserved, PushDone, SessionEnded, SessionStarted, StepDone
+from .outputs import RerunError
 from .task import PushTask
 
 APPLICATION_ID = "microbench"
@@ -343,25 +345,65 @@ def _parse_target(target: str) -> tuple[str, object]:
     raise ValueError(f"--rerun {target!r}: give spawn, serve, serve:PORT or a file PATH.rrd")
 
 
+def viewer_executable() -> str | None:
+    """The Rerun viewer to spawn: `rerun` on PATH, else the one installed beside the running
+    Python (a virtual environment's bin/, used without activating it), else None."""
+    import shutil
+    found = shutil.which("rerun")
+    if found:
+        return found
+    beside = Path(sys.executable).parent / ("rerun.exe" if sys.platform == "win32" else "rerun")
+    return str(beside) if beside.is_file() and os.access(beside, os.X_OK) else None
+
+
+_NO_VIEWER = ("no Rerun viewer found (neither `rerun` on PATH nor beside {python}); install "
+              "rerun-sdk there, or use --rrd OUT.rrd / --rerun PATH.rrd or --rerun serve")
+
+
+def check_target(target: str) -> None:
+    """Fail now, before any work, for a target that cannot open: `RerunError` when no viewer
+    is found for spawn; `ValueError` for a malformed target (see `_parse_target`). A file's
+    folder is checked by the caller (`microbench.outputs`)."""
+    kind, _ = _parse_target(target)
+    if kind == "spawn" and viewer_executable() is None:
+        raise RerunError(_NO_VIEWER.format(python=Path(sys.executable).parent))
+
+
 def open_stream(target: str, *, bind: str = "127.0.0.1", recording_id: str | None = None,
                 application_id: str = APPLICATION_ID) -> tuple[rr.RecordingStream, str]:
     """A dedicated RecordingStream sending to `target` (spawn | serve[:PORT] | PATH.rrd) with
     the default blueprint; returns it and a description of where it goes (the server's URI for
-    serve). Serving binds `bind` (127.0.0.1 unless told otherwise)."""
+    serve). Serving binds `bind` (127.0.0.1 unless told otherwise). The viewer spawned is
+    `viewer_executable()`. Rerun's own failures come out as `RerunError`."""
     kind, arg = _parse_target(target)
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     bp = blueprint()
-    if kind == "spawn":
-        rec.spawn(default_blueprint=bp)
-        return rec, "viewer"
-    if kind == "serve":
-        server = rr.GrpcServerSink(bind_ip=bind, port=int(arg))
-        rec.set_sinks(server, default_blueprint=bp)
-        return rec, server.uri
-    path = Path(arg)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rec.set_sinks(rr.FileSink(path), default_blueprint=bp)
-    return rec, str(path)
+    try:
+        if kind == "spawn":
+            from rerun.sinks import spawn
+            executable = viewer_executable()
+            if executable is None:
+                raise RerunError(_NO_VIEWER.format(python=Path(sys.executable).parent))
+            spawn(executable_path=executable, default_blueprint=bp, recording=rec)
+            return rec, "viewer"
+        if kind == "serve":
+            server = rr.GrpcServerSink(bind_ip=bind, port=int(arg))
+            rec.set_sinks(server, default_blueprint=bp)
+            return rec, server.uri
+        path = Path(arg)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rec.set_sinks(rr.FileSink(path), default_blueprint=bp)
+        return rec, str(path)
+    except RerunError:
+        raise
+    except (RuntimeError, OSError) as exc:
+        what = {"spawn": "cannot open the Rerun viewer",
+                "serve": f"cannot serve on {bind}:{arg}",
+                "file": f"cannot write {arg}"}[kind]
+        hint = {"spawn": "use --rrd OUT.rrd / --rerun PATH.rrd or --rerun serve",
+                "serve": "pick another port (serve:PORT) or --rerun-bind address",
+                "file": "choose a writable folder"}[kind]
+        raise RerunError(f"{what} ({exc}); {hint}") from None
 
 
 class RerunSink:

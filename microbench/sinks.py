@@ -12,6 +12,7 @@ from replay.writer import segment_path
 
 from .events import (EpisodeEnded, FrameObserved, PushDone, SessionEnded, SessionStarted,
                      StepDone)
+from .session_files import RECORDING_BASE, stored_recording_path
 
 
 class RecorderSink:
@@ -32,19 +33,26 @@ class RecorderSink:
     name = "recorder"
 
     def __init__(self, path: str | Path, *, session_id: str, config_toml: str, seed: int,
-                 learner: str, resume_state: dict | None = None, frame_format: str = "raw") -> None:
+                 learner: str, resume_state: dict | None = None, frame_format: str = "raw",
+                 overwrite: bool = False, checkpoint_path: str | Path | None = None) -> None:
+        """`path` is the session's first file (a resumed session's too, resolved by
+        `session_files.recording_path`). An existing file is never replaced unless
+        `overwrite` (FileExistsError); a missing folder is created. The checkpoint state
+        keeps `path` relative to the folder of `checkpoint_path` (the working folder when
+        None), so that the session folder can move."""
         self.first_path = Path(path)
+        self.checkpoint_path = checkpoint_path
         resume_from = None
         segment = 0
         if resume_state is not None:
             resume_from = RecorderPosition.from_dict(resume_state["position"])
             segment = resume_from.segment + 1
-            self.first_path = Path(resume_state["first_path"])
         self.path = segment_path(self.first_path, segment) if segment else self.first_path
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.recorder = SessionRecorder(
             self.path, session_id=session_id, segment=segment, config_toml=config_toml,
             seed=seed, learner=learner, resume_from=resume_from, frame_format=frame_format,
-            overwrite=segment == 0)
+            overwrite=overwrite)
         self._push: PushDone | None = None  # held: the push of the step in progress
         self._frame: FrameObserved | None = None  # held: the frame after it
 
@@ -96,7 +104,9 @@ class RecorderSink:
     def checkpoint_state(self) -> dict:
         if not self.recorder.closed:
             self._release()
-        return {"position": self.recorder.position().to_dict(), "first_path": str(self.first_path)}
+        return {"position": self.recorder.position().to_dict(),
+                "first_path": stored_recording_path(self.first_path, self.checkpoint_path),
+                "first_path_base": RECORDING_BASE}
 
     def close(self) -> None:
         try:

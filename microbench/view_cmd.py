@@ -1,12 +1,21 @@
 """Click pieces for Rerun: the `microbench view` command and the `--rerun` / `--rerun-bind`
 options of `microbench learn` (cli.py adds them: `main.add_command(view)`, `@rerun_options` on
-`learn`, and `extra_sinks=rerun_sinks(rerun, rerun_bind)` in its call to learn)."""
+`learn`, and `extra_sinks=rerun_sinks(rerun, rerun_bind)` in its call to learn).
+
+Targets are checked when the options are read or the sinks made, before any work: the
+target's form and the bind address (click's usage error, exit 2), a viewer to spawn and a
+writable .rrd file (`RerunError` / `OutputPathError` from `rerun_sinks`)."""
 
 from __future__ import annotations
 
-import sys
+import ipaddress
 
 import click
+
+from .exits import fail
+from .outputs import OutputPathError, RerunError, check_output_file
+
+__all__ = ["RerunError", "rerun_options", "rerun_sinks", "view"]
 
 RERUN_HELP = ("Show the session in Rerun: spawn (open the viewer), serve or serve:PORT (a gRPC "
               "stream for a remote viewer, default port 9876), or PATH.rrd (write a file, "
@@ -25,21 +34,35 @@ def _check_target(ctx, param, value):
     return value
 
 
+def _check_bind(ctx, param, value):
+    try:
+        ipaddress.ip_address(value)
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not an IP address; give one such as 127.0.0.1 "
+                                 "(this machine) or 0.0.0.0 (every interface)",
+                                 ctx=ctx, param=param) from None
+    return value
+
+
 def rerun_options(fn):
     """The `--rerun TARGET` and `--rerun-bind ADDRESS` options (parameters `rerun`,
     `rerun_bind`)."""
     fn = click.option("--rerun-bind", "rerun_bind", default="127.0.0.1", show_default=True,
-                      metavar="ADDRESS", help=BIND_HELP)(fn)
+                      metavar="ADDRESS", callback=_check_bind, help=BIND_HELP)(fn)
     fn = click.option("--rerun", "rerun", metavar="spawn|serve[:PORT]|PATH.rrd", default=None,
                       callback=_check_target, help=RERUN_HELP)(fn)
     return fn
 
 
 def rerun_sinks(rerun: str | None, rerun_bind: str = "127.0.0.1") -> list:
-    """The sinks for `learn(..., extra_sinks=...)`: a RerunSink for `rerun`, or none."""
+    """The sinks for `learn(..., extra_sinks=...)`: a RerunSink for `rerun`, or none.
+    Raises `RerunError` (no viewer to spawn) or `OutputPathError` (an unwritable .rrd) now."""
     if not rerun:
         return []
-    from .rerun_sink import RerunSink
+    from .rerun_sink import RerunSink, check_target
+    check_target(rerun)
+    if rerun.endswith(".rrd"):
+        check_output_file(rerun, "--rerun", (".rrd",))
     return [RerunSink(rerun, bind=rerun_bind)]
 
 
@@ -54,11 +77,15 @@ def view(paths, rrd):
     One PATH is taken with its segment files (run.seg1.mcap, ...) beside it."""
     from replay import RecordingError
 
+    from .rerun_sink import check_target
     from .view import view as run_view
     try:
+        if rrd is not None:
+            check_output_file(rrd, "--rrd", (".rrd",))
+        else:
+            check_target("spawn")
         summary = run_view(list(paths), rrd)
-    except (RecordingError, ValueError) as exc:
-        click.echo(f"error: {exc}", err=True)
-        sys.exit(2)
+    except (RecordingError, RerunError, OutputPathError, ValueError) as exc:
+        fail(str(exc))
     click.echo(f"{summary.frames} frames, {summary.pushes} pushes, {summary.steps} steps, "
                f"{summary.episodes} episodes -> {summary.where}")

@@ -78,8 +78,8 @@ class ReplayDivergence(ReplayError):
                 f"{where}episode {episode}, {what} {step}{gs}: the recording pushed "
                 f"{_action_text(recorded_action)}, this session chose {_action_text(chosen_action)}; "
                 "the learner (or its parameters, seed, or the code before it) behaves differently "
-                "from the recorded session: replay with the recorded learner, or use "
-                "--mode open-loop / counterfactual to try another one")
+                "from the recorded session: replay with the recorded learner, or try another "
+                "one with `microbench replay --mode open-loop` or `--mode counterfactual`")
         super().__init__(message)
 
 
@@ -93,7 +93,7 @@ class UnrecordedTransition(ReplayError, LookupError):
         super().__init__(
             f"state {state}{at}, {_action_text(action)} was never recorded: "
             "add recordings that cover it, or answer unrecorded pushes with the simulator "
-            "(--fallback sim, or backend 'replay:PATH?fallback=sim')")
+            "(backend 'replay:PATH?fallback=sim', or `microbench replay --fallback sim`)")
 
 
 def _action_text(action: int | None) -> str:

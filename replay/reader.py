@@ -197,9 +197,12 @@ def _chain(segments: list[Segment]) -> tuple[list[Segment], list[Segment]]:
             )
         by_index[seg.index] = seg
     if 0 not in by_index:
+        m = _SEG_RE.match(Path(first.path).name)
+        named = f" ({Path(first.path).with_name(m.group('stem') + '.mcap')})" if m else ""
         raise RecordingError(
-            f"segment 0 of session {first.session['session_id']!r} is missing: pass all its "
-            "segment files (find_segments(first_file) lists them)", path=first.path,
+            f"segment 0 of session {first.session['session_id']!r} is missing: give the "
+            f"session's first file{named}; its segment files beside it are read with it",
+            path=first.path,
         )
     chain = [by_index[max(by_index)]]
     while chain[-1].index != 0:

@@ -83,7 +83,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
     if src.resolve() == dst.resolve():
         raise ValueError(f"recover needs another destination than its source {src}")
     if dst.exists() and not overwrite:
-        raise FileExistsError(f"{dst} exists; pass overwrite=True (or -f) to replace it")
+        raise FileExistsError(f"{dst} exists; pass overwrite=True to replace it")
     if not src.is_file():
         raise RecordingError("no such file", path=src)
     _read_head(src)  # identity and schema version, RecordingError if not ours

@@ -14,6 +14,16 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Callable, Iterator, Sequence
 
 
+#: Address schemes of a Dask scheduler (`SCHEME://HOST:PORT`).
+DASK_SCHEMES = ("tcp", "tls", "ucx", "ws", "wss")
+#: How long `DaskExecutor` waits for the scheduler to answer.
+CONNECT_TIMEOUT_S = 20.0
+
+
+class ExecutorError(RuntimeError):
+    """An executor that cannot start (no scheduler answers); the message says what to do."""
+
+
 class Executor(abc.ABC):
     """Runs `fn(spec)` for every spec; `imap` yields (index, result) as each finishes."""
 
@@ -53,14 +63,26 @@ class LocalExecutor(Executor):
 
 class DaskExecutor(Executor):
     """An existing Dask cluster, reached with the `distributed` client at `address`
-    (for example `tcp://127.0.0.1:8786`), or a `distributed.Client` given directly."""
+    (for example `tcp://127.0.0.1:8786`), or a `distributed.Client` given directly.
+    `ExecutorError` when no scheduler answers at the address within `timeout_s`
+    (`CONNECT_TIMEOUT_S` by default) or the address is malformed."""
 
-    def __init__(self, address_or_client) -> None:
+    def __init__(self, address_or_client, timeout_s: float | None = None) -> None:
         from distributed import Client
         if isinstance(address_or_client, Client):
             self.client, self._owned = address_or_client, False
         else:
-            self.client, self._owned = Client(address_or_client, timeout="20s"), True
+            wait = CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
+            try:
+                self.client = Client(address_or_client, timeout=f"{wait:g}s")
+            except (OSError, TimeoutError) as exc:
+                raise ExecutorError(
+                    f"--dask {address_or_client}: no Dask scheduler answered in {wait:g} s "
+                    f"({type(exc).__name__}); start one (`dask scheduler`) or drop --dask") from None
+            except ValueError as exc:
+                raise ExecutorError(f"--dask {address_or_client}: {exc}; give "
+                                    "tcp://HOST:PORT") from None
+            self._owned = True
         self.name = f"dask ({self.client.scheduler.address})"
 
     def imap(self, fn, specs):

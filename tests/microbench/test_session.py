@@ -176,7 +176,7 @@ def test_learn_cli_json_and_sigint_prints_how_to_resume(tmp_path):
     time.sleep(6)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 0, stderr
+    assert proc.returncode == 130, stderr  # 128 + SIGINT: `learn ... && next` stops here
     assert "microbench learn --resume" in stderr
     result = json.loads(stdout.strip().splitlines()[-1])
     assert result["interrupted"]

@@ -135,7 +135,8 @@ def test_learn_without_fallback_names_the_unrecorded_pair():
     from microbench.cli import main
     result = CliRunner().invoke(main, ["learn", "--config", str(TINY_TOML), "--backend",
                                        make_spec([QLEARNING]), "--episodes", "5", "--seed", "1"])
-    assert result.exit_code == 2
+    assert result.exit_code == 3  # the replay bench's device error, as on any bench
+    assert "error: UnrecordedTransition: " in result.output
     assert "was never recorded" in result.output and "Traceback" not in result.output
 
 

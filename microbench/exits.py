@@ -1,0 +1,78 @@
+"""Exit statuses and error lines of the `microbench` commands (README "Commands").
+
+- 0: done; 1: a replay that does not match its recording;
+- 2 (`USAGE`): a user mistake: bad input, a file or folder that cannot be used; the line is
+  `error: <what happened, naming the file, key or value>; <what to do>`;
+- 3 (`DEVICE`): a device error while the command ran (`drivers.errors.DeviceError`: a lost part,
+  a limit, a timeout, a vanished port); the line is `error: <Type>: <message>`;
+- 130 / 143: `learn` interrupted by SIGINT / SIGTERM (128 + the signal's number), after every
+  axis stopped and a checkpoint was written.
+
+`fail` and `device_fail` print the line on standard error and exit; no traceback.
+"""
+
+from __future__ import annotations
+
+import sys
+import warnings
+
+import click
+
+USAGE = 2
+DEVICE = 3
+
+
+def fail(message: str) -> None:
+    """Print `error: message` on standard error and exit with `USAGE`."""
+    click.echo(f"error: {message}", err=True)
+    sys.exit(USAGE)
+
+
+def device_fail(exc: BaseException, hint: str = "") -> None:
+    """Print `error: <Type>: <message>[ (hint)]` on standard error and exit with `DEVICE`."""
+    tail = f" ({hint})" if hint else ""
+    click.echo(f"error: {type(exc).__name__}: {exc}{tail}", err=True)
+    sys.exit(DEVICE)
+
+
+def interrupted_status(signum: int | None) -> int:
+    """The exit status of a session stopped by signal `signum` (0 when none)."""
+    return 128 + int(signum) if signum else 0
+
+
+def checked(check, path, option: str):
+    """`check(path, option)` (a `microbench.outputs` check), exiting with `USAGE` and its
+    message when the path cannot be written."""
+    from .outputs import OutputPathError
+    try:
+        return check(path, option)
+    except OutputPathError as exc:
+        fail(str(exc))
+
+
+def config_or_fail(config_path: str | None, **overrides):
+    """The configuration of `config_path` (None: the defaults) with the command line's
+    `overrides` (`Config.replace` keys; None values are not given), validated with the checks
+    across keys; a mistake exits with `USAGE` naming the file or the command line."""
+    from .config import ConfigError, check_config, load_config
+    try:
+        config = load_config(config_path)
+        given = {k: v for k, v in overrides.items() if v is not None}
+        if not given:
+            return config
+        config = config.replace(**given)
+        check_config(config, f"{config_path} with the command-line options" if config_path
+                     else "the command-line options")
+        return config
+    except (ConfigError, ValueError) as exc:
+        fail(str(exc))
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as `warning: <message>` lines, without the source line that raised them."""
+    click.echo(f"warning: {message}", err=True)
+
+
+def plain_warnings() -> None:
+    """Show every warning of this process as one `warning: ...` line on standard error."""
+    warnings.showwarning = _show_warning

@@ -1,0 +1,153 @@
+"""`microbench learn`: the command (the session itself is `microbench.learn`).
+
+Before anything opens: the configuration with the command line's options is validated; with
+`--resume` only --episodes, --checkpoint, --rerun, --force and --json are taken (the others are
+refused by name); a learner option the learner does not have is refused; output paths are
+checked and existing files kept (`microbench.session_files`). Exit statuses: `microbench.exits`.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from .exits import config_or_fail as _load
+from .exits import device_fail, interrupted_status
+from .exits import fail as _fail
+from .outputs import OutputPathError, write_error_text
+from .view_cmd import RerunError, rerun_options, rerun_sinks
+
+
+#: learn's options that a resumed session cannot change (its configuration is the checkpoint's).
+_FIXED_ON_RESUME = ("config_path", "backend", "learner", "seed", "epsilon", "gamma", "alpha",
+                    "memory", "long_push_mm", "short_push_mm", "record")
+#: learn's options -> the learner parameter each sets (refused for a learner without it).
+_LEARNER_OPTIONS = {"epsilon": "epsilon", "gamma": "gamma", "alpha": "alpha", "memory": "memory"}
+
+
+def _option_name(ctx, name: str) -> str:
+    return next(p.opts[0] for p in ctx.command.params if p.name == name)
+
+
+def _check_resume_options(ctx, given: dict) -> None:
+    """Only --episodes, --checkpoint, --rerun, --force and --json go with --resume."""
+    fixed = [_option_name(ctx, k) for k in _FIXED_ON_RESUME if given.get(k) is not None]
+    if fixed:
+        _fail(f"{', '.join(fixed)} cannot change on --resume: the configuration is the "
+              "checkpoint's (see `microbench info RUN.mcap`); drop "
+              f"{'it' if len(fixed) == 1 else 'them'} (--episodes N extends the session)")
+
+
+def _check_learner_options(ctx, config, given: dict) -> None:
+    """A learner option the configured learner does not have is a mistake, not a no-op."""
+    from learners import LEARNERS
+    cls = LEARNERS.get(config.learner.name)
+    if cls is None:
+        return
+    specs = cls.param_specs()
+    for option, param in _LEARNER_OPTIONS.items():
+        if given.get(option) is not None and param not in specs:
+            _fail(f"{_option_name(ctx, option)} does not apply to learner {config.learner.name!r} "
+                  f"(its parameters: {', '.join(specs)}); drop it or pick a learner that has it")
+
+
+@click.command("learn")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), help="TOML configuration file.")
+@click.option("--backend", help="sim (default), hil, real, replay:PATH.")
+@click.option("--learner", help="Learner name (see `microbench learners`).")
+@click.option("--episodes", type=click.IntRange(1),
+              help="Episodes to learn (default 50); with --resume, extends the session to N.")
+@click.option("--seed", type=click.IntRange(0), help="Seed of the world, the learner and the resets.")
+@click.option("--epsilon", type=float, help="Exploration rate (default: the learner's own, 0.1 for the paper's learners).")
+@click.option("--gamma", type=float, help="Discount factor (default 0.9).")
+@click.option("--alpha", type=float, help="Learning rate of Q-learning and Dyna-Q.")
+@click.option("--memory", type=click.IntRange(1), help="STM-Q memory size M_max.")
+@click.option("--long-push-mm", type=float, help="Long push length (default 1 mm).")
+@click.option("--short-push-mm", type=float, help="Short push length (default 0.05 mm, one pixel).")
+@click.option("--record", type=click.Path(dir_okay=False),
+              help="Record the session to this MCAP file (never replaced without --force).")
+@click.option("--checkpoint", type=click.Path(dir_okay=False),
+              help="Write checkpoints to this .npz file (default with --record: RUN.ckpt.npz).")
+@click.option("--resume", type=click.Path(exists=True, dir_okay=False),
+              help="Continue a session from its checkpoint (its configuration; --episodes N extends it).")
+@click.option("--force", is_flag=True,
+              help="Replace an existing recording (and its segments) or checkpoint.")
+@rerun_options
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
+@click.pass_context
+def learn(ctx, config_path, backend, learner, episodes, seed, epsilon, gamma, alpha, memory,
+          long_push_mm, short_push_mm, record, checkpoint, resume, force, rerun, rerun_bind,
+          as_json):
+    """Learn to bring the part to the goal pixel (the main job; simulated bench by default).
+
+    Exit status: 0 done, 2 a mistake in the input (nothing moved), 3 a device error (every
+    axis stopped, a checkpoint written), 130 / 143 interrupted by SIGINT / SIGTERM."""
+    from drivers.errors import BackendError, DeviceError
+    from learners import LearnerConfigError
+    from replay import RecordingError
+
+    from .checkpoint import CheckpointError
+    from .config import ConfigError
+    from .learn import LearnError, SessionFileError
+    from .learn import learn as run_learn
+    given = dict(config_path=config_path, backend=backend, learner=learner, seed=seed,
+                 epsilon=epsilon, gamma=gamma, alpha=alpha, memory=memory,
+                 long_push_mm=long_push_mm, short_push_mm=short_push_mm, record=record)
+    if resume is not None:
+        _check_resume_options(ctx, given)
+        config = None
+    else:
+        config = _load(config_path, backend=backend, learner_name=learner, seed=seed,
+                       learner_epsilon=epsilon, learner_gamma=gamma, learner_alpha=alpha,
+                       learner_memory=memory, push_long_push_mm=long_push_mm,
+                       push_short_push_mm=short_push_mm)
+        _check_learner_options(ctx, config, given)
+        if checkpoint is None and record is not None:
+            checkpoint = str(Path(record).with_suffix(".ckpt.npz"))
+    try:
+        extra = rerun_sinks(rerun, rerun_bind)
+        outcome = run_learn(config, record=record, checkpoint=checkpoint, resume=resume,
+                            episodes=episodes, force=force, progress=not as_json,
+                            extra_sinks=extra)
+    except (BackendError, RecordingError) as exc:  # the configuration does not fit the devices
+        _fail(str(exc))
+    except DeviceError as exc:
+        from replay import ReplayError
+        kept = checkpoint or resume
+        hints = [] if isinstance(exc, ReplayError) else ["every axis was stopped"]
+        if kept and Path(kept).exists():
+            hints.append(f"resume with 'microbench learn --resume {kept}'")
+        device_fail(exc, "; ".join(hints))
+    except (CheckpointError, ConfigError, LearnError, SessionFileError, OutputPathError,
+            LearnerConfigError, RerunError, FileExistsError, ValueError) as exc:
+        _fail(str(exc))
+    except OSError as exc:  # a write that failed mid-session (a full disk, a folder removed)
+        _fail(write_error_text(exc.filename or "", exc))
+    out = outcome.to_json()
+    if out["interrupted"]:
+        click.echo(f"interrupted after {out['steps']} steps; every axis stopped. Resume with:\n"
+                   f"  microbench learn --resume {outcome.checkpoint}", err=True)
+    if as_json:
+        click.echo(json.dumps(out))
+    else:
+        _print_learn_summary(out, outcome)
+    if out["interrupted"]:
+        sys.exit(interrupted_status(outcome.signal))
+
+
+def _print_learn_summary(out: dict, outcome) -> None:
+    steps = out["steps_per_episode"]
+    if steps:
+        tail = steps[-10:]
+        click.echo(f"{out['learner']} on {out['backend']} ({out['n_states']} states), seed {out['seed']}: "
+                   f"{len(steps)} episodes, {out['steps']} pushes, {out['steps_per_s']} pushes/s")
+        click.echo(f"  first episode {steps[0]} steps; mean of the last {len(tail)}: "
+                   f"{sum(tail) / len(tail):.1f} steps")
+    click.echo(f"  final Q sha256 {out['q_sha256']}")
+    if out["recording"]:
+        click.echo(f"  recording {out['recording']} (see `microbench info {out['recording']}`)")
+    if outcome.checkpoint:
+        click.echo(f"  checkpoint {outcome.checkpoint}")

@@ -1,0 +1,81 @@
+"""Checks of output paths before a command starts its work, and the text of a failed write.
+
+`check_output_file(path, option)` makes sure a file can be created at `path`: its folder exists
+(it is created, with its parents, when missing) and a file can be made in it (tried with a
+temporary file, removed at once: permission bits alone do not say so, e.g. for root or in
+/proc), `path` is not a folder, and its name ends in one of `suffixes` when given.
+`check_image_file` also asks OpenCV for a writer of the name's extension.
+`check_output_dir(path, option)` does the same for a folder that receives files.
+Each raises `OutputPathError` (a ValueError) whose message names the option and the path and
+says what to do; nothing is written at `path` itself.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+
+class OutputPathError(ValueError):
+    """An output path that cannot be written; the message names the option and the path."""
+
+
+class RerunError(RuntimeError):
+    """A Rerun target that cannot be opened (no viewer, an unwritable file, a busy port); the
+    message names it and says what to do instead (raised by `microbench.rerun_sink`)."""
+
+
+def write_error_text(path: str | Path, exc: OSError) -> str:
+    """`<path>: <strerror>; choose a writable folder` for a write that failed with `exc`."""
+    where = exc.filename or path
+    return f"{where}: {exc.strerror or exc}; choose a writable folder"
+
+
+def _probe_folder(folder: Path, option: str, shown: str) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise OutputPathError(f"{option} {shown}: {folder} is a file, not a folder; choose "
+                              "another path") from None
+    except OSError as exc:
+        raise OutputPathError(f"{option} {shown}: cannot create the folder {folder} "
+                              f"({exc.strerror}); choose a writable folder") from None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".microbench-probe-", dir=folder)
+    except OSError as exc:
+        raise OutputPathError(f"{option} {shown}: cannot write in {folder} ({exc.strerror}); "
+                              "choose a writable folder") from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def check_output_file(path: str | Path, option: str, suffixes: tuple[str, ...] = ()) -> Path:
+    """`path` as a Path once a file can be written there (module docstring)."""
+    path = Path(path)
+    if suffixes and not path.name.endswith(suffixes):
+        raise OutputPathError(f"{option} {path}: the file name must end in "
+                              f"{' or '.join(suffixes)}")
+    if path.is_dir():
+        raise OutputPathError(f"{option} {path}: is a folder; give a file name")
+    _probe_folder(path.parent, option, str(path))
+    return path
+
+
+def check_image_file(path: str | Path, option: str) -> Path:
+    """`check_output_file`, and OpenCV has a writer for the extension (.png, .jpg, ...)."""
+    import cv2
+    path = Path(path)
+    if not cv2.haveImageWriter(str(path)):
+        raise OutputPathError(f"{option} {path}: no image writer for "
+                              f"'{path.suffix or '(no extension)'}'; give a .png file name")
+    return check_output_file(path, option)
+
+
+def check_output_dir(path: str | Path, option: str) -> Path:
+    """`path` as a Path once it is a folder (created when missing) where files can be made."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(f"{option} {path}: is a file, not a folder; give a folder")
+    _probe_folder(path, option, str(path))
+    return path

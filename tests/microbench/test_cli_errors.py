@@ -1,0 +1,204 @@
+"""Mistakes and device errors as the commands report them: one `error:` line naming the file,
+key, option or value and what to do, exit 2 for a mistake and 3 for a device error, never a
+traceback; outputs checked before the work; options that would be ignored refused."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from microbench.cli import main
+
+TINY = Path(__file__).resolve().parents[2] / "recordings" / "tiny-capped.toml"
+RECORDINGS = TINY.parent
+
+
+def mb(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def assert_error(result, status, *words):
+    assert result.exit_code == status, result.output
+    last = result.stderr.strip().splitlines()[-1]  # after any progress bar
+    assert last.startswith("error: "), result.stderr
+    for word in words:
+        assert word in result.stderr, (word, result.stderr)
+    assert "Traceback" not in result.output
+
+
+@pytest.fixture
+def no_part(tmp_path):
+    """A configuration whose camera sees no part (the simulated part as light as the field)."""
+    path = tmp_path / "pl.toml"
+    path.write_text("[sim]\npart_level = 200\n")
+    return path
+
+
+@pytest.mark.parametrize("command", [["learn", "--episodes", "1"], ["sim", "--pushes", "5"],
+                                     ["calibrate", "--backend", "sim", "--out", "c.json"]])
+def test_a_device_error_is_one_line_with_its_type_and_exit_3(no_part, tmp_path, command):
+    if command[0] == "calibrate":
+        command = [*command[:-1], str(tmp_path / "c.json")]
+    result = mb(*command, "--config", no_part)
+    assert_error(result, 3, "error: PartNotFound: part not found")
+    assert not (tmp_path / "c.json").exists()
+
+
+def test_a_port_that_does_not_open_names_the_configuration_key(tmp_path):
+    port = "/dev/nonexistent-microbench-port"
+    pushers = "".join(f'[[real.pushers]]\nport = "{port}"\naddress = {a}\naxis = "1"\n'
+                      for a in (1, 2, 3))
+    config = tmp_path / "real.toml"
+    config.write_text(f'backend = "real"\n[[real.ports]]\nport = "{port}"\ndaisy_chain = true\n'
+                      + pushers)
+    result = mb("learn", "--config", config, "--episodes", "1")
+    assert_error(result, 3, "DeviceConnectionError", "real.ports[0].port", port)
+    assert "--port" not in result.stderr
+
+
+def test_command_line_push_lengths_are_checked_before_the_session():
+    result = mb("learn", "--long-push-mm", "2", "--episodes", "1")
+    assert_error(result, 2, "push.long_push_mm = 2", "command-line")
+    assert "episode" not in result.stderr.split("error:")[0]
+
+
+@pytest.mark.parametrize("args, words", [
+    (["learn", "--alpha", "0.2"], ["--alpha", "'stmq'"]),
+    (["learn", "--learner", "qlearning", "--memory", "3"], ["--memory", "'qlearning'"]),
+    (["experiment", "efficiency", "--world", "model", "--runs", "1"], ["--world model", "efficiency"]),
+    (["experiment", "efficiency", "--episodes", "3", "--runs", "1"], ["--episodes", "efficiency"]),
+    (["replay", RECORDINGS / "sim-qlearning-capped.mcap", "--mode", "open-loop", "--episodes", "2"],
+     ["--episodes", "open-loop"]),
+    (["replay", RECORDINGS / "sim-qlearning-capped.mcap", "--mode", "open-loop", "--fallback", "sim"],
+     ["--fallback", "open-loop"]),
+])
+def test_options_that_would_be_ignored_are_refused(tmp_path, args, words):
+    assert_error(mb(*args, *(["--out", tmp_path] if args[0] == "experiment" else [])), 2, *words)
+
+
+@pytest.mark.parametrize("args, words", [
+    (["sim", "--pushes", "5", "--snapshot", "{tmp}/snap.txt"], ["--snapshot", "snap.txt", ".png"]),
+    (["experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out", "/proc/exp"],
+     ["--out /proc/exp", "writable"]),
+    (["experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out", "{tmp}/afile/sub"],
+     ["--out", "afile/sub"]),
+    (["calibrate", "--backend", "sim", "--out", "/proc/c.json"], ["--out /proc/c.json", "writable"]),
+    (["view", RECORDINGS / "sim-qlearning-capped.mcap", "--rrd", "/proc/x.rrd"], ["--rrd /proc/x.rrd"]),
+    (["view", RECORDINGS / "sim-qlearning-capped.mcap", "--rrd", "{tmp}/x.txt"], ["--rrd", ".rrd"]),
+    (["recover", RECORDINGS / "sim-qlearning-capped.mcap", "-o", "/proc/x.mcap"], ["-o /proc/x.mcap"]),
+])
+def test_unwritable_outputs_are_refused_before_the_work(tmp_path, args, words):
+    (tmp_path / "afile").write_text("")
+    args = [str(a).replace("{tmp}", str(tmp_path)) for a in args]
+    assert_error(mb(*args), 2, *words)
+
+
+def test_a_bad_rerun_bind_address_is_a_usage_error():
+    result = mb("learn", "--episodes", "1", "--rerun", "serve", "--rerun-bind", "999.1.1.1")
+    assert result.exit_code == 2 and "999.1.1.1" in result.stderr and "IP address" in result.stderr
+    assert "Traceback" not in result.output
+
+
+def test_the_viewer_is_found_beside_the_python_when_not_on_path(tmp_path, monkeypatch):
+    from microbench.rerun_sink import viewer_executable
+    bin_dir = tmp_path / "venv" / "bin"
+    bin_dir.mkdir(parents=True)
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    monkeypatch.setattr(sys, "executable", str(bin_dir / "python"))
+    assert viewer_executable() is None
+    result = mb("view", RECORDINGS / "sim-qlearning-capped.mcap")
+    assert_error(result, 2, "no Rerun viewer found", "--rrd", "--rerun serve")
+    viewer = bin_dir / "rerun"
+    viewer.write_text("#!/bin/sh\n")
+    viewer.chmod(0o755)
+    assert viewer_executable() == str(viewer)
+
+
+@pytest.mark.parametrize("address", ["garbage", "http://x:y", "tcp://127.0.0.1"])
+def test_a_malformed_dask_address_is_a_usage_error(tmp_path, address):
+    result = mb("experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out", tmp_path,
+                "--dask", address)
+    assert result.exit_code == 2 and "--dask" in result.stderr and "tcp://" in result.stderr
+    assert "Traceback" not in result.output
+
+
+def test_an_unreachable_dask_scheduler_says_what_to_do(tmp_path, monkeypatch):
+    from microbench.experiments import executor
+    monkeypatch.setattr(executor, "CONNECT_TIMEOUT_S", 1.0)
+    result = mb("experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out", tmp_path,
+                "--dask", "tcp://127.0.0.1:1")
+    assert_error(result, 2, "--dask tcp://127.0.0.1:1", "no Dask scheduler answered",
+                 "dask scheduler", "drop --dask")
+
+
+@pytest.fixture
+def cut(tmp_path):
+    """A recording cut short, as a crash leaves it."""
+    whole = tmp_path / "whole.mcap"
+    result = mb("learn", "--config", TINY, "--episodes", "2", "--record", whole)
+    assert result.exit_code == 0, result.output
+    data = whole.read_bytes()
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(data[: len(data) * 2 // 3])
+    return path
+
+
+def test_recover_says_what_it_kept_and_refuses_ordinary_mistakes(tmp_path, cut):
+    fixed = tmp_path / "fixed.mcap"
+    first = mb("recover", cut, "-o", fixed)
+    assert first.exit_code == 0, first.output
+    assert first.stdout.startswith(f"{fixed}: kept ") and " steps (" in first.stdout
+    assert "truncated at offset" in first.stdout and "RecoveryReport" not in first.stdout
+    assert_error(mb("recover", cut, "-o", fixed), 2, f"{fixed} exists", "-f")
+    assert mb("recover", cut, "-o", fixed, "-f").exit_code == 0
+    assert_error(mb("recover", cut, "-o", cut), 2, "the recording itself")
+    assert mb("recover", cut, "-o", tmp_path / "new" / "dir" / "x.mcap").exit_code == 0
+
+
+def test_truncation_warnings_are_one_plain_line(cut):
+    result = mb("info", cut)
+    assert result.exit_code == 0
+    warnings = [line for line in result.stderr.splitlines() if line]
+    assert warnings and all(line.startswith("warning: ") for line in warnings), result.stderr
+    assert "recover" in result.stderr and ".py:" not in result.stderr
+    assert "TruncatedRecordingWarning" not in result.stderr
+
+
+def test_a_later_segment_alone_names_the_first_file():
+    result = mb("replay", RECORDINGS / "hil-stmq-goal-resumed.seg1.mcap")
+    assert_error(result, 2, "hil-stmq-goal-resumed.mcap", "first file")
+    assert "find_segments" not in result.stderr
+
+
+def test_replay_advice_in_learn_names_the_command_it_belongs_to():
+    from replay.errors import ReplayDivergence, UnrecordedTransition
+    assert "`microbench replay --fallback sim`" in str(UnrecordedTransition(3, 1))
+    assert "replay:PATH?fallback=sim" in str(UnrecordedTransition(3, 1))
+    divergence = str(ReplayDivergence(episode=0, step=1, global_step=1, recorded_action=1,
+                                      chosen_action=2))
+    assert "`microbench replay --mode open-loop`" in divergence
+
+
+def test_camera_reports_a_damaged_calibration_and_warns_of_a_missing_one(tmp_path):
+    bad = tmp_path / "cal.json"
+    bad.write_text("{ not json")
+    config = tmp_path / "cal.toml"
+    config.write_text(f'[real]\ncalibration = "{bad}"\n')
+    assert_error(mb("camera", tmp_path / "none.avi", "--config", config), 2, "real.calibration",
+                 str(bad))
+    bad.unlink()
+    result = mb("camera", tmp_path / "none.avi", "--config", config)
+    assert result.stderr.startswith(f"warning: real.calibration {bad} does not exist")
+    assert "Traceback" not in result.output
+
+
+def test_the_error_lines_are_documented_in_the_readme():
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    for text in ("| 3 |", "| 130, 143 |", "error: <Type>: <message>", "--force",
+                 "session already complete", "--config recordings/tiny.toml --backend"):
+        assert text in readme, text
+    assert os.path.exists(TINY)

@@ -1,0 +1,233 @@
+"""`microbench learn` and its files as a user meets them: a recording or checkpoint is never
+replaced by mistake, --resume refuses options it cannot honour (and extends with --episodes),
+a session folder can move, checkpoints are readable by others, an interrupted run exits
+128 + the signal."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from microbench.cli import main
+from replay import find_segments, open_recording
+
+TINY = Path(__file__).resolve().parents[2] / "recordings" / "tiny-capped.toml"
+CLI = [sys.executable, "-m", "microbench.cli"]
+
+
+def mb(*args, cwd=None):
+    """Run the CLI in this process (from `cwd` if given); the click Result."""
+    old = os.getcwd()
+    if cwd is not None:
+        os.chdir(cwd)
+    try:
+        return CliRunner().invoke(main, [str(a) for a in args])
+    finally:
+        os.chdir(old)
+
+
+def last_json(result) -> dict:
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def session_id(path) -> str:
+    return open_recording(path).session_id
+
+
+def learn_tiny(tmp_path, *extra, episodes=2, seed=3, name="run.mcap"):
+    result = mb("learn", "--config", TINY, "--episodes", episodes, "--seed", seed,
+                "--record", tmp_path / name, "--json", *extra)
+    assert result.exit_code == 0, result.output
+    return last_json(result)
+
+
+def test_running_the_first_command_again_refuses_to_overwrite(tmp_path):
+    first = learn_tiny(tmp_path)
+    mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 3, "--json")
+    assert (tmp_path / "run.seg1.mcap").exists()
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    again = mb("learn", "--config", TINY, "--episodes", 1, "--seed", 9,
+               "--record", tmp_path / "run.mcap")
+    assert again.exit_code == 2
+    assert "run.mcap exists (session " + first["session_id"][:8] in again.stderr
+    assert "--resume" in again.stderr and "--force" in again.stderr
+    assert "Traceback" not in again.output
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def test_force_replaces_the_session_and_its_segments(tmp_path):
+    learn_tiny(tmp_path)
+    mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 3)
+    forced = learn_tiny(tmp_path, "--force", episodes=1, seed=9)
+    assert not (tmp_path / "run.seg1.mcap").exists()
+    assert find_segments(tmp_path / "run.mcap") == [tmp_path / "run.mcap"]
+    assert session_id(tmp_path / "run.mcap") == forced["session_id"]
+    assert mb("info", tmp_path / "run.mcap").exit_code == 0
+
+
+def test_a_leftover_segment_or_checkpoint_of_another_session_is_refused(tmp_path):
+    learn_tiny(tmp_path, name="a.mcap")
+    (tmp_path / "a.mcap").rename(tmp_path / "gone.mcap")
+    (tmp_path / "a.seg1.mcap").write_bytes(b"old")
+    result = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "a.mcap",
+                "--checkpoint", tmp_path / "other.npz")
+    assert result.exit_code == 2 and "a.seg1.mcap exists" in result.stderr
+    result = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "b.mcap",
+                "--checkpoint", tmp_path / "a.ckpt.npz")
+    assert result.exit_code == 2
+    assert "a.ckpt.npz exists (session " in result.stderr and "--force" in result.stderr
+    assert not (tmp_path / "b.mcap").exists()
+
+
+def test_checkpoint_equal_to_record_is_refused_before_anything_is_written(tmp_path):
+    result = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "same.mcap",
+                "--checkpoint", tmp_path / "same.mcap")
+    assert result.exit_code == 2
+    assert "--checkpoint" in result.stderr and "same.mcap" in result.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("option, value", [
+    ("--record", "/proc/microbench-test/run.mcap"),
+    ("--checkpoint", "/proc/x.ckpt.npz"),
+    ("--rerun", "/proc/x.rrd"),
+])
+def test_unwritable_outputs_fail_before_the_session(tmp_path, option, value):
+    result = mb("learn", "--config", TINY, "--episodes", 1, option, value)
+    assert result.exit_code == 2, result.output
+    assert result.stderr.startswith(f"error: {option} {value}: cannot ")
+    assert "choose a writable folder" in result.stderr
+    assert "Traceback" not in result.output and "episode" not in result.stderr
+
+
+def test_a_file_in_the_way_of_a_folder_is_named(tmp_path):
+    (tmp_path / "afile").write_text("")
+    result = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "afile" / "r.mcap")
+    assert result.exit_code == 2 and "afile" in result.stderr and "Traceback" not in result.output
+
+
+def test_resume_rejects_options_it_cannot_change(tmp_path):
+    learn_tiny(tmp_path)
+    result = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 3, "--seed", 7,
+                "--learner", "qlearning", "--record", tmp_path / "other.mcap")
+    assert result.exit_code == 2
+    for option in ("--seed", "--learner", "--record"):
+        assert option in result.stderr
+    assert "cannot change on --resume" in result.stderr
+    assert not (tmp_path / "other.mcap").exists() and not (tmp_path / "run.seg1.mcap").exists()
+
+
+def test_resume_extends_with_episodes_and_says_when_complete(tmp_path):
+    first = learn_tiny(tmp_path, episodes=2)
+    ckpt = tmp_path / "run.ckpt.npz"
+    done = mb("learn", "--resume", ckpt)
+    assert done.exit_code == 2
+    assert "session already complete (2/2 episodes)" in done.stderr and "--episodes" in done.stderr
+    assert not (tmp_path / "run.seg1.mcap").exists()
+    fewer = mb("learn", "--resume", ckpt, "--episodes", 1)
+    assert fewer.exit_code == 2 and "has done 2 episodes" in fewer.stderr
+    more = mb("learn", "--resume", ckpt, "--episodes", 4, "--json")
+    assert more.exit_code == 0, more.output
+    out = last_json(more)
+    assert len(out["steps_per_episode"]) == 4 and out["seed"] == first["seed"] == 3
+    assert out["recording"] == str(tmp_path / "run.seg1.mcap")
+    recording = open_recording(find_segments(tmp_path / "run.mcap"))
+    assert len(list(recording.episodes())) == 4
+    # a second resume of the finished, extended session: complete, nothing written
+    again = mb("learn", "--resume", ckpt)
+    assert again.exit_code == 2 and "(4/4 episodes)" in again.stderr
+    assert not (tmp_path / "run.seg2.mcap").exists()
+
+
+def test_an_existing_next_segment_names_the_session_and_what_to_do(tmp_path):
+    first = learn_tiny(tmp_path, episodes=1)
+    stale = tmp_path / "run.seg1.mcap"
+    stale.write_bytes(b"left by a resume that died early")
+    result = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 2)
+    assert result.exit_code == 2
+    assert "run.seg1.mcap exists" in result.stderr and first["session_id"][:8] in result.stderr
+    assert "move that file aside" in result.stderr and "--force" in result.stderr
+    assert stale.read_bytes() == b"left by a resume that died early"
+    forced = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 2, "--force")
+    assert forced.exit_code == 0, forced.output
+    assert mb("info", tmp_path / "run.mcap").exit_code == 0
+
+
+def test_relative_record_resumed_from_another_folder_records_beside_the_first_file(tmp_path):
+    session = tmp_path / "c"
+    session.mkdir()
+    result = mb("learn", "--config", TINY, "--episodes", 1, "--record", "run.mcap", cwd=session)
+    assert result.exit_code == 0, result.output
+    resumed = mb("learn", "--resume", "c/run.ckpt.npz", "--episodes", 2, "--json", cwd=tmp_path)
+    assert resumed.exit_code == 0, resumed.output
+    assert (session / "run.seg1.mcap").exists() and not (tmp_path / "run.seg1.mcap").exists()
+    assert len(find_segments(session / "run.mcap")) == 2
+
+
+def test_a_moved_session_folder_resumes_and_a_missing_recording_is_named(tmp_path):
+    (tmp_path / "a").mkdir()
+    assert mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "a" / "run.mcap",
+              ).exit_code == 0
+    (tmp_path / "a").rename(tmp_path / "b")
+    resumed = mb("learn", "--resume", tmp_path / "b" / "run.ckpt.npz", "--episodes", 2)
+    assert resumed.exit_code == 0, resumed.output
+    assert (tmp_path / "b" / "run.seg1.mcap").exists()
+    (tmp_path / "b" / "run.mcap").rename(tmp_path / "elsewhere.mcap")
+    missing = mb("learn", "--resume", tmp_path / "b" / "run.ckpt.npz", "--episodes", 3)
+    assert missing.exit_code == 2
+    assert f"expected at {tmp_path / 'b' / 'run.mcap'}" in missing.stderr
+    assert "Traceback" not in missing.output
+
+
+def test_checkpoint_mode_follows_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        learn_tiny(tmp_path, episodes=1)
+    finally:
+        os.umask(old)
+    mode = stat.S_IMODE((tmp_path / "run.ckpt.npz").stat().st_mode)
+    assert mode == stat.S_IMODE((tmp_path / "run.mcap").stat().st_mode) == 0o644
+
+
+def test_a_file_that_is_not_a_checkpoint_says_so_without_mentioning_pickle(tmp_path):
+    learn_tiny(tmp_path, episodes=1)
+    result = mb("learn", "--resume", tmp_path / "run.mcap")
+    assert result.exit_code == 2
+    assert "not an .npz checkpoint" in result.stderr and "pickle" not in result.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_learn_exits_128_plus_the_signal(tmp_path, sig):
+    rec = tmp_path / "long.mcap"
+    ckpt = tmp_path / "long.ckpt.npz"
+    proc = subprocess.Popen([*CLI, "learn", "--episodes", "100000", "--record", str(rec), "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # the first checkpoint (an episode end, or 1000 steps) says the session is under way
+        while not ckpt.exists() and proc.poll() is None:
+            time.sleep(0.1)
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + sig, stderr
+    assert "microbench learn --resume" in stderr
+    assert json.loads(stdout.strip().splitlines()[-1])["interrupted"]
+
+
+def test_checkpoints_of_older_releases_keep_their_path_as_typed(tmp_path):
+    from microbench.session_files import recording_path
+    ckpt = tmp_path / "runs" / "run.ckpt.npz"
+    assert recording_path({"first_path": "day1/run.mcap"}, ckpt) == Path("day1/run.mcap")
+    assert recording_path({"first_path": "run.mcap", "first_path_base": "checkpoint"}, ckpt) == \
+        tmp_path / "runs" / "run.mcap"
