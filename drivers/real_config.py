@@ -109,7 +109,11 @@ class PusherConfig:
     high_mm: float = setting(6.0, -1000.0, 1000.0, "soft limit, high end (controller mm)")
     zero_mm: float = setting(0.0, -1000.0, 1000.0, "controller position the bench calls 0 mm")
     reversed: bool = setting(False, doc="positive controller travel retracts the tip")
-    reference_mode: str = setting("FRF", doc="how to reference", choices=("FRF", "FNL", "FPL"))
+    reference_mode: str = setting(
+        "FRF", doc="how to reference: FRF drives to the reference switch wherever it lies (often "
+                   "mid-travel, inside the barrier); FNL/FPL to the negative/positive limit switch - "
+                   "use the retract side's (FNL, or FPL when reversed)",
+        choices=("FRF", "FNL", "FPL"))
 
     def __post_init__(self) -> None:
         check_ranges(self)
@@ -169,7 +173,8 @@ class RealConfig:
         default_factory=tuple, metadata={"doc": "serial ports ([[real.ports]] tables)"})
     pushers: tuple[PusherConfig, ...] = field(
         default_factory=tuple, metadata={"doc": "the stages of pushers 0, 1, 2 ([[real.pushers]] tables)"})
-    camera: CameraConfig = field(default_factory=CameraConfig, metadata={"doc": "[real.camera] table"})
+    camera: CameraConfig = field(default_factory=CameraConfig,
+                                 metadata={"doc": "[real.camera] table", "allowed": "a [real.camera] table"})
     calibration: str = setting(
         "", doc="calibration file from `microbench calibrate` (relative to the working directory); "
                 "empty: the [geometry] design, uncalibrated")
