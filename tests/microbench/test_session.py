@@ -220,15 +220,19 @@ def test_kill_9_at_random_moments_then_recover_and_resume(tmp_path):
                       record=str(reference_path), progress=False)
     reference_steps = list(open_recording(reference_path).steps())
     rng = np.random.default_rng(0)
-    for trial in range(3):
+    killed = 0
+    for trial in range(4):
         rec, ckpt = tmp_path / f"t{trial}.mcap", tmp_path / f"t{trial}.npz"
         proc = subprocess.Popen(_learn_cmd(rec, ckpt, seed, episodes), stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
-        time.sleep(float(rng.uniform(3.0, 8.0)))
+        time.sleep(float(rng.uniform(2.5, 7.0)))
+        if proc.poll() is not None:
+            continue  # the session ended before the kill: nothing to recover on this machine
         proc.kill()
         proc.wait()
         if not ckpt.exists():
             continue
+        killed += 1
         fixed = tmp_path / f"t{trial}.fixed.mcap"
         recover(rec, fixed)
         steps = list(open_recording(fixed).steps())
@@ -245,6 +249,7 @@ def test_kill_9_at_random_moments_then_recover_and_resume(tmp_path):
         recording = open_recording(find_segments(rec))
         assert [(s.global_step, s.state, s.action) for s in recording.steps()] == \
             [(s.global_step, s.state, s.action) for s in reference_steps]
+    assert killed, "no trial was killed mid-session: the kill times need adjusting"
 
 
 def test_progress_bar_off_a_terminal_ends_on_the_sessions_own_figures():
