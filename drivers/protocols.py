@@ -138,7 +138,13 @@ class Bench(Protocol):
     action's length, retract, observe. A pusher whose axis misses the part runs to its
     travel limit and the push is reported as a miss. Raises `PartNotFound` when the part
     cannot be located (after stopping every axis), `LimitError` before any move outside the
-    soft limits, `DeviceError` subclasses for device faults.
+    soft limits, `DeviceError` subclasses for device faults. The observation after a push is
+    of a frame taken after the push ended.
+
+    A bench with real-time devices also has `abort()` (stop every axis and command no move
+    until `clear_abort()`; the push in flight raises `PushAborted`), which the session calls
+    on Ctrl-C and SIGTERM (`GenericBench` has it; a bench without it is stopped). On a
+    virtual-time bench the session lets the step in flight complete instead.
     """
 
     def observe(self) -> Observation:
