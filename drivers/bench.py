@@ -116,21 +116,11 @@ class GenericBench:
         return self._aborted.is_set()
 
     def observe(self) -> Observation:
-        try:
-            frame = self.camera.grab()
-            location = self.locator.locate(frame)
-        except DeviceError:
-            self.stop()
-            raise
-        return self._observed(frame, location)
+        return self._observe_after(None)
 
-    def _observed(self, frame, location) -> Observation:
-        self.last_observation = Observation(frame=frame, location=location)
-        self._stale = False
-        return self.last_observation
-
-    def _observe_after(self, end_ns: int) -> Observation:
-        """Observe in a frame taken at or after `end_ns` (a push's end). A camera may hand
+    def _observe_after(self, end_ns: int | None) -> Observation:
+        """Observe in a frame taken at or after `end_ns` (a push's end; None: any frame,
+        `observe`). A camera may hand
         out older frames first (one waiting in its slot, one read ahead): they show the part
         before the push or the tip mid-retract, and are skipped. Waits at most the camera's
         `timeout_s` (DeviceTimeout, every axis stopped)."""
@@ -138,7 +128,7 @@ class GenericBench:
         deadline = time.monotonic() + timeout_s
         try:
             frame = self.camera.grab()
-            while frame.time_ns < end_ns:
+            while end_ns is not None and frame.time_ns < end_ns:
                 if time.monotonic() >= deadline:
                     raise DeviceTimeout(
                         f"{self.name}: no frame taken after the push ended within {timeout_s:g} s "
@@ -149,7 +139,9 @@ class GenericBench:
         except DeviceError:
             self.stop()
             raise
-        return self._observed(frame, location)
+        self.last_observation = Observation(frame=frame, location=location)
+        self._stale = False
+        return self.last_observation
 
     @property
     def can_place_part(self) -> bool:

@@ -219,12 +219,7 @@ class PIControllerEmulator:
         with self._lock:
             now = self._update()
             axis = self._axis(axis_id)
-            axis.pending_mm = None
-            axis.referencing = False
-            if axis.motion.is_moving(now):
-                self._set_motion(axis, axis.motion.stopped_at(now))
-            if axis.referenced:
-                axis.target_mm = axis.position_mm(now)
+            self._stop([axis], now)
             axis.servo = False
             axis.off_target = not on_target
             self._error = codes.MOTION_ERROR

@@ -16,18 +16,9 @@ from drivers.protocols import Bench, Camera, Stage
 from drivers.real import reference_bench
 from drivers.types import Action
 
-from real_helpers import StallingCapture, emulated_chain, real_config, write_video
+from real_helpers import StallingCapture, real_config, write_video
 
 PUSH = PushConfig(fast_velocity_mm_s=4.0, push_velocity_mm_s=2.0, move_timeout_s=10.0)
-
-
-@pytest.fixture
-def chain():
-    server = emulated_chain()
-    try:
-        yield server
-    finally:
-        server.close()
 
 
 @pytest.fixture

@@ -15,22 +15,13 @@ from drivers.backends import BenchSettings, open_bench
 from drivers.bench import PushConfig
 from drivers.real import reference_bench
 
-from real_helpers import emulated_chain, real_config, write_video
+from real_helpers import real_config, write_video
 
 pytestmark = pytest.mark.timeout(60)
 PUSH = PushConfig(fast_velocity_mm_s=4.0, push_velocity_mm_s=2.0, move_timeout_s=10.0)
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "real_bench.toml"
 ZERO_MM = 4.0  # real_config's zero_mm: the retracted position, in controller (physical) mm
 REFERENCE_COMMANDS = ("FRF", "FNL", "FPL")
-
-
-@pytest.fixture
-def chain():
-    server = emulated_chain()
-    try:
-        yield server
-    finally:
-        server.close()
 
 
 @pytest.fixture

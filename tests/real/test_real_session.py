@@ -19,7 +19,7 @@ from microbench.replay_cmd import run_replay
 from replay import find_segments, open_recording
 from replay.script import ResetPush, Step, iter_script
 
-from real_helpers import emulated_chain, real_config, write_video
+from real_helpers import real_config, write_video
 
 PUSH = PushConfig(fast_velocity_mm_s=4.0, push_velocity_mm_s=2.0, move_timeout_s=10.0)
 
@@ -51,15 +51,6 @@ class _LiveCamera:
 
     def release(self):
         self.inner.release()
-
-
-@pytest.fixture
-def chain():
-    server = emulated_chain()
-    try:
-        yield server
-    finally:
-        server.close()
 
 
 @pytest.mark.parametrize("mode", ["latest", "every"])
