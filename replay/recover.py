@@ -9,8 +9,11 @@ Contract
   and resume information are kept), schemas and channels, every attachment read, and every
   message except those of incomplete steps. A step is complete when its step record, its push
   (same episode and step) and its frame (sequence = next_frame_sequence) are all present.
-  Dropped: incomplete step records, pushes of no complete step, and frames logged after the
-  last complete step (the step in flight). Episode and snapshot records are kept. The same
+  Pushes that belong to no step are kept with their frames when they precede the last complete
+  step: reset pushes (negative step) and lost pushes (`Push.lost`), so that a recovered
+  recording of a bench reset by pushes still replays strictly.
+  Dropped: incomplete step records, step pushes of no complete step, and pushes and frames
+  logged after the last complete step (the step in flight). Episode and snapshot records are kept. The same
   rule applies to a file that was closed properly (e.g. on Ctrl-C in the middle of a step).
 - Log times, publish times and sequences are copied unchanged. `dst` is written to a
   temporary file beside it and renamed, so it never holds half a file; `dst` may not be `src`.
@@ -91,6 +94,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
     # Pass 1: which steps are complete.
     steps = []  # (ordinal, (episode, step), next_frame_sequence, frame_sequence)
     push_keys: set[tuple[int, int]] = set()
+    stepless_pushes: set[int] = set()  # ordinals of reset and lost pushes
     frame_seqs: set[int] = set()
     ended = ("complete", None, "")
     try:
@@ -113,6 +117,8 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
                     break
                 if topic == S.TOPIC_PUSH:
                     push_keys.add((rec.episode, rec.step))
+                    if rec.step < 0 or rec.lost:
+                        stepless_pushes.add(ordinal)
                 else:
                     steps.append((ordinal, (rec.episode, rec.step), rec.next_frame_sequence))
     except OSError as exc:
@@ -175,7 +181,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
                 elif topic == S.TOPIC_STEP:
                     keep = ordinal in complete
                 elif topic == S.TOPIC_PUSH:
-                    keep = _push_key(src, event, cls) in complete_keys
+                    keep = ordinal in stepless_pushes or _push_key(src, event, cls) in complete_keys
                 elif topic == S.TOPIC_FRAME:
                     keep = ordinal < last_complete or event[5] in referenced_frames
                 else:

@@ -18,7 +18,7 @@ from microbench.checkpoint import Checkpoint
 from microbench.events import StepDone
 from microbench.learn import learn
 from microbench.replay_cmd import run_replay
-from replay import find_segments, open_recording
+from replay import find_segments, open_recording, recover
 from replay.script import LostPush, Step, iter_script
 
 from kill_at_step import small_config
@@ -181,6 +181,15 @@ def test_a_push_whose_part_was_lost_is_recorded_and_replays_strictly(tmp_path, p
     assert strict["steps"] == out.result.global_step
     open_loop = run_replay([str(rec)], mode="open-loop")
     assert open_loop["states_match"] and open_loop["steps"] == out.result.global_step
+    # recover keeps the reset and lost pushes with their frames: the result replays strictly
+    fixed = tmp_path / "fixed.mcap"
+    report = recover(rec, fixed)
+    assert report.steps_dropped == 0
+    assert [(p.episode, p.step, p.lost) for p in open_recording(fixed).pushes()] == \
+        [(p.episode, p.step, p.lost) for p in recording.pushes()]
+    assert sum(1 for _ in open_recording(fixed).frames()) == sum(1 for _ in recording.frames())
+    again = run_replay([str(fixed)], mode="strict")
+    assert again["ok"] and again["divergences"] == 0 and again["q_match"], again
 
 
 class _CtrlCAsThePushStarts:
