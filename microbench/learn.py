@@ -18,7 +18,7 @@ from .config import Config, config_from_dict, config_to_toml
 from .events import SessionStarted
 from .session import Session, SessionResult
 from .session_files import (SessionFileError, check_new_session, check_resume_checkpoint,
-                            check_resumed_recording)
+                            check_resumed_recording, remove_segments)
 from .sinks import ProgressSink, RecorderSink
 from .task import PushTask
 
@@ -153,6 +153,7 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
     restored = None
     session_id = uuid.uuid4().hex
     first = record
+    old_segments: list = []
     if resume is not None:
         if record is not None:
             raise LearnError("--record cannot change on --resume: the session records where it "
@@ -168,7 +169,7 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
     else:
         if episodes is not None:
             config = config.replace(session_episodes=episodes)
-        check_new_session(record, checkpoint, force)
+        old_segments = check_new_session(record, checkpoint, force)
     bench = open_bench(config.backend, config.bench, seed=config.seed)
     sinks = []
     noter = _SignalNoter()
@@ -180,6 +181,7 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
         sink_states = session.restore(restored) if restored is not None else {}
         recorder_state = sink_states.get("recorder")
         if first is not None:
+            remove_segments(old_segments)
             sinks.append(RecorderSink(first, session_id=session_id,
                                       config_toml=config_to_toml(config), seed=config.seed,
                                       learner=config.learner.name, resume_state=recorder_state,

@@ -3,8 +3,11 @@
 Contracts (`learn` applies them before the bench opens, so a mistake costs nothing):
 - A new session never replaces a file: an existing recording, one of its segment files
   (`run.seg1.mcap`, ...) or an existing checkpoint raises `SessionFileError` naming the file,
-  its session and what to do, unless `force`; with `force` the old segment files are removed
-  (they would read as part of the new session otherwise) and the others replaced. The
+  its session and what to do, unless `force`; with `force` the old segment files must be
+  removed (they would read as part of the new session otherwise) and the others replaced, but
+  only once the bench is open: `check_new_session` returns those segments, and `learn` removes
+  them (`remove_segments`) just before the new recording starts, so a bench that fails to open
+  leaves the old session whole. The
   checkpoint may not be the recording.
 - A checkpoint keeps the recording's first file relative to the checkpoint's own folder
   (`RECORDING_BASE`), so a session folder can be moved as a whole; `recording_path` resolves
@@ -60,8 +63,9 @@ def _same(a: str | Path, b: str | Path) -> bool:
     return os.path.abspath(a) == os.path.abspath(b)
 
 
-def check_new_session(record: str | None, checkpoint: str | None, force: bool) -> None:
-    """Refuse to overwrite (module docstring); with `force`, remove the old segment files."""
+def check_new_session(record: str | None, checkpoint: str | None, force: bool) -> list[Path]:
+    """Refuse to overwrite (module docstring); with `force`, return the old segment files
+    that the new session must remove once its bench is open (else [])."""
     from replay import find_segments
     if record and checkpoint and _same(record, checkpoint):
         raise SessionFileError(f"--checkpoint {checkpoint} is the --record file; give the "
@@ -80,8 +84,8 @@ def check_new_session(record: str | None, checkpoint: str | None, force: bool) -
                 raise SessionFileError(f"{later[0]} exists, a segment of an earlier session "
                                        f"recorded as {first}; move it away, pick another "
                                        "--record, or pass --force to replace that session")
-        for path in later:
-            path.unlink()
+    else:
+        later = []
     if checkpoint:
         check_output_file(checkpoint, "--checkpoint")
         if Path(checkpoint).exists() and not force:
@@ -89,6 +93,13 @@ def check_new_session(record: str | None, checkpoint: str | None, force: bool) -
             raise SessionFileError(f"{checkpoint} exists ({what}); resume it with 'microbench "
                                    f"learn --resume {checkpoint}', pick another --checkpoint, "
                                    "or pass --force to replace it")
+    return later
+
+
+def remove_segments(paths: list[Path]) -> None:
+    """Remove an old session's later segment files (those `check_new_session` returned)."""
+    for path in paths:
+        path.unlink(missing_ok=True)
 
 
 def check_resume_checkpoint(checkpoint: str, resume: str, session_id: str, force: bool) -> None:

@@ -74,6 +74,27 @@ def test_force_replaces_the_session_and_its_segments(tmp_path):
     assert mb("info", tmp_path / "run.mcap").exit_code == 0
 
 
+def test_force_leaves_the_old_session_whole_when_the_bench_does_not_open(tmp_path):
+    from drivers.backends import register_backend
+    from drivers.errors import DeviceError
+    from microbench.config import load_config
+    from microbench.learn import learn
+
+    def unplugged(settings, seed, argument):
+        raise DeviceError("no controller answers on /dev/ttyUSB0 (unplugged)")
+
+    register_backend("unplugged", unplugged, "a bench that does not open (tests)")
+    learn_tiny(tmp_path)
+    mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 3)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert "run.seg1.mcap" in before
+    config = load_config(TINY).replace(backend="unplugged")
+    with pytest.raises(DeviceError, match="unplugged"):
+        learn(config, record=str(tmp_path / "run.mcap"), checkpoint=str(tmp_path / "run.ckpt.npz"),
+              force=True, progress=False)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
 def test_a_leftover_segment_or_checkpoint_of_another_session_is_refused(tmp_path):
     learn_tiny(tmp_path, name="a.mcap")
     (tmp_path / "a.mcap").rename(tmp_path / "gone.mcap")
