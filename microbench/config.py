@@ -70,6 +70,9 @@ class SessionConfig:
     max_steps_per_episode: int = setting(
         1_000_000, 1, 10**9, "an episode longer than this is cut (and counted as not reaching the goal)")
     checkpoint_every_steps: int = setting(1000, 1, 10**9, "checkpoint at least this often, and at each episode end")
+    checkpoint_every_s: float = setting(
+        600.0, 0.0, 86_400.0,
+        "checkpoint also after this much wall-clock time since the last one (0: never)")
     reset_pushes: int = setting(
         5, 0, 1000, "random long pushes that reset a bench which cannot place the part by hand")
     part_lost_retries: int = setting(3, 0, 100, "re-observations before a lost part stops the session")

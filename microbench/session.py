@@ -7,7 +7,8 @@ attached.
 
 Crash safety: a checkpoint (learner, counters, every generator, the bench's own state, each
 sink's state) is written atomically when the session starts (a resumed one then points at its
-new recording segment), at each episode end and every `session.checkpoint_every_steps` steps.
+new recording segment), at each episode end, every `session.checkpoint_every_steps` steps and
+after `session.checkpoint_every_s` of wall time (on a physical bench, where a step takes seconds).
 It is always one of a complete step: an error in the middle of a step (after the learner
 chose, before the step's events were all handled) writes none, and the last one stays.
 `Session.restore` continues from one; on a bench without virtual time the part is observed
@@ -118,6 +119,7 @@ class Session:
         self._stopped_by_signal = False
         self._resumed = False
         self._last_checkpoint_step = 0
+        self._last_checkpoint_wall_s = time.monotonic()
         self._pending_checkpoint: tuple[int, bytes] | None = None  # (global step, npz bytes)
         # True from the learner's act() (or a reset's first draw) until the step's events are
         # all handled: a checkpoint then would pair a moved learner or world with the
@@ -158,6 +160,7 @@ class Session:
     def _checkpoint(self) -> None:
         """Write a checkpoint of the last complete step (nothing to do without a path)."""
         self._last_checkpoint_step = self.progress.global_step
+        self._last_checkpoint_wall_s = time.monotonic()
         if not self.checkpoint_path:
             return
         data = self.make_checkpoint().to_bytes()
@@ -390,6 +393,7 @@ class Session:
             self._mid_step = False
         gamma = cfg.learner.gamma
         every = cfg.session.checkpoint_every_steps
+        every_s = cfg.session.checkpoint_every_s
         before = self.bench.last_observation
         terminal = task.is_terminal(p.state)
         while not terminal and p.step < cfg.session.max_steps_per_episode:
@@ -438,7 +442,10 @@ class Session:
             p.global_step += 1
             before = after
             self._mid_step = False
-            if p.global_step - self._last_checkpoint_step >= every and not terminal:
+            ends = terminal or p.step >= cfg.session.max_steps_per_episode  # checkpoints anyway
+            if not ends and (
+                    p.global_step - self._last_checkpoint_step >= every
+                    or (every_s and time.monotonic() - self._last_checkpoint_wall_s >= every_s)):
                 self._checkpoint()
             if not getattr(self.bench, "virtual_time", False) or p.step % 256 == 0:
                 await asyncio.sleep(0)  # let signal handlers and other tasks run

@@ -145,6 +145,48 @@ def test_a_session_a_sink_stops_leaves_no_file_behind(tmp_path, monkeypatch):
     assert first.checkpoint is None and list(tmp_path.iterdir()) == []
 
 
+class _SlowSteps:
+    """Each step takes `seconds` of (fake) wall time; records the checkpoints written."""
+
+    name = "slow-steps"
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds, self.now_s, self.written = seconds, 0.0, []
+
+    def monotonic(self) -> float:
+        return self.now_s
+
+    def __getattr__(self, name):  # the rest of the time module
+        return getattr(time, name)
+
+    def handle(self, event) -> None:
+        from microbench.events import CheckpointWritten
+        if isinstance(event, StepDone):
+            self.now_s += self.seconds
+        elif isinstance(event, CheckpointWritten):
+            self.written.append(event.global_step)
+
+    def checkpoint_state(self):
+        return None
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("every_s", [0.0, 12.5])
+def test_a_slow_bench_checkpoints_by_wall_time_too(tmp_path, monkeypatch, every_s):
+    import microbench.session as S
+    clock = _SlowSteps(seconds=2.5)  # a push on a physical bench: 12.5 s every fifth step
+    monkeypatch.setattr(S, "time", clock)
+    config = _small(episodes=1, seed=2, learner_q0=0.5, session_checkpoint_every_s=every_s)
+    out = learn(config, checkpoint=str(tmp_path / "c.npz"), progress=False, extra_sinks=[clock])
+    assert out.result.global_step == 400  # cut at 400 steps: no episode end in between
+    if every_s:
+        assert clock.written == list(range(0, 400, 5)) + [400]
+    else:
+        assert clock.written == [0, 400]  # at the start and at the episode's end
+
+
 def test_checkpoint_is_plain_npz_and_bad_files_are_clear_errors(tmp_path):
     ckpt = tmp_path / "c.npz"
     learn(_small(episodes=1, seed=3), checkpoint=str(ckpt), progress=False)
