@@ -267,11 +267,7 @@ class Session:
         for k in range(p.reset_step, n):
             if self._stop_requested:
                 raise SessionInterrupted
-            if observation is None or self._observation_stale():
-                self._mid_step = True
-                observation = await self._observe_again()
-                if k > 0:  # within a reset (resumed): recorded, as the frame its pushes aim at
-                    self._emit(FrameObserved(observation.frame, observation, p.episode, k - n))
+            observation = await self._look_if_stale(observation, k, n)
             self._mid_step = True
             action = Action(stage=int(self.rng.integers(3)), long=True)
             try:
@@ -289,8 +285,21 @@ class Session:
             self._emit(FrameObserved(observation.frame, observation, p.episode, k - n))
             p.reset_step = k + 1
             self._mid_step = False
-        if observation is None or self._observation_stale():
-            observation = await self._observe_again()
+        return await self._look_if_stale(observation, n, n)
+
+    async def _look_if_stale(self, observation: Observation | None, k: int, n: int) -> Observation:
+        """`observation`, or the part observed again when there is none yet or the bench's is
+        stale (resumed on a physical bench) before reset push `k` of `n` (k = n: before the
+        episode's first step). Within a reset (k > 0) the new frame is recorded: it is the
+        frame the next push aims at, and the one a lost reset push found the part in again.
+        Not at k = 0: a session's first observation is never recorded (strict replay makes
+        it up from the first step)."""
+        if observation is not None and not self._observation_stale():
+            return observation
+        self._mid_step = True
+        observation = await self._observe_again()
+        if k > 0:
+            self._emit(FrameObserved(observation.frame, observation, self.progress.episode, k - n))
         return observation
 
     # --- the loop ----------------------------------------------------------------------

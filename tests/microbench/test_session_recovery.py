@@ -227,3 +227,54 @@ def test_ctrl_c_as_a_push_starts_reaches_the_bench_while_it_pushes(tmp_path):
                     checkpoint=str(tmp_path / f"run{k}.ckpt.npz"), session_hook=ctrl_c.hook)
         assert ctrl_c.aborted_in_time
         assert out.result.interrupted and out.result.global_step == 0
+
+
+class _PhysicalBench:
+    """The simulated bench made physical: pushes in a thread, nothing places the part, and
+    (first run) Ctrl-C as push number `interrupt_at` starts; (resumed run) the part must be
+    looked at again, as `load_state_dict` makes a physical bench do."""
+
+    def __init__(self, interrupt_at: int | None) -> None:
+        self.interrupt_at, self.pushes = interrupt_at, 0
+
+    def hook(self, session) -> None:
+        import signal
+        import threading
+        bench = session.bench
+        bench.virtual_time = False
+        bench._placer = None
+        if self.interrupt_at is None:
+            bench._stale = True
+            return
+        push = bench.push
+
+        def push_or_ctrl_c(action):
+            self.pushes += 1
+            if self.pushes == self.interrupt_at:
+                signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
+                deadline = time.monotonic() + 10.0  # a bound, not a measure
+                while not bench.aborted and time.monotonic() < deadline:
+                    time.sleep(0.001)
+            return push(action)
+        bench.push = push_or_ctrl_c
+
+
+@pytest.mark.parametrize("interrupt_at", [1, 3, 5])
+def test_interrupted_in_a_reset_by_pushes_then_resumed_replays_strictly(tmp_path, interrupt_at):
+    # three reset pushes: Ctrl-C on the first, on the last (the checkpoint then says the reset
+    # is done, and the part is found again before the first step), or on a step's push
+    config = small_config().replace(session_episodes=1, session_max_steps_per_episode=20,
+                                    session_reset_pushes=3)
+    rec, ckpt = tmp_path / "r.mcap", tmp_path / "r.ckpt.npz"
+    first = learn(config, record=str(rec), checkpoint=str(ckpt), progress=False,
+                  session_hook=_PhysicalBench(interrupt_at).hook)
+    assert first.result.interrupted
+    resumed = learn(None, resume=str(ckpt), progress=False, session_hook=_PhysicalBench(None).hook)
+    assert not resumed.result.interrupted and resumed.result.steps_per_episode == [20]
+    recording = open_recording(rec)
+    assert [p.lost for p in recording.pushes()].count(True) == 1
+    frames = {f.sequence for f in recording.frames()}
+    assert all(s.frame_sequence in frames for s in recording.steps())
+    strict = run_replay([str(rec)], mode="strict")
+    assert strict["ok"] and strict["divergences"] == 0 and strict["states_match"], strict
+    assert strict["steps"] == 20
