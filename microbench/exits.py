@@ -6,7 +6,7 @@
 - 3 (`DEVICE`): a device error while the command ran (`drivers.errors.DeviceError`: a lost part,
   a limit, a timeout, a vanished port); the line is `error: <Type>: <message>`;
 - 130 / 143: `learn` interrupted by SIGINT / SIGTERM (128 + the signal's number), after every
-  axis stopped and a checkpoint was written.
+  axis stopped; the checkpoint is of the last complete step.
 
 `fail` and `device_fail` print the line on standard error and exit; no traceback.
 """
@@ -60,7 +60,10 @@ def config_or_fail(config_path: str | None, **overrides):
         given = {k: v for k, v in overrides.items() if v is not None}
         if not given:
             return config
-        config = config.replace(**given)
+        try:
+            config = config.replace(**given)
+        except ValueError as exc:  # a range check of a section: name where the value came from
+            raise ValueError(f"the command-line options: {exc}") from None
         check_config(config, f"{config_path} with the command-line options" if config_path
                      else "the command-line options")
         return config

@@ -123,7 +123,7 @@ class _SignalNoter:
 
 
 def _resumed_config(restored: Checkpoint, resume: str, episodes: int | None) -> Config:
-    """The checkpoint's configuration, with `episodes` (at least the episodes done) if given;
+    """The checkpoint's configuration, with `episodes` (more than the episodes done) if given;
     `SessionComplete` when no episode is left."""
     config = config_from_dict(tomllib.loads(restored.meta["config_toml"]), f"{resume} (configuration)")
     done = int(restored.meta["progress"]["episode"])
@@ -164,8 +164,11 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
         checkpoint = checkpoint or resume
         check_resume_checkpoint(checkpoint, resume, session_id, force)
         recorder_state = restored.meta.get("sinks", {}).get("recorder")
-        first = (check_resumed_recording(recorder_state, resume, session_id, force)
-                 if recorder_state is not None else None)
+        if recorder_state is not None:
+            first, old_segments = check_resumed_recording(recorder_state, resume, session_id,
+                                                          force)
+        else:
+            first = None
     else:
         if episodes is not None:
             config = config.replace(session_episodes=episodes)
@@ -194,14 +197,33 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
             session_hook(session)
         result = asyncio.run(session.run())
         recording = str(sinks[0].path) if sinks and isinstance(sinks[0], RecorderSink) else None
-        return LearnOutcome(result=result, config=config, n_states=task.n_states,
-                            recording=recording, checkpoint=session.checkpoint_path,
-                            session_id=session_id,
-                            signal=noter.signal if result.interrupted else None)
-    finally:
-        for sink in sinks:
-            sink.close()
-        bench.close()
+        outcome = LearnOutcome(result=result, config=config, n_states=task.n_states,
+                               recording=recording, checkpoint=session.checkpoint_path,
+                               session_id=session_id,
+                               signal=noter.signal if result.interrupted else None)
+    except BaseException as exc:
+        _close_all(sinks, bench, pending=exc)
+        raise
+    _close_all(sinks, bench, pending=None)
+    return outcome
+
+
+def _close_all(sinks, bench, pending: BaseException | None) -> None:
+    """Close every sink, then the bench, whatever fails: one that raises (a recorder on a full
+    disk) does not keep the others, or the serial ports and the camera, open. With an error
+    `pending` (the session's own, which matters more) the failures are attached to it as
+    notes; without, the first of them is raised once all are closed."""
+    errors = []
+    for closable in [*sinks, bench]:
+        try:
+            closable.close()
+        except Exception as exc:  # noqa: BLE001 - collected, reported below
+            errors.append((closable, exc))
+    if pending is not None:
+        for closable, exc in errors:
+            pending.add_note(f"also, closing {getattr(closable, 'name', closable)} failed: {exc!r}")
+    elif errors:
+        raise errors[0][1]
 
 
 __all__ = ["LearnError", "LearnOutcome", "SessionComplete", "SessionFileError", "build_learner",

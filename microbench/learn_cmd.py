@@ -8,6 +8,7 @@ checked and existing files kept (`microbench.session_files`). Exit statuses: `mi
 
 from __future__ import annotations
 
+import errno
 import json
 import sys
 from pathlib import Path
@@ -83,8 +84,9 @@ def learn(ctx, config_path, backend, learner, episodes, seed, epsilon, gamma, al
           as_json):
     """Learn to bring the part to the goal pixel (the main job; simulated bench by default).
 
-    Exit status: 0 done, 2 a mistake in the input (nothing moved), 3 a device error (every
-    axis stopped, a checkpoint written), 130 / 143 interrupted by SIGINT / SIGTERM."""
+    Exit status: 0 done, 2 a mistake in the input (nothing moved) or a failed write, 3 a
+    device error (every axis stopped, the last checkpoint kept), 130 / 143 interrupted by
+    SIGINT / SIGTERM."""
     from drivers.errors import BackendError, DeviceError
     from learners import LearnerConfigError
     from replay import RecordingError
@@ -125,7 +127,7 @@ def learn(ctx, config_path, backend, learner, episodes, seed, epsilon, gamma, al
             LearnerConfigError, RerunError, FileExistsError, ValueError) as exc:
         _fail(str(exc))
     except OSError as exc:  # a write that failed mid-session (a full disk, a folder removed)
-        _fail(write_error_text(exc.filename or "", exc))
+        _fail(_failed_write_text(exc, record, checkpoint or resume))
     out = outcome.to_json()
     if out["interrupted"]:
         click.echo(f"interrupted after {out['steps']} steps; every axis stopped. Resume with:\n"
@@ -136,6 +138,19 @@ def learn(ctx, config_path, backend, learner, episodes, seed, epsilon, gamma, al
         _print_learn_summary(out, outcome)
     if out["interrupted"]:
         sys.exit(interrupted_status(outcome.signal))
+
+
+def _failed_write_text(exc: OSError, record: str | None, checkpoint: str | None) -> str:
+    """The error line of a write that failed mid-session. A write (not an open) carries no
+    file name: the session's files are named instead. A full disk or file-size limit says
+    so, and a checkpoint that exists is offered for resuming."""
+    where = exc.filename or " or ".join(str(p) for p in (record, checkpoint) if p) \
+        or "a session file"
+    resume = (f"; then resume with 'microbench learn --resume {checkpoint}'"
+              if checkpoint and Path(checkpoint).exists() else "")
+    if exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+        return f"{where}: {exc.strerror}; free disk space or raise the file size limit{resume}"
+    return write_error_text(where, exc) + resume
 
 
 def _print_learn_summary(out: dict, outcome) -> None:

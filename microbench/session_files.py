@@ -13,8 +13,9 @@ Contracts (`learn` applies them before the bench opens, so a mistake costs nothi
   (`RECORDING_BASE`), so a session folder can be moved as a whole; `recording_path` resolves
   it (an older checkpoint's path, kept as typed, against the working directory).
 - A resumed session needs its first file where the checkpoint expects it, and writes the next
-  segment file, which must not exist yet (unless `force`): `CheckpointError` /
-  `SessionFileError` otherwise.
+  segment file; neither it nor any later segment may exist (they hold steps the checkpoint
+  has not seen), unless `force`, which removes them all once the bench is open:
+  `CheckpointError` / `SessionFileError` otherwise.
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def recording_session(path: Path) -> str:
 
 
 def checkpoint_session(path: Path) -> tuple[str | None, str]:
-    """(session id or None, a description such as 'session 5f29…, 3/50 episodes')."""
+    """(session id or None, a description such as 'session 5f29…, 3 episodes done')."""
     try:
         meta = Checkpoint.load(path).meta
     except CheckpointError:
@@ -70,12 +71,12 @@ def check_new_session(record: str | None, checkpoint: str | None, force: bool) -
     if record and checkpoint and _same(record, checkpoint):
         raise SessionFileError(f"--checkpoint {checkpoint} is the --record file; give the "
                                "checkpoint another name (by default RUN.ckpt.npz beside RUN.mcap)")
-    if record:
-        check_output_file(record, "--record")
+    later: list[Path] = []
+    if record:  # what would be replaced first: a refused command creates no folder
         first = Path(record)
         later = find_segments(first)[1:]
         if not force:
-            if first.exists():
+            if first.is_file():
                 hint = (f"resume it with 'microbench learn --resume {checkpoint}'"
                         if checkpoint and Path(checkpoint).exists() else "recover or move it")
                 raise SessionFileError(f"{first} exists ({recording_session(first)}); {hint}, "
@@ -84,15 +85,16 @@ def check_new_session(record: str | None, checkpoint: str | None, force: bool) -
                 raise SessionFileError(f"{later[0]} exists, a segment of an earlier session "
                                        f"recorded as {first}; move it away, pick another "
                                        "--record, or pass --force to replace that session")
-    else:
-        later = []
+    if checkpoint and Path(checkpoint).is_file() and not force:
+        _, what = checkpoint_session(Path(checkpoint))
+        raise SessionFileError(f"{checkpoint} exists ({what}); resume it with 'microbench "
+                               f"learn --resume {checkpoint}', pick another --checkpoint (by "
+                               "default RUN.ckpt.npz beside --record RUN.mcap), or pass --force "
+                               "to replace it")
+    if record:
+        check_output_file(record, "--record")
     if checkpoint:
         check_output_file(checkpoint, "--checkpoint")
-        if Path(checkpoint).exists() and not force:
-            _, what = checkpoint_session(Path(checkpoint))
-            raise SessionFileError(f"{checkpoint} exists ({what}); resume it with 'microbench "
-                                   f"learn --resume {checkpoint}', pick another --checkpoint, "
-                                   "or pass --force to replace it")
     return later
 
 
@@ -129,9 +131,11 @@ def recording_path(state: dict, checkpoint: str | Path) -> Path:
 
 
 def check_resumed_recording(state: dict, checkpoint: str, session_id: str,
-                            force: bool) -> Path:
-    """The first file of a resumed session's recording, once it is there and the next
-    segment file is free (module docstring)."""
+                            force: bool) -> tuple[Path, list[Path]]:
+    """The first file of a resumed session's recording, once it is there and no segment
+    from the next one on exists (module docstring); and, with `force`, those segment files,
+    which the resumed session must remove once its bench is open (else [])."""
+    from replay import find_segments
     from replay.records import RecorderPosition
     from replay.writer import segment_path
     first = recording_path(state, checkpoint)
@@ -142,10 +146,22 @@ def check_resumed_recording(state: dict, checkpoint: str, session_id: str,
             "checkpoint side by side)")
     segment = RecorderPosition.from_dict(state["position"]).segment + 1
     following = segment_path(first, segment)
-    if following.exists() and not force:
+    # Any segment from `segment` on belongs to a run this checkpoint has not seen (resumed
+    # from it before, or from a later checkpoint written elsewhere): the reader would chain
+    # it onto the new run's segment.
+    stale = [p for p in find_segments(first)[1:] if _segment_index(p) >= segment]
+    if stale and not force:
+        names = ", ".join(str(p) for p in stale)
         raise SessionFileError(
-            f"{following} exists: session {_short(session_id)} was resumed from {checkpoint} "
-            "before and that run stopped before its first checkpoint; move that file aside and "
-            "resume again (its steps are not in the checkpoint), or pass --force to replace it")
+            f"{names} {'exists' if len(stale) == 1 else 'exist'}: session "
+            f"{_short(session_id)} went on after {checkpoint} was written (a run resumed from "
+            "it, or from a later checkpoint kept elsewhere) and those steps are not in this "
+            "checkpoint; resume from the latest checkpoint, or move the files aside and resume "
+            "again, or pass --force to replace them")
     check_output_file(following, "the next segment")
-    return first
+    return first, stale
+
+
+def _segment_index(path: Path) -> int:
+    """3 for `run.seg3.mcap` (a name `find_segments` returned)."""
+    return int(path.name.rsplit(".seg", 1)[1].removesuffix(".mcap"))

@@ -176,11 +176,35 @@ def test_an_existing_next_segment_names_the_session_and_what_to_do(tmp_path):
     result = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 2)
     assert result.exit_code == 2
     assert "run.seg1.mcap exists" in result.stderr and first["session_id"][:8] in result.stderr
-    assert "move that file aside" in result.stderr and "--force" in result.stderr
+    assert "move the files aside" in result.stderr and "--force" in result.stderr
     assert stale.read_bytes() == b"left by a resume that died early"
     forced = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 2, "--force")
     assert forced.exit_code == 0, forced.output
     assert mb("info", tmp_path / "run.mcap").exit_code == 0
+
+
+def test_resuming_an_older_checkpoint_refuses_every_later_segment_and_force_removes_them(tmp_path):
+    # a run resumed with --checkpoint elsewhere went on into seg1 and seg2; resuming the first
+    # checkpoint again must not leave seg2 to be read as the new seg1's continuation
+    learn_tiny(tmp_path, episodes=1)
+    old = tmp_path / "run.ckpt.npz"
+    other = tmp_path / "other.ckpt.npz"
+    assert mb("learn", "--resume", old, "--episodes", 2, "--checkpoint", other).exit_code == 0
+    assert mb("learn", "--resume", other, "--episodes", 3).exit_code == 0
+    assert [p.name for p in find_segments(tmp_path / "run.mcap")] == \
+        ["run.mcap", "run.seg1.mcap", "run.seg2.mcap"]
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    refused = mb("learn", "--resume", old, "--episodes", 2)
+    assert refused.exit_code == 2
+    assert "run.seg1.mcap" in refused.stderr and "run.seg2.mcap" in refused.stderr
+    assert "latest checkpoint" in refused.stderr
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    forced = mb("learn", "--resume", old, "--episodes", 2, "--force", "--json")
+    assert forced.exit_code == 0, forced.output
+    assert [p.name for p in find_segments(tmp_path / "run.mcap")] == ["run.mcap", "run.seg1.mcap"]
+    recording = open_recording(find_segments(tmp_path / "run.mcap"))
+    assert len(list(recording.episodes())) == 2
+    assert sum(1 for _ in recording.steps()) == last_json(forced)["steps"]
 
 
 def test_relative_record_resumed_from_another_folder_records_beside_the_first_file(tmp_path):
@@ -252,3 +276,23 @@ def test_checkpoints_of_older_releases_keep_their_path_as_typed(tmp_path):
     assert recording_path({"first_path": "day1/run.mcap"}, ckpt) == Path("day1/run.mcap")
     assert recording_path({"first_path": "run.mcap", "first_path_base": "checkpoint"}, ckpt) == \
         tmp_path / "runs" / "run.mcap"
+
+
+def test_a_full_disk_names_the_session_files_and_how_to_resume(tmp_path):
+    import resource
+
+    def small_file_limit():  # 200 KiB: the recording outgrows it in the second episode
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200 * 1024, resource.RLIM_INFINITY))
+
+    run = subprocess.run(CLI + ["learn", "--config", str(TINY), "--episodes", "3", "--record",
+                                str(tmp_path / "r.mcap")],
+                         capture_output=True, text=True, timeout=120, preexec_fn=small_file_limit)
+    assert run.returncode == 2, run.stderr
+    line = run.stderr.strip().splitlines()[-1]
+    assert line.startswith(f"error: {tmp_path / 'r.mcap'} or {tmp_path / 'r.ckpt.npz'}: File too large")
+    assert "free disk space" in line and f"--resume {tmp_path / 'r.ckpt.npz'}" in line
+    assert "Traceback" not in run.stderr
+    # the advice works once there is room again
+    resumed = mb("learn", "--resume", tmp_path / "r.ckpt.npz", "--json")
+    assert resumed.exit_code == 0, resumed.output
+    assert len(last_json(resumed)["steps_per_episode"]) == 3

@@ -307,3 +307,63 @@ def test_progress_bar_off_a_terminal_ends_on_the_sessions_own_figures():
     final = stream.getvalue().rstrip().splitlines()[-1]
     assert "3/3" in final
     assert f"{sum(steps)} pushes" in final and f"last episode {steps[-1]} steps" in final
+
+
+class _ClosesBadly:
+    name = "bad-close"
+
+    def __init__(self, closed: list) -> None:
+        self.closed = closed
+
+    def handle(self, event) -> None:
+        pass
+
+    def checkpoint_state(self):
+        return None
+
+    def close(self) -> None:
+        self.closed.append(self.name)
+        raise OSError(28, "No space left on device")
+
+
+class _Spy(_ClosesBadly):
+    name = "spy"
+
+    def close(self) -> None:
+        self.closed.append(self.name)
+
+
+def _watch_bench_close(closed):
+    def hook(session):
+        close = session.bench.close
+
+        def watched():
+            closed.append("bench")
+            close()
+        session.bench.close = watched
+    return hook
+
+
+def test_a_sink_that_fails_to_close_does_not_keep_the_others_or_the_bench_open():
+    closed: list = []
+    with pytest.raises(OSError, match="No space left"):
+        learn(_small(episodes=1), progress=False, extra_sinks=[_ClosesBadly(closed), _Spy(closed)],
+              session_hook=_watch_bench_close(closed))
+    assert closed == ["bad-close", "spy", "bench"]
+
+
+def test_the_sessions_own_error_wins_over_a_failed_close():
+    closed: list = []
+
+    class Fails(_Spy):
+        name = "fails"
+
+        def handle(self, event) -> None:
+            if isinstance(event, StepDone):
+                raise RuntimeError("the sink broke mid-session")
+
+    with pytest.raises(RuntimeError, match="broke mid-session") as caught:
+        learn(_small(episodes=1), progress=False, extra_sinks=[Fails(closed), _ClosesBadly(closed)],
+              session_hook=_watch_bench_close(closed))
+    assert closed == ["fails", "bad-close", "bench"]
+    assert any("closing bad-close failed" in note for note in caught.value.__notes__)
