@@ -45,10 +45,11 @@ import time
 
 from .bench import GenericBench
 from .calibration import CalibrationError, load_calibration
-from .errors import BackendError, DeviceConnectionError
+from .errors import BackendError
 from .geometry import BenchGeometry
 from .locator import PartLocator
 from .opencv_camera import OpenCVCamera
+from .pi.ports import PortOpenError
 from .pi.stage import PIStage
 from .protocols import Stage
 from .real_config import PusherConfig, RealConfig
@@ -179,19 +180,21 @@ def bench_geometry(settings, calibration: str | None) -> BenchGeometry:
 
 
 def open_stage(cfg: RealConfig, pusher: int, p: PusherConfig, settings) -> BenchStage:
-    """Pusher `pusher`'s stage; a port that does not open raises `DeviceConnectionError`
-    naming the configuration's key (`real.ports`), not a command-line option."""
+    """Pusher `pusher`'s stage. A port that does not open raises `PortOpenError` (its
+    reason and errno kept: permission, busy, no such device) whose message names the
+    configuration's key (`real.ports[i].port`), not a command-line option. A port that
+    opened and then failed (no answer to *IDN?, a write error) raises as the driver did."""
     port = next(q for q in cfg.ports if q.port == p.port)
     try:
         return _open_stage(cfg, pusher, p, port, settings)
-    except DeviceConnectionError as exc:
-        if not isinstance(exc.__cause__, (OSError, ValueError)):  # opened, then failed
-            raise
+    except PortOpenError as exc:
         index = next(i for i, q in enumerate(cfg.ports) if q.port == p.port)
-        raise DeviceConnectionError(
-            f"pusher {pusher}: cannot open real.ports[{index}].port {p.port!r} at {port.baud} "
-            f"baud ({exc.__cause__}); check the cable and the port in [[real.ports]] "
-            "(`microbench devices` lists the ports)") from exc.__cause__
+        key = f"real.ports[{index}].port"
+        advice = exc.summary.replace("the --port path", f"{key} in the configuration")
+        raise PortOpenError(
+            exc.port, exc.reason, exc.errno, exc.detail,
+            f"pusher {pusher}: cannot open {key} {p.port!r} at {port.baud} baud: {advice} "
+            f"({exc.detail})") from exc.__cause__
 
 
 def _open_stage(cfg: RealConfig, pusher: int, p: PusherConfig, port, settings) -> BenchStage:

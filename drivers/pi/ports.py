@@ -51,6 +51,7 @@ class PortOpenError(DeviceConnectionError):
         self.port = port
         self.reason = reason
         self.errno = errno
+        self.detail = detail
         happened, advice = _TEXTS[reason]
         self.summary = f"{happened or detail}; {advice}"
 

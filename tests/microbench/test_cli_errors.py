@@ -48,16 +48,38 @@ def test_a_device_error_is_one_line_with_its_type_and_exit_3(no_part, tmp_path, 
     assert not (tmp_path / "c.json").exists()
 
 
-def test_a_port_that_does_not_open_names_the_configuration_key(tmp_path):
-    port = "/dev/nonexistent-microbench-port"
+def _real_config(tmp_path, port):
     pushers = "".join(f'[[real.pushers]]\nport = "{port}"\naddress = {a}\naxis = "1"\n'
                       for a in (1, 2, 3))
     config = tmp_path / "real.toml"
     config.write_text(f'backend = "real"\n[[real.ports]]\nport = "{port}"\ndaisy_chain = true\n'
                       + pushers)
-    result = mb("learn", "--config", config, "--episodes", "1")
-    assert_error(result, 3, "DeviceConnectionError", "real.ports[0].port", port)
+    return config
+
+
+def test_a_port_that_does_not_open_names_the_configuration_key(tmp_path):
+    port = "/dev/nonexistent-microbench-port"
+    result = mb("learn", "--config", _real_config(tmp_path, port), "--episodes", "1")
+    assert_error(result, 3, "PortOpenError", "real.ports[0].port", port, "no such device")
     assert "--port" not in result.stderr
+
+
+def test_a_port_another_program_holds_says_so(tmp_path):
+    import os
+
+    import serial
+    controller, device = os.openpty()
+    port = os.ttyname(device)
+    holder = serial.Serial(port, exclusive=True)  # a session already running on it
+    try:
+        result = mb("learn", "--config", _real_config(tmp_path, port), "--episodes", "1")
+    finally:
+        holder.close()
+        os.close(controller)
+        os.close(device)
+    assert_error(result, 3, "PortOpenError", "real.ports[0].port", port,
+                 "busy: another program holds it", "close the other program")
+    assert "check the cable" not in result.stderr
 
 
 def test_command_line_push_lengths_are_checked_before_the_session():
