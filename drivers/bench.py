@@ -116,14 +116,14 @@ class GenericBench:
         return self._aborted.is_set()
 
     def observe(self) -> Observation:
-        return self._observe_after(None)
+        return self.observe_after(None)
 
-    def _observe_after(self, end_ns: int | None) -> Observation:
-        """Observe in a frame taken at or after `end_ns` (a push's end; None: any frame,
-        `observe`). A camera may hand
-        out older frames first (one waiting in its slot, one read ahead): they show the part
-        before the push or the tip mid-retract, and are skipped. Waits at most the camera's
-        `timeout_s` (DeviceTimeout, every axis stopped)."""
+    def observe_after(self, end_ns: int | None) -> Observation:
+        """Observe in a frame taken at or after `end_ns` on the bench clock (the end of a push
+        or of a move; None: any frame, `observe`). A camera may hand out older frames first
+        (one waiting in its slot, one read ahead): they show the part before the motion or the
+        tip mid-retract, and are skipped. Waits at most the camera's `timeout_s`
+        (DeviceTimeout, every axis stopped)."""
         timeout_s = float(getattr(self.camera, "timeout_s", FRESH_FRAME_TIMEOUT_S))
         deadline = time.monotonic() + timeout_s
         try:
@@ -131,7 +131,7 @@ class GenericBench:
             while end_ns is not None and frame.time_ns < end_ns:
                 if time.monotonic() >= deadline:
                     raise DeviceTimeout(
-                        f"{self.name}: no frame taken after the push ended within {timeout_s:g} s "
+                        f"{self.name}: no frame taken after the motion ended within {timeout_s:g} s "
                         f"(the last one is {(end_ns - frame.time_ns) / NS_PER_S:.3f} s older); "
                         "every axis was stopped - check that the camera delivers live frames")
                 frame = self.camera.grab()
@@ -168,7 +168,7 @@ class GenericBench:
         report = None
         try:
             report = self._push(action, before)
-            after = self._observe_after(report.end_time_ns)
+            after = self.observe_after(report.end_time_ns)
         except BaseException as exc:
             self.stop()
             self._stale = True  # the part may have moved

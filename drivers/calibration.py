@@ -160,9 +160,13 @@ def calibrate(bench, guess: BenchGeometry, *, step_mm: float = 0.2, steps: int =
 
 
 def _observe(bench, settle_grabs: int):
+    """The part in a frame taken after now (the end of a move, or of placing the part): a
+    camera that keeps a frame waiting would otherwise show it where it was before. With
+    `settle_grabs` > 1, that many frames less one are dropped first (a part still settling)."""
+    since_ns = bench.clock_ns()
     for _ in range(max(0, settle_grabs - 1)):
         bench.camera.grab()
-    return bench.observe()
+    return bench.observe_after(since_ns)
 
 
 def _entry_point_mm(estimate: BenchGeometry, pusher: int, margin_mm: float,

@@ -42,6 +42,37 @@ def test_sim_calibration_recovers_the_geometry_from_a_wrong_guess():
     assert all(n >= 12 for n in result.residuals["contact_points"])
 
 
+class _FrameInTheSlot:
+    """A camera that hands out the frame it read before (a real one keeps the newest frame
+    waiting in its slot): after a move, the first grab shows the part where it was."""
+
+    timeout_s = 1.0
+
+    def __init__(self, inner) -> None:
+        self.inner, self.slot = inner, None
+
+    def grab(self):
+        new = self.inner.grab()
+        old, self.slot = self.slot, new
+        return old or new
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def test_calibration_looks_at_frames_taken_after_each_probe_move():
+    settings = BenchSettings()
+    truth = BenchGeometry.from_design(settings.geometry)
+    bench = open_bench("sim", settings, seed=2)
+    bench.camera = _FrameInTheSlot(bench.camera)
+    try:
+        result = calibrate(bench, truth)
+    finally:
+        bench.close()
+    assert_recovered(result.geometry, truth)
+    assert result.residuals["max_contact_rms_px"] < 0.1
+
+
 def test_microbench_calibrate_on_hil_recovers_the_geometry(tmp_path):
     from microbench.calibrate import calibrate as calibrate_cmd
     out = tmp_path / "hil-cal.json"
