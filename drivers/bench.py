@@ -14,6 +14,7 @@ which a caller may retry: `observe()` stops before a lost part is looked for aga
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -27,6 +28,8 @@ from .motion import NS_PER_S
 from .protocols import Camera, Stage
 from .settings import check_ranges, setting
 from .types import N_PUSHERS, Action, Observation, PushReport
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -281,22 +284,27 @@ class GenericBench:
         self._aborted.clear()
 
     def stop(self) -> None:
+        """Stop every axis; one that cannot be stopped (its port gone) does not keep the
+        others moving: the failure is logged as a warning, naming the stage, and the next
+        stage is stopped."""
         for stage in self.stages:
             try:
                 stage.stop()
-            except Exception:  # noqa: BLE001 - stopping must reach every axis
-                pass
+            except Exception as exc:  # noqa: BLE001 - stopping must reach every axis
+                log.warning("%s: could not stop %s: %s", self.name,
+                            getattr(stage, "name", stage), exc)
 
     def close(self) -> None:
+        """Close every stage (each stops its axis first) and the camera. Idempotent."""
         if self._closed:
             return
         self._closed = True
-        self.stop()
         for stage in self.stages:
             try:
                 stage.close()
-            except Exception:  # noqa: BLE001
-                pass
+            except Exception as exc:  # noqa: BLE001 - every device must be given back
+                log.warning("%s: could not close %s: %s", self.name,
+                            getattr(stage, "name", stage), exc)
         try:
             self.camera.close()
         finally:

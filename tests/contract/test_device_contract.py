@@ -109,3 +109,21 @@ def test_stop_does_not_latch_abort_does_until_cleared(bench):
     report, observation = bench.push(Action(1, True))
     assert not bench.aborted and report.contact in (True, False)
     assert report.reached_retract_mm == pytest.approx(bench.push_config.home_mm, abs=1e-3)
+
+
+def test_an_axis_that_cannot_be_stopped_does_not_keep_the_others_moving(bench, caplog):
+    from drivers.errors import DeviceConnectionError
+    stopped = []
+    for i, stage in enumerate(bench.stages):
+        stop = stage.stop
+
+        def watched(stop=stop, i=i):
+            stopped.append(i)
+            if i == 0:
+                raise DeviceConnectionError("pusher 0: the port vanished")
+            stop()
+        stage.stop = watched
+    with caplog.at_level("WARNING", logger="drivers.bench"):
+        bench.stop()
+    assert stopped == [0, 1, 2]
+    assert "could not stop" in caplog.text and "port vanished" in caplog.text
