@@ -5,6 +5,7 @@ statuses and error lines: `microbench.exits`."""
 from __future__ import annotations
 
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from .config import config_docs
 from .devices_cmd import devices
 from .exits import checked as _checked
 from .exits import config_or_fail as _load
-from .exits import device_fail, plain_warnings
+from .exits import device_fail, interrupted_status, plain_warnings
 from .exits import fail as _fail
 from .learn_cmd import learn
 from .outputs import check_image_file, check_output_dir, check_output_file, write_error_text
@@ -255,6 +256,7 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
     if name in ("efficiency", "all"):
         _check_experiment_options(ctx, name, world)
     _checked(check_output_dir, out, "--out")
+    out = str(Path(out).resolve())  # Dask workers run elsewhere: they get absolute paths
     names = [*EXPERIMENTS, "efficiency"] if name == "all" else [name]
     summaries = []
     try:
@@ -267,13 +269,21 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
                 summary = run_experiment(each, runs=runs, episodes=episodes, out=out,
                                          executor=executor, progress=not as_json, world=world,
                                          model_samples=model_samples)
+            except KeyboardInterrupt:
+                click.echo(f"interrupted: {each}'s CSV, plot and report section were not "
+                           "written (a run is never cut short); run it again: its results "
+                           "depend only on the seeds", err=True)
+                sys.exit(interrupted_status(signal.SIGINT))
             except OSError as exc:
-                _fail(write_error_text(out, exc))
+                _fail(write_error_text(exc.filename or out, exc))
             summaries.append(summary)
             if not as_json:
                 where = f" ({summary['world']})" if "world" in summary else ""
-                click.echo(f"{each}{where}: {summary['runs']} runs in {summary['wall_s']} s on "
-                           f"{summary['executor']}; {summary['csv']}, {summary['plot']}")
+                model = (f" after {summary['model_wall_s']} s building the model"
+                         if summary.get("model_wall_s", 0) >= 1 else "")
+                click.echo(f"{each}{where}: {summary['runs']} runs in {summary['wall_s']} s"
+                           f"{model} on {summary['executor']}; {summary['csv']}, "
+                           f"{summary['plot']}")
     if as_json:
         click.echo(json.dumps({"experiments": [{k: v for k, v in s.items() if k != "results"}
                                                for s in summaries],

@@ -141,7 +141,8 @@ def _resumed_config(restored: Checkpoint, resume: str, episodes: int | None) -> 
 
 def learn(config: Config, *, record: str | None = None, checkpoint: str | None = None,
           resume: str | None = None, progress: bool = True, extra_sinks=(),
-          session_hook=None, episodes: int | None = None, force: bool = False) -> LearnOutcome:
+          session_hook=None, episodes: int | None = None, force: bool = False,
+          handle_signals: bool = True) -> LearnOutcome:
     """Run a session (or resume one from `resume`, a checkpoint file) and return its outcome.
 
     Files are checked before the bench opens (`session_files`): an existing recording,
@@ -149,7 +150,8 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
     session takes its configuration and recording from the checkpoint (`record` must be
     None) and may be extended to `episodes`; `SessionComplete` when nothing is left to do.
     `session_hook`, if given, is called with the `Session` before it runs (experiments use it
-    to give a sink access to the learner and to `request_stop`)."""
+    to give a sink access to the learner and to `request_stop`). `handle_signals=False` leaves
+    SIGINT / SIGTERM alone (experiments: a run is whole or raises, never cut short)."""
     restored = None
     session_id = uuid.uuid4().hex
     first = record
@@ -180,7 +182,7 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
         task = PushTask(bench.geometry, config.task)
         learner = build_learner(config, task)
         session = Session(bench, task, learner, config, session_id=session_id,
-                          checkpoint_path=checkpoint)
+                          checkpoint_path=checkpoint, handle_signals=handle_signals)
         sink_states = session.restore(restored) if restored is not None else {}
         recorder_state = sink_states.get("recorder")
         if first is not None:

@@ -105,8 +105,11 @@ class Session:
 
     def __init__(self, bench, task: PushTask, learner: Learner, config: Config, *,
                  session_id: str, sinks: list[Sink] | None = None,
-                 checkpoint_path: str | None = None) -> None:
+                 checkpoint_path: str | None = None, handle_signals: bool = True) -> None:
         self.bench = bench
+        #: False: SIGINT / SIGTERM keep their own handlers (an experiment's run raises
+        #: KeyboardInterrupt instead of returning a shortened, "interrupted" result).
+        self.handle_signals = handle_signals
         self.task = task
         self.learner = learner
         self.config = config
@@ -308,7 +311,7 @@ class Session:
         # many steps without yielding, and a handler must still stop it after the step in
         # flight. (They run in the main thread between bytecodes; elsewhere none is installed.)
         previous = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM) if self.handle_signals else ():
             try:
                 previous[sig] = signal.signal(sig, lambda _signum, _frame: self._stop_on_signal())
             except ValueError:  # not the main thread

@@ -65,19 +65,23 @@ MODEL_FORMAT = 2
 #: key, so a table sampled by other code is never served.
 _SAMPLING_SOURCES = ("drivers/sim", "drivers/bench.py", "drivers/geometry.py",
                      "drivers/locator.py", "drivers/pixel_grid.py", "drivers/motion.py",
+                     "drivers/types.py", "drivers/backends.py", "drivers/settings.py",
                      "microbench/task.py")
 #: The configuration sections that shape the world (the learner and session do not).
 _WORLD_SECTIONS = ("geometry", "push", "locator", "sim", "task")
 
 
 def sampling_code_digest() -> str:
-    """sha256 over the source of `_SAMPLING_SOURCES`, `sample_chunk`, `build_model` and the
-    pymunk version."""
+    """sha256 over the source of `_SAMPLING_SOURCES` (the action numbering included),
+    `sample_chunk`, `build_model` and the versions of pymunk, numpy and OpenCV (physics,
+    random draws, rendering and location)."""
     import inspect
 
+    import cv2
     import pymunk
     root = Path(__file__).resolve().parents[2]
-    digest = hashlib.sha256(f"pymunk {pymunk.version}\n".encode())
+    digest = hashlib.sha256(f"pymunk {pymunk.version} numpy {np.__version__} "
+                            f"opencv {cv2.__version__}\n".encode())
     for name in _SAMPLING_SOURCES:
         path = root / name
         for file in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
@@ -367,7 +371,8 @@ def run_efficiency(spec: EfficiencySpec) -> dict:
     def hook(session) -> None:
         monitor.session = session
 
-    outcome = learn(config, progress=False, extra_sinks=[monitor], session_hook=hook)
+    outcome = learn(config, progress=False, extra_sinks=[monitor], session_hook=hook,
+                    handle_signals=False)
     steps = outcome.result.steps_per_episode
     return {"learner": spec.learner, "seed": spec.seed, "pushes_to_near_optimal": monitor.reached_at,
             "first_episode": steps[0] if steps else None, "pushes": outcome.result.global_step,

@@ -55,10 +55,14 @@ class LocalExecutor(Executor):
             for i, spec in enumerate(specs):
                 yield i, fn(spec)
             return
-        with ProcessPoolExecutor(max_workers=self.workers) as pool:
+        pool = ProcessPoolExecutor(max_workers=self.workers)
+        try:
             futures = {pool.submit(fn, spec): i for i, spec in enumerate(specs)}
             for future in as_completed(futures):
                 yield futures[future], future.result()
+        finally:
+            # On an error or Ctrl-C the queued runs are dropped, not run to the end first.
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 class DaskExecutor(Executor):

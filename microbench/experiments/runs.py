@@ -42,7 +42,7 @@ def run_learning(spec: RunSpec) -> RunResult:
     from ..learn import learn
     config = Config().replace(seed=spec.seed, session_episodes=spec.episodes,
                               learner_name=spec.learner, **spec.overrides)
-    outcome = learn(config, progress=False)
+    outcome = learn(config, progress=False, handle_signals=False)
     result = outcome.result
     return RunResult(spec=spec, steps_per_episode=list(result.steps_per_episode),
                      reached_goal=list(result.reached_goal), q_sha256=result.q_sha256,

@@ -228,3 +228,29 @@ def test_the_model_cache_serves_only_a_table_of_the_same_world_and_code(tmp_path
         # changed sampling code gets another file
         monkeypatch.setattr(efficiency, "sampling_code_digest", lambda: "other code")
         assert efficiency.model_path(tmp_path, 1, TINY) != cached
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 2])
+def test_ctrl_c_stops_an_experiment_without_writing_cut_runs(tmp_path, workers):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "microbench.cli", "experiment", "compare", "--runs", "3",
+               "--episodes", "50", "--workers", str(workers), "--out", str(out)]
+    proc = subprocess.Popen(command, cwd=tmp_path, start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)  # the runs have started; 21 learnings take a minute or more
+    assert proc.poll() is None
+    os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group
+    start = time.monotonic()
+    _, stderr = proc.communicate(timeout=60)
+    stopped_s = time.monotonic() - start
+    assert proc.returncode == 130, stderr
+    assert "interrupted: compare's CSV" in stderr and "Traceback" not in stderr
+    assert stopped_s < 15.0  # the queued runs were dropped, not run first (21 runs queued)
+    assert not (out / "compare.csv").exists()
+    assert not list(tmp_path.glob("microbench-interrupted-*.ckpt.npz"))
