@@ -234,7 +234,8 @@ def _check_experiment_options(ctx, name: str, world: str) -> None:
 
 @main.command()
 @click.argument("name", type=click.Choice(["epsilon", "push-length", "memory", "compare", "value-map", "efficiency", "all"]))
-@click.option("--runs", type=click.IntRange(1), default=20, show_default=True, help="Learnings per setting.")
+@click.option("--runs", type=click.IntRange(1), default=20, show_default=True,
+              help="Learnings per setting (value-map: one).")
 @click.option("--episodes", type=click.IntRange(1), default=50, show_default=True,
               help="Episodes of each learning (not for efficiency).")
 @click.option("--out", type=click.Path(file_okay=False), default="out", show_default=True,
@@ -255,6 +256,12 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
     from .experiments.executor import ExecutorError
     if name in ("efficiency", "all"):
         _check_experiment_options(ctx, name, world)
+    if name in ("value-map", "all") and runs != 1 and \
+            ctx.get_parameter_source("runs") == click.core.ParameterSource.COMMANDLINE:
+        text = "--runs does not apply to value-map (it maps the values of one learning, seed 1)"
+        if name == "value-map":
+            _fail(f"{text}; drop it")
+        click.echo(f"warning: {text}; value-map runs once", err=True)
     _checked(check_output_dir, out, "--out")
     out = str(Path(out).resolve())  # Dask workers run elsewhere: they get absolute paths
     names = [*EXPERIMENTS, "efficiency"] if name == "all" else [name]

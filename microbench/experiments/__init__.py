@@ -57,7 +57,8 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=len(specs), unit="run", desc=f"{name} on {executor.name}")
+        bar = tqdm(total=len(specs), unit="run",
+                   desc=f"{name} ({experiment.title}) on {executor.name}")
     start = time.perf_counter()
     for index, result in executor.imap(run, specs):
         results[index] = result

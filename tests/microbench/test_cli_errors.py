@@ -95,6 +95,7 @@ def test_command_line_push_lengths_are_checked_before_the_session():
     (["learn", "--alpha", "0.2"], ["--alpha", "'stmq'"]),
     (["learn", "--learner", "qlearning", "--memory", "3"], ["--memory", "'qlearning'"]),
     (["experiment", "efficiency", "--world", "model", "--runs", "1"], ["--world model", "efficiency"]),
+    (["experiment", "value-map", "--runs", "3"], ["--runs", "value-map", "one learning"]),
     (["experiment", "efficiency", "--episodes", "3", "--runs", "1"], ["--episodes", "efficiency"]),
     (["replay", RECORDINGS / "sim-qlearning-capped.mcap", "--mode", "open-loop", "--episodes", "2"],
      ["--episodes", "open-loop"]),
