@@ -13,6 +13,7 @@ from pathlib import Path
 
 from .definitions import EXPERIMENTS, write_csv
 from .executor import DaskExecutor, Executor, LocalExecutor, make_executor
+from .model_figures import model_figures, model_table, write_model_csv
 from .runs import RunResult, RunSpec, run_learning
 
 __all__ = ["EXPERIMENTS", "DaskExecutor", "Executor", "LocalExecutor", "RunResult", "RunSpec",
@@ -50,8 +51,8 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
         specs = [replace(spec, overrides={**overrides, **spec.overrides}) for spec in specs]
     executor = executor or LocalExecutor()
     start = time.perf_counter()
-    run = run_learning if world == "sim" else _model_runner(specs, out, executor, model_samples,
-                                                            progress)
+    run, model_paths = ((run_learning, {}) if world == "sim" else
+                        _model_runner(specs, out, executor, model_samples, progress))
     model_s = time.perf_counter() - start
     results: list[RunResult | None] = [None] * len(specs)
     bar = None
@@ -77,11 +78,16 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
         section = (f"{heading}\n\nLearnt on the simulator's dense empirical model ({model_samples} "
                    f"tries of every action from every state; `--world model`), not on the "
                    f"simulator itself.\n{rest}")
+        figures = model_figures(specs, model_paths, _model_overrides)
+        write_model_csv(figures, out / f"{name}-model.csv")
+        label = "L (mm)" if name == "push-length" else "world"
+        section += "\n".join(["", *model_table(figures, label, f"{name}-model.csv"), ""])
     _update_report(out / "report.md", name, section)
     return {"experiment": name, "runs": len(done), "episodes": episodes, "wall_s": round(wall, 1),
             "world": world, "model_wall_s": round(model_s, 1), "executor": executor.name, "csv": str(out / f"{name}.csv"),
             "plot": str(out / f"{name}.png"), "report": str(out / "report.md"),
-            "results": {_result_key(r.spec): r.steps_per_episode for r in done}}
+            "results": {_result_key(r.spec): r.steps_per_episode for r in done},
+            **({"model_csv": str(out / f"{name}-model.csv")} if world == "model" else {})}
 
 
 def _result_key(spec: RunSpec) -> str:
@@ -91,7 +97,7 @@ def _result_key(spec: RunSpec) -> str:
 
 def _model_runner(specs, out: Path, executor, samples: int, progress: bool):
     """One function for every spec: learning on the model of the spec's own overrides (built
-    once per distinct setting, e.g. per push length)."""
+    once per distinct setting, e.g. per push length); and the tables' paths by setting."""
     from .efficiency import build_model_showing_progress, model_path
     from .model_world import ModelRunner, ModelsRunner
     settings = {}
@@ -105,8 +111,8 @@ def _model_runner(specs, out: Path, executor, samples: int, progress: bool):
                                      desc=f"empirical model {dict(key) or 'defaults'}")
         paths[key] = str(model_path(out, samples, overrides))
     if len(paths) == 1:
-        return ModelRunner(next(iter(paths.values())))
-    return ModelsRunner(paths, _model_overrides)
+        return ModelRunner(next(iter(paths.values()))), paths
+    return ModelsRunner(paths, _model_overrides), paths
 
 
 def _model_overrides(overrides: dict) -> dict:

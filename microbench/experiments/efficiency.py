@@ -295,6 +295,46 @@ def optimal_steps(next_states: np.ndarray, goal: int, max_iterations: int = 100)
     return steps
 
 
+def uniform_policy(n_states: int, n_actions: int) -> np.ndarray:
+    """Action probabilities of a random walk: every push equally likely in every state."""
+    return np.full((n_states, n_actions), 1.0 / n_actions)
+
+
+def epsilon_greedy_optimal_steps(next_states: np.ndarray, goal: int, epsilon: float,
+                                 max_iterations: int = 100) -> np.ndarray:
+    """The least expected pushes to the goal from each state of a policy run as an ε-greedy
+    learner runs its own: its chosen push with probability 1 - ε, else a uniformly random
+    one (policy iteration over the chosen pushes, from the ε = 0 optimum; each evaluation an
+    exact sparse solve). The floor of what an ε-greedy learner can reach on this model."""
+    n, n_actions, _ = next_states.shape
+
+    def probabilities(chosen: np.ndarray) -> np.ndarray:
+        p = uniform_policy(n, n_actions) * epsilon
+        p[np.arange(n), chosen] += 1.0 - epsilon
+        return p
+
+    def best_pushes(steps: np.ndarray) -> np.ndarray:
+        finite = np.where(np.isfinite(steps), steps, 1e9)
+        return 1.0 + finite[next_states].mean(axis=2)
+
+    chosen = best_pushes(optimal_steps(next_states, goal)).argmin(axis=1)
+    steps = policy_steps(next_states, probabilities(chosen), goal)
+    for _ in range(max_iterations):
+        q = best_pushes(steps)
+        better = q.argmin(axis=1)
+        improve = q[np.arange(n), better] < q[np.arange(n), chosen] - 1e-9
+        if not improve.any():
+            break
+        chosen = np.where(improve, better, chosen)
+        steps = policy_steps(next_states, probabilities(chosen), goal)
+    return steps
+
+
+def mean_over_starts(steps: np.ndarray, goal: int) -> float:
+    """The mean of `steps` over the start states (all but the goal), uncapped (inf if any is)."""
+    return float(np.delete(steps, goal).mean())
+
+
 #: A start from which the policy needs more pushes than this (or never arrives) counts as this.
 STEP_CAP = 1000
 

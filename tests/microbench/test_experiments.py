@@ -97,6 +97,28 @@ def test_optimal_and_policy_steps_on_a_known_chain():
     assert np.isinf(caught[:3]).all() and caught[3] == 1.0 and caught[4] == 0.0
 
 
+def test_the_random_walk_and_the_epsilon_greedy_optimum_on_a_known_chain():
+    import numpy as np
+
+    from microbench.experiments.efficiency import (epsilon_greedy_optimal_steps,
+                                                   mean_over_starts, policy_steps,
+                                                   uniform_policy)
+    # states 0..4 on a line, goal 4; action 0 moves right, action 1 stays
+    n = 5
+    nxt = np.zeros((n, 2, 3), dtype=np.int32)
+    for s in range(n):
+        nxt[s, 0] = min(s + 1, 4)
+        nxt[s, 1] = s
+    walk = policy_steps(nxt, uniform_policy(n, 2), goal=4)
+    assert walk.tolist() == pytest.approx([8, 6, 4, 2, 0])  # half the pushes move: 2 per cell
+    assert mean_over_starts(walk, 4) == pytest.approx(5.0)
+    # an epsilon-greedy learner moves right with probability 1 - eps/2 at best
+    best = epsilon_greedy_optimal_steps(nxt, goal=4, epsilon=0.1)
+    assert best.tolist() == pytest.approx([(4 - s) / 0.95 for s in range(5)])
+    assert epsilon_greedy_optimal_steps(nxt, goal=4, epsilon=0.0)[:4].tolist() == \
+        pytest.approx([4, 3, 2, 1])
+
+
 @pytest.mark.slow
 def test_efficiency_experiment_on_a_small_bench(tmp_path):
     from microbench.experiments.efficiency import run_efficiency_experiment
@@ -156,6 +178,15 @@ def test_compare_on_the_model_world_builds_the_model_once_and_depends_only_on_se
     assert first["world"] == "model" and first["results"] == again["results"]
     report = (tmp_path / "report.md").read_text()
     assert "## compare" in report and "dense empirical model" in report
+    # the model's own figures: one world, one row, the same on the second run
+    assert first["model_csv"] == str(tmp_path / "compare-model.csv")
+    with open(first["model_csv"]) as f:
+        (row,) = list(csv.DictReader(f))
+    assert row["group"] == "defaults" and float(row["epsilon"]) == 0.1
+    walk, floor, best = (float(row[k]) for k in ("random_walk_first_episode",
+                                                 "epsilon_optimum_steps", "optimum_steps"))
+    assert walk > floor >= best > 1.0
+    assert "ε-greedy optimum" in report and f"{floor:.1f}" in report
     with pytest.raises(ValueError, match="unknown world 'moon'"):
         run_experiment("compare", out=tmp_path, world="moon")
 
