@@ -217,7 +217,7 @@ def report_value_map(results: list[RunResult], out: Path) -> str:
     from ..config import Config
     from ..task import PushTask
     (result,) = results
-    config = Config()
+    config = Config().replace(**result.spec.overrides)  # the world the values were learnt in
     geometry = BenchGeometry.from_design(config.geometry)
     task = PushTask(geometry, config.task)
     v = result.q.max(axis=1)
@@ -245,8 +245,27 @@ def report_value_map(results: list[RunResult], out: Path) -> str:
     return "\n".join(["## value-map: the learnt V(x) over the camera's pixels (paper Fig. 10)", "",
                       f"One STM-Q learning (seed 1, {len(result.steps_per_episode)} episodes), "
                       "log colour scale (white: V = 0 or unreachable); pusher axes in red, green, "
-                      "blue, the goal in yellow. Data: value-map.npy.",
+                      "blue, the goal in yellow. Data: value-map.npy.", "",
+                      *_value_map_table(task, geometry, v),
                       "", "![value map](value-map.png)", ""])
+
+
+#: Pixels whose centre lies within this many px of the edge of the part's reachable disc.
+RIM_PX = 3.0
+
+
+def _value_map_table(task, geometry, v: np.ndarray) -> list[str]:
+    """Where the learnt values are: by the barrier (the rim of the reachable disc) and inside."""
+    pixels = task.state_pixels.astype(float)
+    radius_px = np.hypot(pixels[:, 0] - geometry.centre_px[0], pixels[:, 1] - geometry.centre_px[1])
+    rim = radius_px >= geometry.centroid_radius_mm * geometry.px_per_mm - RIM_PX
+    lines = ["| pixels | states | with a value (V > 0) | median V of those |", "|---|---|---|---|"]
+    for name, where in ((f"within {RIM_PX:g} px of the barrier", rim), ("inside", ~rim)):
+        valued = v[where & (v > 0)]
+        median = f"{np.median(valued):.3g}" if valued.size else "-"
+        lines.append(f"| {name} | {int(where.sum()):,} | {valued.size / max(1, where.sum()):.0%} "
+                     f"| {median} |")
+    return lines
 
 
 EXPERIMENTS = {e.name: e for e in (

@@ -285,3 +285,26 @@ def test_ctrl_c_stops_an_experiment_without_writing_cut_runs(tmp_path, workers):
     assert stopped_s < 15.0  # the queued runs were dropped, not run first (21 runs queued)
     assert not (out / "compare.csv").exists()
     assert not list(tmp_path.glob("microbench-interrupted-*.ckpt.npz"))
+
+
+def test_value_map_writes_the_values_and_says_where_they_are(tmp_path):
+    import numpy as np
+
+    from drivers.geometry import BenchGeometry
+    from microbench.config import Config
+    from microbench.task import PushTask
+    with LocalExecutor(workers=1) as executor:
+        summary = run_experiment("value-map", runs=1, episodes=2, out=tmp_path, executor=executor)
+    assert summary["runs"] == 1 and (tmp_path / "value-map.png").stat().st_size > 0
+    image = np.load(tmp_path / "value-map.npy", allow_pickle=False)
+    task = PushTask(BenchGeometry.from_design(Config().geometry), Config().task)
+    v = image[task.state_pixels[:, 1], task.state_pixels[:, 0]]
+    assert 0.0 < float(np.mean(v > 0)) < 1.0  # two episodes: learnt near their routes only
+    report = (tmp_path / "report.md").read_text()
+    rows = [line for line in report.splitlines() if line.startswith("| within") or
+            line.startswith("| inside")]
+    counts = [int(row.split("|")[2].replace(",", "")) for row in rows]
+    assert len(rows) == 2 and sum(counts) == task.n_states
+    shares = [int(row.split("|")[3].strip().rstrip("%")) for row in rows]
+    # the share of all states with a value lies between the two groups' shares
+    assert min(shares) - 1 <= 100 * float(np.mean(v > 0)) <= max(shares) + 1
