@@ -262,14 +262,18 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
         if name == "value-map":
             _fail(f"{text}; drop it")
         click.echo(f"warning: {text}; value-map runs once", err=True)
-    _checked(check_output_dir, out, "--out")
-    out = str(Path(out).resolve())  # Dask workers run elsewhere: they get absolute paths
     names = [*EXPERIMENTS, "efficiency"] if name == "all" else [name]
     summaries = []
     try:
         executor = make_executor(workers=workers, dask=dask_address)
     except ExecutorError as exc:
-        _fail(str(exc))
+        _fail(str(exc))  # before --out is made: a refused scheduler leaves no folder
+    try:
+        _checked(check_output_dir, out, "--out")
+    except SystemExit:
+        executor.close()
+        raise
+    out = str(Path(out).resolve())  # Dask workers run elsewhere: they get absolute paths
     with executor:
         for each in names:
             try:

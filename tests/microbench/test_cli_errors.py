@@ -155,10 +155,11 @@ def test_a_malformed_dask_address_is_a_usage_error(tmp_path, address):
 def test_an_unreachable_dask_scheduler_says_what_to_do(tmp_path, monkeypatch):
     from microbench.experiments import executor
     monkeypatch.setattr(executor, "CONNECT_TIMEOUT_S", 1.0)
-    result = mb("experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out", tmp_path,
-                "--dask", "tcp://127.0.0.1:1")
+    result = mb("experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out",
+                tmp_path / "exp", "--dask", "tcp://127.0.0.1:1")
     assert_error(result, 2, "--dask tcp://127.0.0.1:1", "no Dask scheduler answered",
                  "dask scheduler", "drop --dask")
+    assert not (tmp_path / "exp").exists()  # nothing made for a command that did not start
 
 
 @pytest.fixture
