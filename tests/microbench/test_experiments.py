@@ -69,18 +69,24 @@ def test_unknown_experiment_is_a_clear_error(tmp_path):
 TINY = {"geometry_px_per_mm": 10.0, "geometry_frame_width_px": 64, "geometry_frame_height_px": 64}
 
 
+def _line_chain(n: int):
+    """A model of states 0..n-1 on a line, goal n-1: action 0 moves right, action 1 stays
+    (every one of 3 samples)."""
+    import numpy as np
+    nxt = np.zeros((n, 2, 3), dtype=np.int32)
+    for s in range(n):
+        nxt[s, 0] = min(s + 1, n - 1)
+        nxt[s, 1] = s
+    return nxt
+
+
 def test_optimal_and_policy_steps_on_a_known_chain():
     import numpy as np
 
     from microbench.experiments.efficiency import (mean_from_uniform_starts, optimal_steps,
                                                    policy_steps)
-    # states 0..4 on a line, goal 4; action 0 moves right, action 1 stays (every sample)
     n = 5
-    nxt = np.zeros((n, 2, 3), dtype=np.int32)
-    for s in range(n):
-        nxt[s, 0] = min(s + 1, 4)
-        nxt[s, 1] = s
-    nxt[4] = 4
+    nxt = _line_chain(n)
     best = optimal_steps(nxt, goal=4)
     assert best.tolist() == [4.0, 3.0, 2.0, 1.0, 0.0]
     stay = policy_steps(nxt, np.array([1, 1, 0, 0, 0]), goal=4)
@@ -103,12 +109,8 @@ def test_the_random_walk_and_the_epsilon_greedy_optimum_on_a_known_chain():
     from microbench.experiments.efficiency import (epsilon_greedy_optimal_steps,
                                                    mean_over_starts, policy_steps,
                                                    uniform_policy)
-    # states 0..4 on a line, goal 4; action 0 moves right, action 1 stays
     n = 5
-    nxt = np.zeros((n, 2, 3), dtype=np.int32)
-    for s in range(n):
-        nxt[s, 0] = min(s + 1, 4)
-        nxt[s, 1] = s
+    nxt = _line_chain(n)
     walk = policy_steps(nxt, uniform_policy(n, 2), goal=4)
     assert walk.tolist() == pytest.approx([8, 6, 4, 2, 0])  # half the pushes move: 2 per cell
     assert mean_over_starts(walk, 4) == pytest.approx(5.0)

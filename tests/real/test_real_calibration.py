@@ -26,22 +26,6 @@ def assert_recovered(geometry: BenchGeometry, truth: BenchGeometry) -> None:
             assert abs(stage_mm_at(geometry, i, *point) - stage_mm_at(truth, i, *point)) < 0.02
 
 
-def test_sim_calibration_recovers_the_geometry_from_a_wrong_guess():
-    settings = BenchSettings()
-    truth = BenchGeometry.from_design(settings.geometry)
-    guess = BenchGeometry.from_design(dataclasses.replace(
-        settings.geometry, px_per_mm=19.0, pusher_angles_deg=(92.0, 208.0, 331.0),
-        pusher_offset_mm=0.8))
-    bench = open_bench("sim", settings, seed=2)
-    try:
-        result = calibrate(bench, guess)
-    finally:
-        bench.close()
-    assert_recovered(result.geometry, truth)
-    assert result.residuals["max_contact_rms_px"] < 0.1
-    assert all(n >= 12 for n in result.residuals["contact_points"])
-
-
 class _FrameInTheSlot:
     """A camera that hands out the frame it read before (a real one keeps the newest frame
     waiting in its slot): after a move, the first grab shows the part where it was."""
@@ -60,17 +44,24 @@ class _FrameInTheSlot:
         self.inner.close()
 
 
-def test_calibration_looks_at_frames_taken_after_each_probe_move():
+@pytest.mark.parametrize("camera", ["live", "frame-in-the-slot"])
+def test_sim_calibration_recovers_the_geometry_from_a_wrong_guess(camera):
+    # frame-in-the-slot: calibration must look at frames taken after each probe move ended
     settings = BenchSettings()
     truth = BenchGeometry.from_design(settings.geometry)
+    guess = BenchGeometry.from_design(dataclasses.replace(
+        settings.geometry, px_per_mm=19.0, pusher_angles_deg=(92.0, 208.0, 331.0),
+        pusher_offset_mm=0.8))
     bench = open_bench("sim", settings, seed=2)
-    bench.camera = _FrameInTheSlot(bench.camera)
+    if camera == "frame-in-the-slot":
+        bench.camera = _FrameInTheSlot(bench.camera)
     try:
-        result = calibrate(bench, truth)
+        result = calibrate(bench, guess)
     finally:
         bench.close()
     assert_recovered(result.geometry, truth)
     assert result.residuals["max_contact_rms_px"] < 0.1
+    assert all(n >= 12 for n in result.residuals["contact_points"])
 
 
 def test_microbench_calibrate_on_hil_recovers_the_geometry(tmp_path):
