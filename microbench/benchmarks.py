@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Callable
 
 from .config import Config
+from .events import StatelessSink
 
 
 def bench_sim(pushes: int = 5000, seed: int = 0) -> dict:
@@ -19,7 +20,7 @@ def bench_sim(pushes: int = 5000, seed: int = 0) -> dict:
             "sim_physics_steps_per_push": round(result.physics_steps / pushes, 2)}
 
 
-class _CpuClock:
+class _CpuClock(StatelessSink):
     """A sink that reads the loop thread's CPU time at the session's start and end (after
     the sinks before it, the recorder's last writes included, have handled the end)."""
 
@@ -34,12 +35,6 @@ class _CpuClock:
             self.start = time.thread_time()
         elif isinstance(event, SessionEnded):
             self.end = time.thread_time()
-
-    def checkpoint_state(self) -> None:
-        return None
-
-    def close(self) -> None:
-        pass
 
 
 def bench_recording(episodes: int = 10, rounds: int = 6, seed: int = 1) -> dict:

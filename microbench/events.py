@@ -106,3 +106,20 @@ class Sink(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+class StatelessSink:
+    """Base of a sink that keeps nothing in a checkpoint and holds nothing to release: it
+    supplies `checkpoint_state` (None) and `close` (nothing to do); a subclass sets `name`
+    and writes `handle`."""
+
+    name = "sink"
+
+    def handle(self, event: Event) -> None:
+        """Ignore every event (override)."""
+
+    def checkpoint_state(self) -> None:
+        return None
+
+    def close(self) -> None:
+        """Nothing to release."""

@@ -15,7 +15,7 @@ from learners import LEARNERS, distance_initial_values, make_learner
 from .checkpoint import Checkpoint
 from .config import LEARNER_PARAM_KEYS as _PARAM_KEYS
 from .config import Config, config_from_dict, config_to_toml
-from .events import SessionStarted
+from .events import SessionStarted, StatelessSink
 from .session import Session, SessionResult
 from .session_files import (SessionFileError, check_new_session, check_resume_checkpoint,
                             check_resumed_recording, remove_segments)
@@ -89,7 +89,7 @@ class LearnOutcome:
                 "session_id": self.session_id}
 
 
-class _SignalNoter:
+class _SignalNoter(StatelessSink):
     """A sink that notes which signal stops the session: on `SessionStarted` (the session's
     handlers are installed by then) it wraps them; they are put back when the session ends."""
 
@@ -114,12 +114,6 @@ class _SignalNoter:
             self.signal = self.signal or signum
             handler(signum, frame)
         return noted
-
-    def checkpoint_state(self) -> None:
-        return None
-
-    def close(self) -> None:
-        pass
 
 
 def _resumed_config(restored: Checkpoint, resume: str, episodes: int | None) -> Config:

@@ -46,7 +46,7 @@ from replay.script import ResetFrame, ResetPush, Step, iter_script
 from replay.schema import TOPIC_EPISODE
 
 from .config import ConfigError, config_from_dict
-from .events import StepDone
+from .events import StatelessSink, StepDone
 from .learn import build_learner
 from .session import Session
 from .task import PushTask
@@ -56,7 +56,7 @@ _COMPARED = ("episode", "step", "global_step", "state", "action", "reward", "nex
              "terminal")
 
 
-class StepComparer:
+class StepComparer(StatelessSink):
     """A session sink comparing each step the loop computes with the recorded one."""
 
     name = "replay-compare"
@@ -83,12 +83,6 @@ class StepComparer:
             if self.first_mismatch is None:
                 self.first_mismatch = {"episode": mine.episode, "step": mine.step,
                                        "global_step": mine.global_step, "fields": diff}
-
-    def checkpoint_state(self) -> None:
-        return None
-
-    def close(self) -> None:
-        pass
 
 
 def recording_config(recording, *, learner=None, seed=None, episodes=None, backend=None):

@@ -49,7 +49,8 @@ import tomllib
 from drivers.geometry import BenchGeometry
 from drivers.types import Frame, Location, PushReport
 
-from .events import EpisodeEnded, FrameObserved, PushDone, SessionEnded, SessionStarted, StepDone
+from .events import (EpisodeEnded, FrameObserved, PushDone, SessionEnded, SessionStarted,
+                     StatelessSink, StepDone)
 from .outputs import RerunError
 from .task import PushTask
 
@@ -410,7 +411,7 @@ def open_stream(target: str, *, bind: str = "127.0.0.1", recording_id: str | Non
         raise RerunError(f"{what} ({exc}); {hint}") from None
 
 
-class RerunSink:
+class RerunSink(StatelessSink):
     """A session sink that shows the session in Rerun as it runs (see the module docstring).
 
     `target`: "spawn" (open a viewer), "serve" or "serve:PORT" (serve a gRPC stream for a
@@ -478,9 +479,6 @@ class RerunSink:
             self.rec.flush(timeout_sec=10.0)
         self._steps_since_flush = 0
         self._last_flush = time.monotonic()
-
-    def checkpoint_state(self) -> None:
-        return None
 
     def close(self) -> None:
         if self.rec is not None:

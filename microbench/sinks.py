@@ -11,7 +11,7 @@ from replay.records import RecorderPosition
 from replay.writer import segment_path
 
 from .events import (EpisodeEnded, FrameObserved, PushDone, SessionEnded, SessionStarted,
-                     StepDone)
+                     StatelessSink, StepDone)
 from .session_files import RECORDING_BASE, stored_recording_path
 
 
@@ -118,7 +118,7 @@ class RecorderSink:
             self.recorder.close()
 
 
-class ProgressSink:
+class ProgressSink(StatelessSink):
     """A progress bar on standard error: episodes done, the current episode's steps, pushes/s."""
 
     name = "progress"
@@ -165,9 +165,6 @@ class ProgressSink:
     def _rate(self, now: float) -> float:
         """Pushes per second of wall time since the session started."""
         return self._steps / max(now - self._t0, 1e-9)
-
-    def checkpoint_state(self) -> None:
-        return None
 
     def close(self) -> None:
         if self.bar is not None:

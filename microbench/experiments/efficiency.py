@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..events import StatelessSink
+
 INFINITE = math.inf
 
 
@@ -270,29 +272,7 @@ def capped_policy_steps(next_states: np.ndarray, policy: np.ndarray, goal: int,
 
 def optimal_steps(next_states: np.ndarray, goal: int, max_iterations: int = 100) -> np.ndarray:
     """The least expected pushes to the goal from each state (policy iteration on the model)."""
-    n, n_actions, _ = next_states.shape
-    # Value iteration, capped, gives a proper starting policy wherever the goal is reachable.
-    t = np.zeros(n)
-    for _ in range(2000):
-        q = 1.0 + np.minimum(t[next_states], 1e7).mean(axis=2)
-        q[goal] = 0.0
-        new = q.min(axis=1)
-        new[goal] = 0.0
-        if np.max(np.abs(new - t)) < 1e-9:
-            break
-        t = new
-    policy = q.argmin(axis=1)
-    steps = policy_steps(next_states, policy, goal)
-    for _ in range(max_iterations):
-        finite = np.where(np.isfinite(steps), steps, 1e9)
-        q = 1.0 + finite[next_states].mean(axis=2)
-        better = q.argmin(axis=1)
-        improve = q[np.arange(n), better] < q[np.arange(n), policy] - 1e-9
-        if not improve.any():
-            break
-        policy = np.where(improve, better, policy)
-        steps = policy_steps(next_states, policy, goal)
-    return steps
+    return epsilon_greedy_optimal_steps(next_states, goal, 0.0, max_iterations)
 
 
 def uniform_policy(n_states: int, n_actions: int) -> np.ndarray:
@@ -304,35 +284,39 @@ def epsilon_greedy_optimal_steps(next_states: np.ndarray, goal: int, epsilon: fl
                                  max_iterations: int = 100) -> np.ndarray:
     """The least expected pushes to the goal from each state of a policy run as an ε-greedy
     learner runs its own: its chosen push with probability 1 - ε, else a uniformly random
-    one (policy iteration over the chosen pushes, from the ε = 0 optimum; each evaluation an
-    exact sparse solve). The floor of what an ε-greedy learner can reach on this model."""
+    one (ε = 0: `optimal_steps`). Policy iteration over the chosen pushes, each evaluation an
+    exact sparse solve, from the policy of a capped value iteration (proper wherever the goal
+    is reachable). With ε > 0, the floor of what an ε-greedy learner can reach."""
     n, n_actions, _ = next_states.shape
 
-    def probabilities(chosen: np.ndarray) -> np.ndarray:
+    def policy(chosen: np.ndarray) -> np.ndarray:
+        if not epsilon:
+            return chosen
         p = uniform_policy(n, n_actions) * epsilon
         p[np.arange(n), chosen] += 1.0 - epsilon
         return p
 
-    def best_pushes(steps: np.ndarray) -> np.ndarray:
-        finite = np.where(np.isfinite(steps), steps, 1e9)
-        return 1.0 + finite[next_states].mean(axis=2)
-
-    chosen = best_pushes(optimal_steps(next_states, goal)).argmin(axis=1)
-    steps = policy_steps(next_states, probabilities(chosen), goal)
+    t = np.zeros(n)
+    for _ in range(2000):
+        q = 1.0 + np.minimum(t[next_states], 1e7).mean(axis=2)
+        q[goal] = 0.0
+        new = q.min(axis=1)
+        new[goal] = 0.0
+        if np.max(np.abs(new - t)) < 1e-9:
+            break
+        t = new
+    chosen = q.argmin(axis=1)
+    steps = policy_steps(next_states, policy(chosen), goal)
     for _ in range(max_iterations):
-        q = best_pushes(steps)
+        finite = np.where(np.isfinite(steps), steps, 1e9)
+        q = 1.0 + finite[next_states].mean(axis=2)
         better = q.argmin(axis=1)
         improve = q[np.arange(n), better] < q[np.arange(n), chosen] - 1e-9
         if not improve.any():
             break
         chosen = np.where(improve, better, chosen)
-        steps = policy_steps(next_states, probabilities(chosen), goal)
+        steps = policy_steps(next_states, policy(chosen), goal)
     return steps
-
-
-def mean_over_starts(steps: np.ndarray, goal: int) -> float:
-    """The mean of `steps` over the start states (all but the goal), uncapped (inf if any is)."""
-    return float(np.delete(steps, goal).mean())
 
 
 #: A start from which the policy needs more pushes than this (or never arrives) counts as this.
@@ -359,7 +343,7 @@ class EfficiencySpec:
     overrides: dict = field(default_factory=dict)
 
 
-class _PolicyMonitor:
+class _PolicyMonitor(StatelessSink):
     """Evaluates the greedy policy every `eval_every` pushes; stops the session once it is within
     tolerance of the optimum or the push budget is spent."""
 
@@ -388,12 +372,6 @@ class _PolicyMonitor:
             self.session.request_stop()
         elif pushes >= self.spec.max_pushes:
             self.session.request_stop()
-
-    def checkpoint_state(self):
-        return None
-
-    def close(self) -> None:
-        pass
 
 
 def run_efficiency(spec: EfficiencySpec) -> dict:

@@ -44,19 +44,21 @@ def figures_of_table(group: str, model_path: str, overrides: dict,
 
     from ..config import Config
     from ..task import PushTask
-    from .efficiency import (epsilon_greedy_optimal_steps, mean_over_starts, optimal_steps,
-                             policy_steps, uniform_policy)
+    from .efficiency import (INFINITE, epsilon_greedy_optimal_steps, mean_from_uniform_starts,
+                             optimal_steps, policy_steps, uniform_policy)
     from .model_world import _load_table
     config = Config().replace(**overrides)
     goal = PushTask(BenchGeometry.from_design(config.geometry), config.task).goal_state
     table = _load_table(str(model_path))
     n, n_actions, _ = table.shape
     walk = policy_steps(table, uniform_policy(n, n_actions), goal)
+
+    def mean(steps: np.ndarray) -> float:  # uncapped: inf if a start cannot reach the goal
+        return mean_from_uniform_starts(steps, goal, cap=INFINITE)
     return ModelFigures(
-        group=group, random_walk_first_episode=mean_over_starts(walk, goal),
-        epsilon_optimum_steps=mean_over_starts(
-            epsilon_greedy_optimal_steps(table, goal, epsilon), goal),
-        optimum_steps=mean_over_starts(optimal_steps(table, goal), goal), epsilon=epsilon)
+        group=group, random_walk_first_episode=mean(walk),
+        epsilon_optimum_steps=mean(epsilon_greedy_optimal_steps(table, goal, epsilon)),
+        optimum_steps=mean(optimal_steps(table, goal)), epsilon=epsilon)
 
 
 def model_figures(specs, paths: dict[tuple, str], key_of) -> list[ModelFigures]:

@@ -8,7 +8,7 @@ import signal
 import sys
 
 from microbench.config import Config
-from microbench.events import StepDone
+from microbench.events import StatelessSink, StepDone
 from microbench.learn import learn
 
 
@@ -18,7 +18,7 @@ def small_config() -> Config:
                             session_max_steps_per_episode=400)
 
 
-class Killer:
+class Killer(StatelessSink):
     name = "killer"
 
     def __init__(self, at: int) -> None:
@@ -27,12 +27,6 @@ class Killer:
     def handle(self, event) -> None:
         if isinstance(event, StepDone) and event.record.global_step == self.at:
             os.kill(os.getpid(), signal.SIGKILL)
-
-    def checkpoint_state(self):
-        return None
-
-    def close(self):
-        pass
 
 
 if __name__ == "__main__":

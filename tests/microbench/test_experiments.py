@@ -107,13 +107,13 @@ def test_the_random_walk_and_the_epsilon_greedy_optimum_on_a_known_chain():
     import numpy as np
 
     from microbench.experiments.efficiency import (epsilon_greedy_optimal_steps,
-                                                   mean_over_starts, policy_steps,
+                                                   mean_from_uniform_starts, policy_steps,
                                                    uniform_policy)
     n = 5
     nxt = _line_chain(n)
     walk = policy_steps(nxt, uniform_policy(n, 2), goal=4)
     assert walk.tolist() == pytest.approx([8, 6, 4, 2, 0])  # half the pushes move: 2 per cell
-    assert mean_over_starts(walk, 4) == pytest.approx(5.0)
+    assert mean_from_uniform_starts(walk, 4, cap=float("inf")) == pytest.approx(5.0)
     # an epsilon-greedy learner moves right with probability 1 - eps/2 at best
     best = epsilon_greedy_optimal_steps(nxt, goal=4, epsilon=0.1)
     assert best.tolist() == pytest.approx([(4 - s) / 0.95 for s in range(5)])

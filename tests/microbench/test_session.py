@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 
 from microbench.checkpoint import Checkpoint, CheckpointError
 from microbench.config import Config
-from microbench.events import StepDone
+from microbench.events import StatelessSink, StepDone
 from microbench.learn import learn
 from replay import open_recording
 
@@ -63,7 +63,7 @@ def test_same_seed_same_q_other_seed_other_q():
     assert a.result.steps_per_episode == b.result.steps_per_episode
 
 
-class _StopAfter:
+class _StopAfter(StatelessSink):
     """A sink that interrupts the session after `n` steps: with SIGINT to this process (the
     session's handler catches it), or `by_signal=False` by asking it to stop, as a sink that
     ends a session early does (the efficiency experiment's monitor)."""
@@ -81,12 +81,6 @@ class _StopAfter:
                 signal.raise_signal(signal.SIGINT)
             else:
                 self.session.request_stop()
-
-    def checkpoint_state(self):
-        return None
-
-    def close(self):
-        pass
 
 
 def _interrupted_learn(config, record, checkpoint, stop_after, by_signal=True):
@@ -145,7 +139,7 @@ def test_a_session_a_sink_stops_leaves_no_file_behind(tmp_path, monkeypatch):
     assert first.checkpoint is None and list(tmp_path.iterdir()) == []
 
 
-class _SlowSteps:
+class _SlowSteps(StatelessSink):
     """Each step takes `seconds` of (fake) wall time; records the checkpoints written."""
 
     name = "slow-steps"
@@ -165,12 +159,6 @@ class _SlowSteps:
             self.now_s += self.seconds
         elif isinstance(event, CheckpointWritten):
             self.written.append(event.global_step)
-
-    def checkpoint_state(self):
-        return None
-
-    def close(self):
-        pass
 
 
 @pytest.mark.parametrize("every_s", [0.0, 12.5])
@@ -309,17 +297,11 @@ def test_progress_bar_off_a_terminal_ends_on_the_sessions_own_figures():
     assert f"{sum(steps)} pushes" in final and f"last episode {steps[-1]} steps" in final
 
 
-class _ClosesBadly:
+class _ClosesBadly(StatelessSink):
     name = "bad-close"
 
     def __init__(self, closed: list) -> None:
         self.closed = closed
-
-    def handle(self, event) -> None:
-        pass
-
-    def checkpoint_state(self):
-        return None
 
     def close(self) -> None:
         self.closed.append(self.name)

@@ -15,7 +15,7 @@ import pytest
 
 from drivers.errors import DeviceTimeout, PartNotFound
 from microbench.checkpoint import Checkpoint
-from microbench.events import StepDone
+from microbench.events import StatelessSink, StepDone
 from microbench.learn import learn
 from microbench.replay_cmd import run_replay
 from replay import find_segments, open_recording, recover
@@ -40,7 +40,7 @@ def uninterrupted(tmp_path_factory):
     return out.result, _steps(path)
 
 
-class _DiskFull:
+class _DiskFull(StatelessSink):
     """A sink whose disk fills up while it handles step `at` (after the learner learnt it)."""
 
     name = "disk-full"
@@ -54,12 +54,6 @@ class _DiskFull:
     def handle(self, event) -> None:
         if isinstance(event, StepDone) and event.record.global_step == self.at:
             raise OSError(errno.ENOSPC, "No space left on device")
-
-    def checkpoint_state(self):
-        return None
-
-    def close(self):
-        pass
 
 
 class _CameraTimeoutAfterPush(_DiskFull):

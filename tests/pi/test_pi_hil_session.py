@@ -12,7 +12,7 @@ import pytest
 
 from microbench.checkpoint import Checkpoint
 from microbench.config import load_config
-from microbench.events import PushDone
+from microbench.events import PushDone, StatelessSink
 from microbench.learn import learn
 from microbench.replay_cmd import run_replay
 from replay import find_segments, open_recording
@@ -24,7 +24,7 @@ TINY = Path(__file__).resolve().parents[2] / "recordings" / "tiny-capped.toml"
 MOTION = {"MOV", "MVR", "FRF", "FNL", "FPL", "SVO", "VEL"}  # commands that move or arm an axis
 
 
-class _CtrlCDuringPush:
+class _CtrlCDuringPush(StatelessSink):
     """Sends SIGINT to the main thread from inside push number `at` (counted from 0, reset
     pushes included), once its approach move has been commanded (in the worker thread's first
     `wait`), and lets the push go on only once the halts have reached the controllers: Ctrl-C
@@ -66,12 +66,6 @@ class _CtrlCDuringPush:
     def handle(self, event) -> None:
         if isinstance(event, PushDone):
             self.pushes_done += 1
-
-    def checkpoint_state(self):
-        return None
-
-    def close(self):
-        pass
 
 
 @pytest.mark.parametrize("placing", [True, False], ids=["placed", "reset-by-pushes"])

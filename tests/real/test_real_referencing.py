@@ -42,9 +42,11 @@ def references(server) -> list[list[str]]:
             for c in server.controllers]
 
 
-def test_each_stage_is_retracted_before_the_next_is_referenced(chain, video, caplog):
-    events = record_motions(chain)
-    bench = open_bench("real", BenchSettings(push=PUSH, real=real_config(chain.port(1), video)))
+def reference_and_retract(chain, video, caplog, **real) -> None:
+    """Open the real bench on `chain`, reference it (warnings captured) and check that every
+    stage ends referenced at the retracted position."""
+    bench = open_bench("real", BenchSettings(push=PUSH, real=real_config(chain.port(1), video,
+                                                                         **real)))
     try:
         with caplog.at_level(logging.WARNING, logger="drivers.real"):
             reference_bench(bench)
@@ -52,6 +54,11 @@ def test_each_stage_is_retracted_before_the_next_is_referenced(chain, video, cap
         assert [s.position_mm for s in bench.stages] == pytest.approx([0.0] * 3, abs=1e-3)
     finally:
         bench.close()
+
+
+def test_each_stage_is_retracted_before_the_next_is_referenced(chain, video, caplog):
+    events = record_motions(chain)
+    reference_and_retract(chain, video, caplog)
     moves = [(address, m) for address, m in events if m.target_mm != m.start_mm]
     # FRF to the switch at 7.5 mm (3.5 mm into the barrier), then back to 4.0 mm, per stage
     assert [(a, round(m.target_mm, 3)) for a, m in moves] == [
@@ -66,15 +73,7 @@ def test_each_stage_is_retracted_before_the_next_is_referenced(chain, video, cap
 
 def test_the_retract_side_limit_switch_never_enters_the_barrier(chain, video, caplog):
     events = record_motions(chain)
-    settings = BenchSettings(push=PUSH, real=real_config(chain.port(1), video, reference_mode="FNL"))
-    bench = open_bench("real", settings)
-    try:
-        with caplog.at_level(logging.WARNING, logger="drivers.real"):
-            reference_bench(bench)
-        assert bench.referenced
-        assert [s.position_mm for s in bench.stages] == pytest.approx([0.0] * 3, abs=1e-3)
-    finally:
-        bench.close()
+    reference_and_retract(chain, video, caplog, reference_mode="FNL")
     assert max(m.target_mm for _, m in events) <= ZERO_MM + 1e-9
     assert not [r for r in caplog.records if "referencing" in r.getMessage()]
     assert references(chain) == [["FNL 1"]] * 3

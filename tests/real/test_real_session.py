@@ -13,7 +13,7 @@ import pytest
 import drivers.opencv_camera as oc
 from drivers.bench import PushConfig
 from microbench.config import Config, SessionConfig
-from microbench.events import FrameObserved, StepDone
+from microbench.events import FrameObserved, StatelessSink, StepDone
 from microbench.learn import learn
 from microbench.replay_cmd import run_replay
 from replay import find_segments, open_recording
@@ -75,7 +75,7 @@ def test_a_recorded_session_observes_after_each_push_ended(tmp_path, monkeypatch
     assert [s.frame_sequence for s in steps[1:]] == [s.next_frame_sequence for s in steps[:-1]]
 
 
-class _Steps:
+class _Steps(StatelessSink):
     name = "steps"
 
     def __init__(self, stop_at=None):
@@ -88,12 +88,6 @@ class _Steps:
             self.steps.append(event)
             if self.stop_at is not None and event.record.global_step + 1 == self.stop_at:
                 self.session.request_stop()
-
-    def checkpoint_state(self):
-        return None
-
-    def close(self):
-        pass
 
 
 def test_a_resumed_session_observes_the_part_before_its_first_push(tmp_path, chain):
