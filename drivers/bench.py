@@ -86,7 +86,8 @@ class GenericBench:
     it stopped, and a bench opened without referencing has its tips where the last session left
     them. So the first push after opening, after a failed or aborted push and after
     `load_state_dict` or `clear_abort` first retracts every tip that is past the retract
-    position (`retract_tips`), one at a time, and then observes the part again.
+    position (`retract_tips`), one at a time, and then observes the part again; so does
+    `reset_part` before it places the part.
     """
 
     def __init__(self, camera: Camera, stages: Sequence[Stage], geometry: BenchGeometry,
@@ -163,9 +164,14 @@ class GenericBench:
         return self._placer is not None
 
     def reset_part(self, x_mm: float, y_mm: float) -> Observation:
-        """Put the part at (x_mm, y_mm) (simulation only) and observe it."""
+        """Put the part at (x_mm, y_mm) (simulation only) and observe it. A tip that a failed
+        or aborted push left inside the barrier is retracted first (`retract_tips`), so the part
+        is never put on a tip."""
         if self._placer is None:
             raise DeviceError(f"{self.name} cannot place the part by hand; reset it by pushes")
+        if self._tips_unchecked:
+            self.retract_tips()
+            self._tips_unchecked = False
         self._placer(x_mm, y_mm)
         return self.observe()
 

@@ -304,6 +304,94 @@ def check_real_travel(config: Config, where: str) -> None:
                 f"{key} if the stage allows it, or shorten the push")
 
 
+def check_sim_design(config: Config, where: str) -> None:
+    """On the simulated backends (sim, hil), the design is one the simulated bench can run:
+    the frame holds the whole barrier, the locator can find the part the camera renders, every
+    state has a push that touches the part, the retracted tips leave the part's disc free, and
+    (sim) `push.move_timeout_s` covers the slowest move. Each of these otherwise fails on every
+    observation or push of a session, with an error that names a stage or a frame, not the key.
+    Checked for a configuration a user gives, as `check_real_travel`."""
+    import math
+
+    from drivers.backends import parse_spec
+    from drivers.geometry import BenchGeometry
+    from drivers.pixel_grid import PixelGrid
+    name, _ = parse_spec(config.backend)
+    if name not in ("sim", "hil"):
+        return
+    design, sim, locator, push = config.geometry, config.sim, config.locator, config.push
+    ppm = design.px_per_mm
+    needed_px = 2 * math.ceil(design.barrier_radius_mm * ppm + 1) + 1  # the barrier, 1 px spare
+    if min(design.frame_width_px, design.frame_height_px) < needed_px:
+        raise ConfigError(
+            f"{where}: geometry.frame_width_px x geometry.frame_height_px = "
+            f"{design.frame_width_px} x {design.frame_height_px} is too small for "
+            f"geometry.barrier_radius_mm = {design.barrier_radius_mm:g} at geometry.px_per_mm = "
+            f"{ppm:g}: the part would be cut by the image edge; make both at least {needed_px}")
+    radius_px = design.part_radius_mm * ppm
+    if radius_px < 2.0 or math.pi * radius_px ** 2 <= 2 * locator.speck_area_px:
+        raise ConfigError(
+            f"{where}: geometry.part_radius_mm = {design.part_radius_mm:g} is {radius_px:.2f} px "
+            f"at geometry.px_per_mm = {ppm:g}: too small for the locator to tell from noise; it "
+            f"needs a radius of 2 px or more and an area well above locator.speck_area_px = "
+            f"{locator.speck_area_px}")
+    contrast = sim.background_level - sim.part_level
+    if contrast < locator.min_contrast:
+        raise ConfigError(
+            f"{where}: sim.background_level - sim.part_level = {sim.background_level} - "
+            f"{sim.part_level} = {contrast} grey levels; the locator looks for a part darker "
+            f"than the field by locator.min_contrast = {locator.min_contrast} or more")
+    if locator.threshold and not sim.part_level < locator.threshold <= sim.background_level:
+        raise ConfigError(
+            f"{where}: locator.threshold = {locator.threshold} does not separate the part "
+            f"(sim.part_level = {sim.part_level}) from the field (sim.background_level = "
+            f"{sim.background_level}); pick a level between them, or 0 for one per frame")
+    if not 0.0 <= push.home_mm < design.travel_mm:
+        raise ConfigError(f"{where}: push.home_mm = {push.home_mm:g} is outside the simulated "
+                          f"stages' travel, 0 to geometry.travel_mm = {design.travel_mm:g} mm")
+    geometry = BenchGeometry.from_design(design)
+    grid = PixelGrid(geometry)
+    stuck, closest = [], math.inf
+    for x_px, y_px in grid.state_pixels:
+        part_mm = geometry.px_to_mm(float(x_px), float(y_px))
+        contacts = [c for c in (geometry.contact_stage_mm(i, *part_mm)
+                                for i in range(len(geometry.pushers))) if c is not None]
+        if not contacts:
+            stuck.append((int(x_px), int(y_px)))
+        else:
+            closest = min(closest, min(contacts))
+    if stuck:
+        raise ConfigError(
+            f"{where}: geometry.pusher_offset_mm = {design.pusher_offset_mm:g} leaves "
+            f"{len(stuck)} of {grid.n_states} states where every push misses the part (pixel "
+            f"{stuck[0]} is one): an episode started there never ends; bring the pushers' axes "
+            "nearer the centre")
+    if push.home_mm > closest:
+        raise ConfigError(
+            f"{where}: push.home_mm = {push.home_mm:g} leaves a retracted tip inside the "
+            f"barrier, where the part can be (a tip touches it from stage {closest:.3f} mm on); "
+            "retract the tips further")
+    if name != "sim":
+        return  # hil's timeouts are wall seconds, its moves emulated ones (hil.time_scale)
+    legs = {"push.push_velocity_mm_s": (push.approach_gap_mm + push.long_push_mm)
+            / push.push_velocity_mm_s,
+            "push.fast_velocity_mm_s": design.travel_mm / push.fast_velocity_mm_s}
+    key, slowest_s = max(legs.items(), key=lambda item: item[1])
+    if slowest_s > push.move_timeout_s:
+        value = getattr(push, key.split(".")[1])
+        raise ConfigError(
+            f"{where}: a move at {key} = {value:g} takes up to {slowest_s:.1f} s, longer than "
+            f"push.move_timeout_s = {push.move_timeout_s:g}: every such move would time out; "
+            "raise the velocity or the timeout")
+
+
+def check_given_config(config: Config, where: str) -> None:
+    """The checks for a configuration a user gives (a file, the command line), beyond
+    `check_config`'s: `check_real_travel` and `check_sim_design`."""
+    check_real_travel(config, where)
+    check_sim_design(config, where)
+
+
 def _check_goal(config: Config, where: str) -> None:
     """The goal pixel must be a state of the configured geometry."""
     from drivers.geometry import BenchGeometry
@@ -315,19 +403,24 @@ def _check_goal(config: Config, where: str) -> None:
         raise ConfigError(f"{where}: {exc}") from None
 
 
+def _accepted_learner_keys(name: str) -> set[str]:
+    """The `[learner]` parameters learner `name` takes (all of them for an unknown name)."""
+    from learners import LEARNERS
+    accepted = set(LEARNERS[name].param_specs()) if name in LEARNERS else set(LEARNER_PARAM_KEYS)
+    if name == "stmq-goal":
+        accepted.discard("q0")
+    return accepted
+
+
 def ignored_learner_keys(path: str | Path, config: Config) -> list[str]:
     """The `[learner]` parameters the file at `path` sets that `config`'s learner does not
     take (memory for qlearning, alpha for stmq; q0 for stmq-goal, whose values come from the
     goal), as `learner.KEY = VALUE` texts: they would be silently ignored."""
-    from learners import LEARNERS
     try:
         table = tomllib.loads(Path(path).read_text(encoding="utf-8-sig")).get("learner", {})
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
         return []  # load_config has reported it
-    name = config.learner.name
-    accepted = set(LEARNERS[name].param_specs()) if name in LEARNERS else set(LEARNER_PARAM_KEYS)
-    if name == "stmq-goal":
-        accepted.discard("q0")
+    accepted = _accepted_learner_keys(config.learner.name)
     return [f"learner.{key} = {table[key]!r}" for key in LEARNER_PARAM_KEYS
             if key in table and key not in accepted]
 
@@ -351,7 +444,7 @@ def load_config(path: str | Path | None) -> Config:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     config = config_from_dict(data, str(path))
-    check_real_travel(config, str(path))
+    check_given_config(config, str(path))
     calibration = config.real.calibration
     if calibration and not Path(calibration).is_absolute():
         absolute = str((path.parent / calibration).resolve())
@@ -387,7 +480,12 @@ def config_docs(config: Config) -> str:
         for f in dataclasses.fields(obj):
             doc = f.metadata.get("doc", "")
             value = getattr(obj, f.name)
-            if value is None:
+            if section == "learner" and f.name in LEARNER_PARAM_KEYS \
+                    and f.name not in _accepted_learner_keys(config.learner.name):
+                shown = "(unset)" if value is None else toml_value(value)
+                lines.append(f"# {f.name} = {shown}   # {doc}; not used by "
+                             f"{config.learner.name}")
+            elif value is None:
                 lines.append(f"# {f.name} = (unset)   # {doc}; {allowed_text(f, f'{section}.{f.name}')}")
             else:
                 lines.append(f"{f.name} = {toml_value(value)}   # {doc}; "

@@ -66,7 +66,7 @@ def config_or_fail(config_path: str | None, **overrides):
     """The configuration of `config_path` (None: the defaults) with the command line's
     `overrides` (`Config.replace` keys; None values are not given), validated with the checks
     across keys; a mistake exits with `USAGE` naming the file or the command line."""
-    from .config import (ConfigError, check_config, check_real_travel, ignored_learner_keys,
+    from .config import (ConfigError, check_config, check_given_config, ignored_learner_keys,
                          load_config)
     try:
         config = load_config(config_path)
@@ -79,7 +79,7 @@ def config_or_fail(config_path: str | None, **overrides):
             where = (f"{config_path} with the command-line options" if config_path
                      else "the command-line options")
             check_config(config, where)
-            check_real_travel(config, where)
+            check_given_config(config, where)
         if config_path is not None:
             ignored = ignored_learner_keys(config_path, config)
             if ignored:

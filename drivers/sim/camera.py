@@ -38,6 +38,7 @@ class SimCamera:
         self._height = g.frame_height_px
         self._period_ns = max(1, int(round(ph.frame_period_s * NS_PER_S)))
         self._sequence = 0
+        self._seed = int(seed)  # the noise bank below is drawn from it, once
         self._rng = np.random.default_rng(seed)
         self._contrast = float(ph.part_level - ph.background_level)
         self._radius_px = g.part_radius_mm * g.px_per_mm
@@ -119,9 +120,17 @@ class SimCamera:
 
     def state_dict(self) -> dict:
         return {"sequence": int(self._sequence), "rng": json.dumps(self._rng.bit_generator.state),
-                "randoms": self._randoms.tolist()}
+                "randoms": self._randoms.tolist(), "seed": self._seed}
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore a `state_dict()` into a camera opened with the same seed: its noise bank is
+        drawn from the seed when the camera is built, and is not in the state (ValueError for
+        another seed; a state written before the seed was kept is taken as it is)."""
+        seed = state.get("seed")
+        if seed is not None and int(seed) != self._seed:
+            raise ValueError(f"the camera state is from a simulated camera whose noise came "
+                             f"from seed {int(seed)}, and this one's came from seed {self._seed}: "
+                             "its frames would differ; open the bench with the session's seed")
         self._sequence = int(state["sequence"])
         self._rng.bit_generator.state = json.loads(str(state["rng"]))
         self._randoms = np.asarray(state["randoms"], dtype=np.int64).reshape(-1, 3)

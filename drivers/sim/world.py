@@ -38,6 +38,7 @@ TIP_MASS = 0.02
 _REST_SPEED_MM_S = 1e-4
 _REST_SPIN_RAD_S = 1e-3
 _NEAR_MARGIN_MM = 0.05
+TIP_OVERLAP_TOLERANCE_MM = 1e-3  # a part at rest against a tip overlaps it by the slop
 _SETTLE_DT_S = 0.01
 _MAX_SETTLE_STEPS = 8
 
@@ -150,12 +151,24 @@ class SimWorld:
         return (hx + stage_mm * ux, hy + stage_mm * uy)
 
     def place_part(self, x_mm: float, y_mm: float) -> None:
-        """Put the part at rest at (x_mm, y_mm); raises ValueError outside the barrier."""
+        """Put the part at rest at (x_mm, y_mm); raises ValueError outside the barrier or on a
+        tip (the physics would throw the part off it; retract the tip first)."""
         r = math.hypot(x_mm, y_mm)
         if r > self.geometry.centroid_radius_mm + 1e-9:
             raise ValueError(
                 f"part position ({x_mm:.4f}, {y_mm:.4f}) mm is {r:.4f} mm from the centre, "
                 f"outside the reachable disc of radius {self.geometry.centroid_radius_mm:.4f} mm")
+        width = self.geometry.contact_width_mm
+        for i in range(len(self.tips)):
+            tx, ty = self.tip_position_mm(i)
+            overlap = width - math.hypot(x_mm - tx, y_mm - ty)
+            if overlap > TIP_OVERLAP_TOLERANCE_MM:
+                raise ValueError(
+                    f"part position ({x_mm:.4f}, {y_mm:.4f}) mm overlaps the tip of pusher {i} "
+                    f"at ({tx:.4f}, {ty:.4f}) mm by {overlap:.4f} mm; retract the tip first")
+        self._set_part(x_mm, y_mm)
+
+    def _set_part(self, x_mm: float, y_mm: float) -> None:
         self.part.position = (x_mm, y_mm)
         self.part.velocity = (0.0, 0.0)
         self.part.angular_velocity = 0.0
@@ -165,7 +178,10 @@ class SimWorld:
     def set_motion(self, pusher: int, motion: Motion) -> None:
         """Make carriage `pusher` follow `motion` from now on (its start must be now)."""
         current = self.carriage_mm(pusher)
-        if motion.target_mm > current and current <= 1e-9:
+        previous = self.motions[pusher]
+        # A push begins with the first forward move after a retract or a rest, wherever the
+        # retract position (push.home_mm) is: its contact conditions are drawn then, once.
+        if motion.target_mm > current and not previous.target_mm > previous.start_mm:
             self._draw_contact_conditions()
         if motion.target_mm < current and self._adhesion[pusher] is None:
             self._maybe_stick(pusher)
@@ -402,7 +418,7 @@ class SimWorld:
         self.rng.bit_generator.state = json.loads(str(state["rng"]))
         x, y, angle = (float(v) for v in state["part"])
         self.part.angle = angle
-        self.place_part(x, y)
+        self._set_part(x, y)  # where the state had it, against a tip it may be resting on
         self.motions = [Motion(float(a), int(b), float(c), float(d)) for a, b, c, d in state["motions"]]
         self.tip_stage_mm = [float(v) for v in state["tip_stage_mm"]]
         for i, tip in enumerate(self.tips):

@@ -151,3 +151,70 @@ def test_virtual_time_advances_by_the_moves_and_nothing_sleeps():
     expected_push_s = (report.commanded_push_mm - report.commanded_approach_mm) / cfg.push_velocity_mm_s
     assert report.push_s == pytest.approx(expected_push_s, rel=1e-3)
     assert report.retract_s == pytest.approx(report.commanded_push_mm / cfg.fast_velocity_mm_s, rel=1e-3)
+
+
+@pytest.mark.parametrize("home_mm", [0.0, 0.05, 0.5])
+def test_contact_conditions_are_drawn_once_for_every_push_wherever_the_tips_retract(home_mm):
+    """The friction of the table and the tips is drawn anew for every push (README, "The
+    simulated bench"), also when the stages retract to a `push.home_mm` other than 0."""
+    bench = _bench(seed=4, home_mm=home_mm)
+    world = bench.world
+    draws = []
+    original = world._draw_contact_conditions
+
+    def counting():
+        original()
+        draws.append(world._friction_force)
+
+    world._draw_contact_conditions = counting
+    rng = np.random.default_rng(5)
+    n = 18
+    for _ in range(n):
+        pusher = int(rng.integers(3))
+        bench.reset_part(*_on_axis_point(bench, pusher, float(rng.uniform(0.1, 0.6))))
+        bench.push(Action(pusher, bool(rng.integers(2))))
+    assert len(draws) == n
+    assert len(set(draws)) == n
+
+
+def test_a_reset_retracts_a_tip_a_failed_push_left_inside_before_placing_the_part():
+    """After a push that failed mid-way, its tip may be inside the barrier; placing the part by
+    hand retracts it first, so the part is never put on a tip (it would be thrown off)."""
+    bench = _bench(seed=2)
+    world = bench.world
+    start = _on_axis_point(bench, 0, 0.3)
+    bench.reset_part(*start)
+    stage = bench.stages[0]
+    contact = bench.geometry.contact_stage_mm(0, *start)
+    stage.move_to(contact + 0.3, 5.0)  # a push stopped half-way, as after a fault
+    stage.wait(5.0)
+    bench._tips_unchecked = True  # what a failed push leaves (GenericBench.push)
+    tip = world.tip_position_mm(0)
+    assert math.dist(tip, (0.0, 0.0)) < bench.geometry.centroid_radius_mm
+    bench.reset_part(*tip)  # where the tip was
+    assert stage.position_mm == pytest.approx(bench.push_config.home_mm, abs=1e-6)
+    world.advance_to(world.time_ns + 50_000_000)
+    assert math.dist(world.part_position_mm, tip) < 1e-3  # it stays where it was put
+
+
+def test_placing_the_part_on_a_tip_is_refused_naming_the_pusher():
+    bench = _bench(seed=2)
+    world = bench.world
+    start = _on_axis_point(bench, 1, 0.3)
+    world.place_part(*start)
+    stage = bench.stages[1]
+    stage.move_to(bench.geometry.contact_stage_mm(1, *start) + 0.3, 5.0)
+    stage.wait(5.0)
+    with pytest.raises(ValueError, match="tip of pusher 1"):
+        world.place_part(*world.tip_position_mm(1))
+
+
+def test_a_camera_state_is_refused_by_a_camera_opened_with_another_seed():
+    """The noise bank comes from the seed at construction; a state restored into a camera with
+    another seed would render other frames silently."""
+    a, b, same = _bench(seed=3), _bench(seed=99), _bench(seed=3)
+    state = a.camera.state_dict()
+    with pytest.raises(ValueError, match=r"noise came from seed \d+, and this one's came from seed \d+"):
+        b.camera.load_state_dict(state)
+    same.camera.load_state_dict(state)
+    assert np.array_equal(same.camera.grab().image, a.camera.grab().image)

@@ -31,10 +31,16 @@ def assert_error(result, status, *words):
 
 
 @pytest.fixture
-def no_part(tmp_path):
-    """A configuration whose camera sees no part (the simulated part as light as the field)."""
+def no_part(tmp_path, monkeypatch):
+    """A configuration whose camera sees no part (a locator that never finds it)."""
+    from drivers.errors import PartNotFound
+    from drivers.locator import PartLocator
+
+    def locate(self, frame):
+        raise PartNotFound("part not found in the frame (dust on the lens)")
+    monkeypatch.setattr(PartLocator, "locate", locate)
     path = tmp_path / "pl.toml"
-    path.write_text("[sim]\npart_level = 200\n")
+    path.write_text("[sim]\nnoise_sigma = 2.0\n")
     return path
 
 

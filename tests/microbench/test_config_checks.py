@@ -55,3 +55,62 @@ def test_bom_and_non_utf8_configurations(tmp_path):
     latin = tmp_path / "latin.toml"
     latin.write_bytes(b"\xff[push]\n")
     assert_error(mb("config", "--config", latin), 2, str(latin), "not UTF-8", "0xff")
+
+
+@pytest.mark.parametrize("text, words", [
+    ("[geometry]\nframe_width_px = 64\nframe_height_px = 64\n",
+     ["geometry.frame_width_px x geometry.frame_height_px = 64 x 64", "at least 105"]),
+    ("[geometry]\npusher_offset_mm = 1.5\n",
+     ["geometry.pusher_offset_mm = 1.5", "406 of 3112 states where every push misses"]),
+    ("[sim]\npart_level = 200\n", ["sim.background_level - sim.part_level = 210 - 200 = 10",
+                                   "locator.min_contrast = 30"]),
+    ("[sim]\npart_level = 250\nbackground_level = 30\n", ["= -220 grey levels"]),
+    ("[geometry]\npart_radius_mm = 0.05\n[push]\nlong_push_mm = 0.5\n",
+     ["geometry.part_radius_mm = 0.05 is 1.00 px"]),
+    ("[locator]\nthreshold = 20\n", ["locator.threshold = 20 does not separate the part"]),
+    ("[push]\nhome_mm = -0.5\n", ["push.home_mm = -0.5", "geometry.travel_mm = 6"]),
+    ("[push]\nhome_mm = 1.5\n", ["push.home_mm = 1.5 leaves a retracted tip inside the barrier"]),
+    ("[push]\npush_velocity_mm_s = 0.02\n",
+     ["push.push_velocity_mm_s = 0.02 takes up to 55.0 s", "push.move_timeout_s = 30"]),
+    ("[push]\nfast_velocity_mm_s = 0.1\n", ["push.fast_velocity_mm_s = 0.1 takes up to 60.0 s"]),
+])
+def test_a_simulated_design_every_session_would_fail_on_is_refused_naming_the_keys(
+        tmp_path, text, words):
+    """Each of these passed the range checks, and then every observation or push of a session
+    failed (PartNotFound, LimitError, DeviceTimeout) or an episode never ended."""
+    path = tmp_path / "d.toml"
+    path.write_text(text)
+    assert_error(mb("config", "--config", path), 2, f"{path}: ", *words)
+    assert_error(mb("learn", "--config", path, "--episodes", "1"), 2, *words)
+
+
+def test_the_simulated_design_checks_leave_other_backends_and_recorded_configs_alone(tmp_path):
+    """They are about the simulated bench, and about what a user gives: a recorded or
+    checkpointed configuration is still read (it replays and resumes)."""
+    from microbench.config import config_from_dict
+    path = tmp_path / "r.toml"
+    path.write_text('backend = "real"\n[sim]\npart_level = 200\n')
+    assert mb("config", "--config", path).exit_code == 0
+    config = config_from_dict({"sim": {"part_level": 200}})
+    assert config.sim.part_level == 200
+
+
+@pytest.mark.parametrize("learner", ["stmq", "qlearning", "dynaq", "prioritized", "stmq-mbie",
+                                     "stmq-goal", "stmq-local", "stmq-reference"])
+def test_what_config_prints_loads_back_without_a_warning(tmp_path, learner):
+    """`microbench config > f.toml` is the way to start a configuration: it must load back as
+    it is, without warnings about keys the learner does not take."""
+    import warnings
+
+    from microbench.config import ignored_learner_keys, load_config
+    given = tmp_path / "given.toml"
+    given.write_text(f'[learner]\nname = "{learner}"\n')
+    printed = mb("config", "--config", given)
+    assert printed.exit_code == 0, printed.output
+    path = tmp_path / "printed.toml"
+    path.write_text(printed.stdout)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        config = load_config(path)
+    assert config.learner.name == learner
+    assert ignored_learner_keys(path, config) == []
