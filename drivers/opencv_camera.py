@@ -89,9 +89,12 @@ class FolderCapture:
     def read(self):
         if not self._open or self._next >= len(self.files):
             return False, None
-        image = cv2.imread(str(self.files[self._next]), cv2.IMREAD_UNCHANGED)
+        path = self.files[self._next]
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         self._next += 1
-        return (image is not None), image
+        if image is None:  # reported by the next grab, naming the file
+            raise OSError(f"{path} is not a readable image")
+        return True, image
 
     def get(self, prop: int) -> float:
         if prop == cv2.CAP_PROP_POS_FRAMES:
@@ -107,9 +110,19 @@ class FolderCapture:
         self._open = False
 
 
-def open_capture(source: str | int):
-    """A capture object for `source` (see `source_kind`); tests monkeypatch this."""
+def open_capture(source: str | int, open_timeout_s: float | None = None,
+                 read_timeout_s: float | None = None):
+    """A capture object for `source` (see `source_kind`); tests monkeypatch this. For a URL,
+    FFmpeg gives up opening after `open_timeout_s` and a read after `read_timeout_s` (its own
+    default is 30 s for each)."""
     kind = source_kind(source)
+    if kind == "url" and (open_timeout_s is not None or read_timeout_s is not None):
+        params = []
+        for prop, timeout_s in ((cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, open_timeout_s),
+                                (cv2.CAP_PROP_READ_TIMEOUT_MSEC, read_timeout_s)):
+            if timeout_s is not None:
+                params += [prop, max(1, int(math.ceil(timeout_s * 1000)))]
+        return cv2.VideoCapture(str(source), cv2.CAP_ANY, params)
     if kind == "device":
         return cv2.VideoCapture(int(source))
     if kind == "folder":
@@ -246,7 +259,8 @@ class OpenCVCamera:
         self.frames_delivered = 0
         self.dropped_frames = 0
 
-        capture = open_capture(source)
+        opening_s = self.timeout_s if open_timeout_s is None else float(open_timeout_s)
+        capture = open_capture(source, open_timeout_s=opening_s, read_timeout_s=self.timeout_s)
         if not capture.isOpened():
             try:
                 capture.release()
@@ -274,8 +288,7 @@ class OpenCVCamera:
 
         self._reader = _Reader(capture, self.mode == "latest", clock_ns, self.name)
         self._reader.start()
-        first = self._take(self.timeout_s if open_timeout_s is None else float(open_timeout_s),
-                           opening=True)
+        first = self._take(opening_s, opening=True)
         full = to_mono8(first[0])
         self.source_height_px, self.source_width_px = full.shape
         if width_px is not None and "width_px" not in self.unsupported and full.shape[1] != width_px:

@@ -60,6 +60,11 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
         cam = OpenCVCamera(source, **cam_cfg.camera_kwargs())
     except (DeviceError, ValueError) as exc:
         _fail(str(exc))
+    if (cam.width_px, cam.height_px) != (geometry.frame_width_px, geometry.frame_height_px):
+        click.echo(f"warning: {source} delivers {cam.width_px}x{cam.height_px} px frames but the "
+                   f"geometry expects {geometry.frame_width_px}x{geometry.frame_height_px} px: "
+                   "the real backend refuses them; set real.camera.roi or [geometry] "
+                   "frame_width_px / frame_height_px", err=True)
     locator = PartLocator(geometry, config.locator)
     positions, errors = [], []
     last = None
@@ -70,7 +75,10 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
             try:
                 frame = cam.grab()
             except DeviceConnectionError as exc:
-                ended = str(exc)
+                if cam.kind in ("device", "url"):  # a camera or stream lost: a device error
+                    cam.close()
+                    device_fail(exc)
+                ended = str(exc)  # a file, sequence or folder has no more frames
                 break
             except DeviceError as exc:
                 device_fail(exc)

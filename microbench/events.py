@@ -29,6 +29,7 @@ class SessionStarted:
     seed: int
     geometry: dict | None = None  # BenchGeometry.to_dict() of the bench (None: the design's)
     frames_before: int = 0  # frames the session observed before this run (a resumed one's)
+    global_step: int = 0  # the global step the next push belongs to (a resumed one's)
 
 
 @dataclass(frozen=True)

@@ -90,7 +90,7 @@ class LearnOutcome:
                 "q_sha256": r.q_sha256, "recording": self.recording,
                 "checkpoint": self.checkpoint, "interrupted": r.interrupted,
                 "steps": r.global_step, "wall_s": round(r.wall_s, 3),
-                "steps_per_s": round(r.global_step / r.wall_s, 1) if r.wall_s > 0 else None,
+                "steps_per_s": round(r.run_steps / r.wall_s, 1) if r.wall_s > 0 else None,
                 "session_id": self.session_id}
 
 
@@ -168,6 +168,14 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
         if recorder_state is not None:
             first, old_segments = check_resumed_recording(recorder_state, resume, session_id,
                                                           force)
+            from replay import find_segments
+            from replay.records import RecorderPosition
+            from replay.writer import segment_path
+            nxt = segment_path(first, RecorderPosition.from_dict(recorder_state["position"]).segment + 1)
+            if any(Path(checkpoint).resolve() == Path(f).resolve()
+                   for f in [*find_segments(first), nxt]):
+                raise SessionFileError(f"--checkpoint {checkpoint} is a file of the session's "
+                                       "recording; give the checkpoint another name")
         else:
             first = None
     else:

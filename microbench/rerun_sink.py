@@ -480,6 +480,7 @@ class RerunSink(StatelessSink):
                                                          event.geometry)
             self.logger.episode = event.start_episode
             self.logger.frames_logged = event.frames_before  # a resumed session counts on
+            self.logger.next_step = event.global_step
             self.logger.log_static()
             self.flush()
             return

@@ -82,6 +82,7 @@ class SessionResult:
     interrupted: bool
     wall_s: float
     global_step: int
+    run_steps: int = 0  # steps made by this run (a resumed one's, not the session's)
 
     @property
     def q_sha256(self) -> str:
@@ -322,15 +323,17 @@ class Session:
                 pass
         restore_wakeup = self._wake_loop_on_signals() if previous else None
         wall = time.perf_counter()
+        first_step = self.progress.global_step
         cfg = self.config
-        self._emit(SessionStarted(
-            session_id=self.session_id, learner=self.learner.name, n_states=self.task.n_states,
-            n_actions=N_ACTIONS, episodes=cfg.session.episodes,
-            start_episode=self.progress.episode, resumed=self._resumed,
-            config_toml=config_to_toml(cfg), seed=cfg.seed,
-            geometry=self.task.geometry.to_dict(), frames_before=self.progress.frames))
         interrupted = False
         try:
+            self._emit(SessionStarted(
+                session_id=self.session_id, learner=self.learner.name,
+                n_states=self.task.n_states, n_actions=N_ACTIONS, episodes=cfg.session.episodes,
+                start_episode=self.progress.episode, resumed=self._resumed,
+                config_toml=config_to_toml(cfg), seed=cfg.seed,
+                geometry=self.task.geometry.to_dict(), frames_before=self.progress.frames,
+                global_step=self.progress.global_step))
             # At once: a crash before the first periodic checkpoint can then be resumed, and a
             # resumed session's checkpoint names its own recording segment (a second crash
             # resumes from there, not from the segment before).
@@ -367,7 +370,8 @@ class Session:
         return SessionResult(steps_per_episode=list(self.progress.steps_per_episode),
                              reached_goal=list(self.progress.reached_goal), q=q,
                              interrupted=interrupted, wall_s=time.perf_counter() - wall,
-                             global_step=self.progress.global_step)
+                             global_step=self.progress.global_step,
+                             run_steps=self.progress.global_step - first_step)
 
     def _wake_loop_on_signals(self):
         """On a bench without virtual time the loop sleeps in the selector while a push runs
@@ -429,6 +433,9 @@ class Session:
                 p.state = task.state_of(before.location)
                 self._emit(FrameObserved(before.frame, before, p.episode, p.step))
                 self._mid_step = False
+                if task.is_terminal(p.state):
+                    terminal = True
+                    break
             self._mid_step = True
             action_index = learner.act(p.state)
             action = Action.from_index(action_index)
@@ -442,6 +449,7 @@ class Session:
                 before = self.bench.last_observation
                 p.state = task.state_of(before.location)
                 self._mid_step = False
+                terminal = task.is_terminal(p.state)  # found again on the goal: the episode ends
                 continue
             next_state = task.state_of(after.location)
             reward = task.reward(next_state)

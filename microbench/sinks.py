@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -108,7 +109,10 @@ class RecorderSink:
     def checkpoint_state(self) -> dict:
         if not self.recorder.closed:
             self._release()
-        return {"position": self.recorder.position().to_dict(),
+        position = self.recorder.position()  # flushed to the OS
+        if not self.recorder.closed:  # and to the disk: the checkpoint (fsync'ed) must not
+            os.fsync(self.recorder._fd)  # count steps a power cut takes from the recording
+        return {"position": position.to_dict(),
                 "first_path": stored_recording_path(self.first_path, self.checkpoint_path),
                 "first_path_base": RECORDING_BASE}
 

@@ -319,3 +319,26 @@ def test_a_replay_backend_given_relatively_resumes_from_another_folder(tmp_path,
     resumed = CliRunner().invoke(main, ["learn", "--resume", "work/run.ckpt.npz",
                                         "--episodes", "2"])
     assert resumed.exit_code == 0, resumed.output
+
+
+@pytest.mark.parametrize("target", ["run.mcap", "run.seg1.mcap"])
+def test_resume_never_checkpoints_over_the_sessions_own_recording(tmp_path, target):
+    """`--checkpoint` naming a file of the recording (or the segment the resumed run will
+    write) is refused even with --force: it was replaced by the first checkpoint."""
+    learn_tiny(tmp_path, episodes=1)
+    before = (tmp_path / "run.mcap").read_bytes()
+    result = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 2,
+                "--checkpoint", tmp_path / target, "--force")
+    assert result.exit_code == 2, result.output
+    assert f"--checkpoint {tmp_path / target} is a file of the session's recording" in result.stderr
+    assert (tmp_path / "run.mcap").read_bytes() == before
+    assert not (tmp_path / "run.seg1.mcap").exists()
+
+
+def test_a_resumed_summary_points_info_at_the_sessions_first_file(tmp_path):
+    learn_tiny(tmp_path, episodes=1)
+    result = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 2)
+    assert result.exit_code == 0, result.output
+    assert f"recording {tmp_path / 'run.seg1.mcap'} (see `microbench info {tmp_path / 'run.mcap'}`)" \
+        in result.stdout
+    assert mb("info", tmp_path / "run.mcap").exit_code == 0

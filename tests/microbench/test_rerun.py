@@ -27,7 +27,7 @@ from drivers.geometry import BenchGeometry
 from microbench.config import Config
 from microbench.events import StatelessSink as StatelessSinkBase
 from microbench.learn import learn
-from microbench.rerun_sink import (EPISODE_STEPS, FRAME, PART, TIMELINE_EPISODE,
+from microbench.rerun_sink import (EPISODE_STEPS, FRAME, PART, PUSH_OUTCOME, TIMELINE_EPISODE,
                                    TIMELINE_FRAME, TIMELINE_STEP, VALUE_MAP, RerunSink,
                                    geometry_from_config_toml, open_stream)
 from microbench.task import PushTask
@@ -485,3 +485,14 @@ def test_a_resumed_hil_session_goes_on_along_the_frame_timeline(tmp_path):
     assert max(i for i, _ in live) == len(offline) - 1  # the last segment counted on to the end
     cameras = [c for _, c in offline]
     assert len(set(cameras)) < len(cameras)  # the camera's numbers do repeat
+
+    # and the step timeline goes on too: a resumed run's first push and frame are at the
+    # session's step, not at step 0 (they were, live, while `view` had them right)
+    def at_steps(path, entity):
+        return sorted((r[TIMELINE_STEP].as_py(), r[TIMELINE_FRAME].as_py() if TIMELINE_FRAME in r
+                       else None) for r in read_rrd(path)[entity])
+    for entity in (FRAME, PUSH_OUTCOME):
+        offline_steps = at_steps(tmp_path / "view.rrd", entity)
+        live_c = at_steps(tmp_path / "c.rrd", entity)
+        assert live_c[0][0] >= 60, (entity, live_c[:3])
+        assert set(live_c) <= set(offline_steps), entity

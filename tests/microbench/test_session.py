@@ -437,3 +437,113 @@ def test_a_session_that_fails_before_its_first_step_leaves_no_files_to_refuse(tm
         assert out.result.global_step > 0 and rec.exists()
     else:
         assert rec.exists() and ckpt.exists()
+
+
+def _tiny(**kw):
+    from pathlib import Path
+
+    from microbench.config import load_config
+    path = Path(__file__).resolve().parents[2] / "recordings" / "tiny.toml"
+    return load_config(path).replace(**kw)
+
+
+def test_a_push_lost_with_the_part_found_again_on_the_goal_ends_the_episode(tmp_path):
+    """The part is not found after a push (dust on the back light), and when it is seen again
+    it lies on the goal: the episode has ended there, and the learner never acts from the
+    goal (it used to push from it and learn a transition out of the absorbing state)."""
+    from drivers.errors import PartNotFound
+    from microbench.replay_cmd import run_replay
+    calls = {"n": 0}
+    fail_at = 100
+
+    def hook(session):
+        locator, task = session.bench.locator, session.task
+        locate = locator.locate
+
+        def flaky(frame):
+            calls["n"] += 1
+            if calls["n"] == fail_at:
+                session.bench._placer(*task.geometry.px_to_mm(*task.goal_px))
+                raise PartNotFound("dust on the back light")
+            return locate(frame)
+        locator.locate = flaky
+        hook.goal = task.goal_state
+
+    path = tmp_path / "lost.mcap"
+    out = learn(_tiny(seed=9, session_episodes=1), record=str(path), progress=False,
+                session_hook=hook)
+    recording = open_recording(path)
+    lost = [p for p in recording.pushes() if p.lost]
+    assert len(lost) == 1
+    assert out.result.reached_goal == [True]
+    assert out.result.steps_per_episode == [lost[0].step]  # it ended on the lost push
+    assert not [s for s in recording.steps() if s.state == hook.goal]
+    assert not np.any(out.result.q[hook.goal])
+    replayed = run_replay([str(path)], mode="strict")
+    assert replayed["ok"] and replayed["states_match"], replayed
+
+
+def test_a_sink_failing_as_the_session_starts_leaves_no_signal_handler_behind():
+    """In-process callers (notebooks, the API) keep their Ctrl-C."""
+    class Fails(StatelessSink):
+        name = "fails"
+
+        def handle(self, event):
+            if type(event).__name__ == "SessionStarted":
+                raise RuntimeError("viewer failed to open")
+
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with pytest.raises(RuntimeError, match="viewer failed"):
+        learn(_tiny(session_episodes=1), progress=False, extra_sinks=[Fails()])
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    assert signal.set_wakeup_fd(-1) == -1
+
+
+def test_a_resumed_run_reports_the_rate_of_its_own_pushes(tmp_path):
+    class StopAt(StatelessSink):
+        name = "stop"
+        session = None
+
+        def handle(self, event):
+            if isinstance(event, StepDone) and event.record.global_step + 1 == 40:
+                self.session.request_stop()
+
+    stop = StopAt()
+    ckpt = tmp_path / "r.ckpt.npz"
+    first = learn(_tiny(seed=9, session_episodes=3), checkpoint=str(ckpt), progress=False,
+                  extra_sinks=[stop], session_hook=lambda s: setattr(stop, "session", s))
+    assert first.result.interrupted and first.result.global_step == 40
+    assert first.result.run_steps == 40
+    resumed = learn(None, resume=str(ckpt), progress=False)
+    r = resumed.result
+    assert r.run_steps == r.global_step - 40 > 0
+    assert resumed.to_json()["steps_per_s"] == round(r.run_steps / r.wall_s, 1)
+
+
+def test_a_checkpoint_counts_only_steps_its_recording_has_on_disk(tmp_path, monkeypatch):
+    """The checkpoint is fsynced; so is the recording before it, or a power cut could leave a
+    checkpoint that counts steps the recording never got."""
+    path = tmp_path / "run.mcap"
+    synced, checkpoints = [], []
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        try:
+            synced.append(os.fstat(fd).st_ino)
+        except OSError:
+            pass
+        return real_fsync(fd)
+
+    class Watch(StatelessSink):
+        name = "watch"
+
+        def handle(self, event):
+            if type(event).__name__ == "CheckpointWritten" and path.exists():
+                checkpoints.append(synced.count(path.stat().st_ino))
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    learn(_tiny(seed=9, session_episodes=2), record=str(path),
+          checkpoint=str(tmp_path / "run.ckpt.npz"), progress=False, extra_sinks=[Watch()])
+    assert len(checkpoints) >= 3
+    assert checkpoints == sorted(checkpoints) and checkpoints[0] >= 1
+    assert all(b > a for a, b in zip(checkpoints, checkpoints[1:]))  # once before each

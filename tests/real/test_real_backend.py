@@ -138,8 +138,8 @@ def test_lost_camera_during_a_session_stops_every_axis_then_checkpoints(chain, t
     captures = []
     real_open = oc.open_capture
 
-    def stalling(source):
-        captures.append(StallingCapture(real_open(source), 12, release))
+    def stalling(source, **kw):
+        captures.append(StallingCapture(real_open(source, **kw), 12, release))
         return captures[-1]
 
     monkeypatch.setattr(oc, "open_capture", stalling)

@@ -89,7 +89,7 @@ def test_a_camera_that_stops_delivering_times_out(tmp_path, monkeypatch):
     path = write_video(tmp_path / "scene.avi", POSITIONS)
     release = threading.Event()
     real_open = oc.open_capture
-    monkeypatch.setattr(oc, "open_capture", lambda s: StallingCapture(real_open(s), 3, release))
+    monkeypatch.setattr(oc, "open_capture", lambda s, **kw: StallingCapture(real_open(s, **kw), 3, release))
     cam = OpenCVCamera(str(path), timeout_s=0.2)
     try:
         for _ in range(3):
@@ -129,7 +129,7 @@ class _LiveCapture:
 
 def test_latest_mode_reports_dropped_frames(monkeypatch):
     import drivers.opencv_camera as oc
-    monkeypatch.setattr(oc, "open_capture", lambda s: _LiveCapture())
+    monkeypatch.setattr(oc, "open_capture", lambda s, **kw: _LiveCapture())
     with OpenCVCamera(0, timeout_s=1.0) as cam:
         assert cam.mode == "latest"
         first = cam.grab()
@@ -166,3 +166,80 @@ def test_microbench_camera_text_output_and_short_source(tmp_path):
     assert result.exit_code == 0, result.output
     assert "part at (50.00, 60.00) px" in result.output
     assert "3 frames of 128x128 px" in result.output and "located in 3" in result.output
+
+
+def _serve_mjpeg(jpegs, connections=1):
+    """An MJPEG-over-HTTP stream on loopback that sends `jpegs` and then closes; its URL."""
+    import socket
+    server = socket.socket()
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    server.bind(("127.0.0.1", 0))
+    server.listen(4)
+    server.settimeout(20)
+
+    def serve():
+        with server:
+            for _ in range(connections):
+                try:
+                    conn, _ = server.accept()
+                except OSError:
+                    return
+                with conn:
+                    conn.recv(4096)
+                    conn.sendall(b"HTTP/1.0 200 OK\r\nContent-Type: multipart/x-mixed-replace; "
+                                 b"boundary=frame\r\n\r\n")
+                    for jpeg in jpegs:
+                        conn.sendall(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d"
+                                     b"\r\n\r\n" % len(jpeg) + jpeg + b"\r\n")
+    threading.Thread(target=serve, daemon=True).start()
+    return f"http://127.0.0.1:{server.getsockname()[1]}/stream.mjpg"
+
+
+def test_a_stream_lost_mid_run_is_a_device_error_not_the_end_of_a_file():
+    """A URL or device that stops is a lost camera (exit 3, like every device error); only a
+    file, sequence or folder ends."""
+    import cv2
+
+    from real_helpers import draw_scene
+    jpegs = [cv2.imencode(".jpg", draw_scene(x, y, 128))[1].tobytes() for x, y in POSITIONS[:5]]
+    url = _serve_mjpeg(jpegs)
+    result = CliRunner().invoke(camera_cmd, [url, "--frames", "20", "--timeout-s", "2"])
+    assert result.exit_code == 3, result.output
+    assert "error: DeviceConnectionError" in result.stderr
+
+
+def test_a_url_that_never_answers_gives_up_after_the_timeout():
+    """FFmpeg's own open timeout is 30 s; the camera's timeout applies instead."""
+    import socket
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)  # accepts (the kernel does) and never answers
+    with server:
+        url = f"http://127.0.0.1:{server.getsockname()[1]}/x.mjpg"
+        start = time.monotonic()
+        result = CliRunner().invoke(camera_cmd, [url, "--frames", "1", "--timeout-s", "1"])
+        elapsed_s = time.monotonic() - start
+    assert result.exit_code == 2, result.output
+    assert url in result.stderr
+    assert elapsed_s < 15, elapsed_s
+
+
+def test_frames_of_another_size_than_the_geometry_are_warned_about(tmp_path):
+    src = write_sequence(tmp_path / "frames", [(40.0, 50.0)] * 3, size=96)
+    result = CliRunner().invoke(camera_cmd, [src, "--frames", "3"])
+    assert result.exit_code == 0, result.output
+    assert "delivers 96x96 px frames but the geometry expects 128x128 px" in result.stderr
+    assert "real.camera.roi" in result.stderr
+
+
+def test_an_unreadable_image_in_a_folder_is_named(tmp_path):
+    import cv2
+
+    from real_helpers import draw_scene
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in (0, 2):
+        cv2.imwrite(str(folder / f"{i:04d}.png"), draw_scene(50.0, 60.0, 128))
+    (folder / "0001.png").write_bytes(b"not a png")
+    result = CliRunner().invoke(camera_cmd, [str(folder), "--frames", "3"])
+    assert f"{folder / '0001.png'} is not a readable image" in result.stderr, result.output

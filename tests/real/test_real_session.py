@@ -57,7 +57,7 @@ class _LiveCamera:
 def test_a_recorded_session_observes_after_each_push_ended(tmp_path, monkeypatch, chain, mode):
     video = str(write_video(tmp_path / "still.avi", [(64.0, 80.0)] * 400))
     real_open = oc.open_capture
-    monkeypatch.setattr(oc, "open_capture", lambda source: _LiveCamera(real_open(source)))
+    monkeypatch.setattr(oc, "open_capture", lambda source, **kw: _LiveCamera(real_open(source, **kw)))
     real = real_config(chain.port(1), video, reference_on_start=True)
     real = dataclasses.replace(real, camera=dataclasses.replace(real.camera, mode=mode))
     config = Config(backend="real", push=PUSH, real=real,
