@@ -189,7 +189,18 @@ class GenericBench:
             self._tips_unchecked = False
         before = self.last_observation
         if before is None or self._stale:
-            before = self.observe()
+            try:
+                before = self.observe()
+            except PartNotFound as exc:  # the push was not made: say so, as a lost push
+                if exc.report is None:
+                    now = self.clock_ns()
+                    exc.report = PushReport(
+                        action=action, contact=False, commanded_approach_mm=math.nan,
+                        commanded_push_mm=math.nan, commanded_retract_mm=math.nan,
+                        reached_approach_mm=math.nan, reached_push_mm=math.nan,
+                        reached_retract_mm=math.nan, approach_s=0.0, push_s=0.0, retract_s=0.0,
+                        start_time_ns=now, end_time_ns=now, moved_px=math.nan)
+                raise
         report = None
         try:
             report = self._push(action, before)

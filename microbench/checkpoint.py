@@ -15,10 +15,12 @@ recording beside it may resume the session.
 
 from __future__ import annotations
 
+import glob
 import io
 import json
 import os
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -114,8 +116,14 @@ def _umask() -> int:
     return mask
 
 
+#: A temporary file of an atomic write this much older than now was left by a killed writer.
+STALE_TEMPORARY_S = 600.0
+
+
 def write_atomically(path: Path, data: bytes) -> None:
-    """Write `data` to `path` so that `path` holds either the old or the new content."""
+    """Write `data` to `path` so that `path` holds either the old or the new content. The
+    temporary file lies beside it (`.NAME.*.tmp`); those a killed writer left (older than
+    `STALE_TEMPORARY_S`) are removed once this write is in place."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -131,6 +139,7 @@ def write_atomically(path: Path, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+    _remove_stale_temporaries(path)
     try:
         dir_fd = os.open(path.parent, os.O_RDONLY)
         try:
@@ -139,3 +148,13 @@ def write_atomically(path: Path, data: bytes) -> None:
             os.close(dir_fd)
     except OSError:
         pass
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    now = time.time()
+    for leftover in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        try:
+            if now - leftover.stat().st_mtime > STALE_TEMPORARY_S:
+                leftover.unlink()
+        except OSError:
+            pass

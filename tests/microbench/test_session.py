@@ -547,3 +547,61 @@ def test_a_checkpoint_counts_only_steps_its_recording_has_on_disk(tmp_path, monk
     assert len(checkpoints) >= 3
     assert checkpoints == sorted(checkpoints) and checkpoints[0] >= 1
     assert all(b > a for a, b in zip(checkpoints, checkpoints[1:]))  # once before each
+
+
+def test_a_part_not_found_before_a_push_is_recorded_as_a_lost_push_and_replays(tmp_path):
+    """After a failed push the bench looks again before the next one; if the part is not found
+    then, the push is not made. The learner has chosen it (its random draw spent), so it is
+    recorded as a lost push, and strict replay follows the session (it diverged)."""
+    from drivers.errors import PartNotFound
+    from microbench.replay_cmd import run_replay
+    armed = {"now": False}
+
+    class Arm(StatelessSink):
+        name = "arm"
+        bench = None
+
+        def handle(self, event):
+            if isinstance(event, StepDone) and event.record.global_step == 50:
+                stage = self.bench.stages[0]  # a tip left inside, as by a failed push
+                stage.move_to(stage.position_mm + 1.0, 5.0)
+                stage.wait(5.0)
+                self.bench._tips_unchecked = True
+                armed["now"] = True
+
+    arm = Arm()
+
+    def hook(session):
+        bench = session.bench
+        arm.bench = bench
+        observe_after = bench.observe_after
+
+        def flaky(end_ns):
+            if end_ns is None and armed["now"]:
+                armed["now"] = False
+                raise PartNotFound("part not found (a shadow)")
+            return observe_after(end_ns)
+        bench.observe_after = flaky
+
+    path = tmp_path / "pre.mcap"
+    learn(_tiny(seed=9, session_episodes=2), record=str(path), progress=False,
+          extra_sinks=[arm], session_hook=hook)
+    lost = [p for p in open_recording(path).pushes() if p.lost]
+    assert len(lost) == 1 and not lost[0].report.contact
+    replayed = run_replay([str(path)], mode="strict")
+    assert replayed["ok"] and replayed["states_match"] and replayed["divergences"] == 0, replayed
+
+
+def test_a_checkpoint_write_removes_what_a_killed_writer_left_beside_it(tmp_path):
+    from microbench.checkpoint import STALE_TEMPORARY_S, write_atomically
+    old = tmp_path / ".run.ckpt.npz.k1ll3d.tmp"
+    fresh = tmp_path / ".run.ckpt.npz.wr1t1ng.tmp"
+    other = tmp_path / ".other.ckpt.npz.k1ll3d.tmp"
+    for leftover in (old, fresh, other):
+        leftover.write_bytes(b"half a checkpoint")
+    past = time.time() - STALE_TEMPORARY_S - 5
+    os.utime(old, (past, past))
+    os.utime(other, (past, past))
+    write_atomically(tmp_path / "run.ckpt.npz", b"data")
+    assert (tmp_path / "run.ckpt.npz").read_bytes() == b"data"
+    assert not old.exists() and fresh.exists() and other.exists()
