@@ -57,15 +57,16 @@ def bench_recording(episodes: int = 10, rounds: int = 6, seed: int = 1) -> dict:
     plain_cpu, recorded_cpu = [], []
     with tempfile.TemporaryDirectory() as tmp:
         warm_up = config.replace(session_episodes=1)
-        learn(warm_up, record=None, progress=False)
-        learn(warm_up, record=str(Path(tmp) / "warm-up.mcap"), progress=False)
+        learn(warm_up, record=None, progress=False, handle_signals=False)
+        learn(warm_up, record=str(Path(tmp) / "warm-up.mcap"), progress=False,
+              handle_signals=False)
         (Path(tmp) / "warm-up.mcap").unlink()
         for k in range(rounds):
             for with_record in ((False, True) if k % 2 == 0 else (True, False)):
                 path = Path(tmp) / f"run{k}.mcap" if with_record else None
                 clock = _CpuClock()
                 outcome = learn(config, record=str(path) if path else None, progress=False,
-                                extra_sinks=[clock])
+                                extra_sinks=[clock], handle_signals=False)
                 steps = outcome.result.global_step
                 (recorded if with_record else plain).append(steps / outcome.result.wall_s)
                 (recorded_cpu if with_record else plain_cpu).append(steps / (clock.end - clock.start))

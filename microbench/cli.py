@@ -162,10 +162,20 @@ def _recovery_text(report) -> str:
               show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def bench(what, as_json):
-    """Measure throughput: simulated pushes, learner sweeps, recording cost."""
+    """Measure throughput: simulated pushes, learner sweeps, recording cost. Prints each
+    figure as `name: value` (with --json, one JSON object instead); progress goes to stderr."""
     from .benchmarks import run_benchmarks
-    results = run_benchmarks(what, echo=None if as_json else click.echo)
-    click.echo(json.dumps(results))
+    try:
+        results = run_benchmarks(what, echo=None if as_json else lambda m: click.echo(m, err=True))
+    except KeyboardInterrupt:
+        click.echo("interrupted: no figures (a benchmark's figures come from whole rounds)",
+                   err=True)
+        sys.exit(interrupted_status(signal.SIGINT))
+    if as_json:
+        click.echo(json.dumps(results))
+    else:
+        for key, value in results.items():
+            click.echo(f"{key}: {json.dumps(value)}")
 
 
 @main.command()
@@ -221,7 +231,8 @@ def _check_dask(ctx, param, value):
     from .experiments.executor import DASK_SCHEMES
     scheme, sep, rest = value.partition("://")
     host, colon, port = rest.rpartition(":")
-    if not sep or scheme not in DASK_SCHEMES or not colon or not host or not port.isdigit():
+    if (not sep or scheme not in DASK_SCHEMES or not colon or not host or not port.isdigit()
+            or not 0 < int(port) < 65536):
         raise click.BadParameter(f"{value!r} is not a scheduler address; give "
                                  f"{'|'.join(DASK_SCHEMES)}://HOST:PORT, e.g. tcp://127.0.0.1:8786",
                                  ctx=ctx, param=param)
@@ -286,6 +297,9 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
         if name == "value-map":
             _fail(f"{text}; drop it")
         click.echo(f"warning: {text}; value-map runs once", err=True)
+    if workers is not None and dask_address:
+        _fail("--workers and --dask: the runs go to the Dask cluster, whose workers are its own; "
+              "give one of them")
     names = [*EXPERIMENTS, "efficiency"] if name == "all" else [name]
     summaries = []
     try:
@@ -305,9 +319,8 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
                                          executor=executor, progress=not as_json, world=world,
                                          model_samples=model_samples)
             except KeyboardInterrupt as exc:
-                click.echo(f"interrupted: {each}'s CSV, plot and report section were not "
-                           f"written (a run is never cut short); {_kept_runs_text(exc)}",
-                           err=True)
+                click.echo(f"interrupted: {each}'s CSV, plot and report section are as they "
+                           f"were (a run is never cut short); {_kept_runs_text(exc)}", err=True)
                 sys.exit(interrupted_status(signal.SIGINT))
             except OSError as exc:
                 _fail(write_error_text(exc.filename or out, exc))

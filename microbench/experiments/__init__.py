@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import re
 import time
 from pathlib import Path
 
@@ -15,6 +14,7 @@ from .definitions import EXPERIMENTS, write_csv
 from .executor import DaskExecutor, Executor, LocalExecutor, make_executor
 from .journal import ExperimentInterrupted, RunJournal, journal_key
 from .model_figures import model_figures, model_table, write_model_csv
+from .publish import REPORT, staged, updated_report
 from .runs import RunResult, RunSpec, run_learning
 
 __all__ = ["EXPERIMENTS", "DaskExecutor", "Executor", "ExperimentInterrupted", "LocalExecutor",
@@ -23,6 +23,13 @@ __all__ = ["EXPERIMENTS", "DaskExecutor", "Executor", "ExperimentInterrupted", "
 
 #: Where the runs of an experiment learn: the simulator itself, or its dense empirical model.
 WORLDS = ("sim", "model")
+
+
+def output_stem(name: str, world: str) -> str:
+    """The name of experiment `name`'s files (CSV, plot, journal) and report section in `world`:
+    the model world's are its own (`NAME-model-world`), so that the two worlds' results can
+    share an output folder."""
+    return name if world == "sim" else f"{name}-model-world"
 
 
 def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | Path = "out",
@@ -36,10 +43,12 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
     `model_samples` tries per state and action (or read from OUT's cache) for each setting the
     experiment varies; "sim" on the simulator.
 
-    Each finished run is kept in `OUT/NAME.runs.jsonl` (`journal.RunJournal`) until the
-    experiment is written; run again after an interruption, the experiment reuses those runs and
-    runs only the others. Ctrl-C raises `ExperimentInterrupted` (a KeyboardInterrupt) and
-    writes no CSV, plot or report section."""
+    The files are `OUT/STEM.csv`, `OUT/STEM.png` and the report section `STEM` of
+    `OUT/report.md` (`output_stem`: NAME on the simulator, `NAME-model-world` on the model), all
+    replaced together at the end (`publish.staged`). Each finished run is kept in
+    `OUT/STEM.runs.jsonl` (`journal.RunJournal`) until then; run again after an interruption,
+    the experiment reuses those runs and runs only the others. Ctrl-C raises
+    `ExperimentInterrupted` (a KeyboardInterrupt) and leaves OUT's outputs as they were."""
     if world not in WORLDS:
         raise ValueError(f"unknown world {world!r}; choose one of {', '.join(WORLDS)}")
     if name == "efficiency":
@@ -60,7 +69,8 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
     run, model_paths = ((run_learning, {}) if world == "sim" else
                         _model_runner(specs, out, executor, model_samples, progress))
     model_s = time.perf_counter() - start
-    journal = RunJournal(out / f"{name}.runs.jsonl", {
+    stem = output_stem(name, world)
+    journal = RunJournal(out / f"{stem}.runs.jsonl", {
         "experiment": name, "world": world, **({"model_samples": model_samples}
                                                 if world == "model" else {})})
     results: list[RunResult | None] = [None] * len(specs)
@@ -98,23 +108,30 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
             bar.close()
     wall = time.perf_counter() - start
     done = [r for r in results if r is not None]
-    write_csv(done, out / f"{name}.csv")
-    section = experiment.report(done, out)
-    if world == "model":
-        heading, _, rest = section.partition("\n")
-        section = (f"{heading}\n\nLearnt on the simulator's dense empirical model ({model_samples} "
-                   f"tries of every action from every state; `--world model`), not on the "
-                   f"simulator itself.\n{rest}")
-        figures = model_figures(specs, model_paths, _model_overrides)
-        write_model_csv(figures, out / f"{name}-model.csv")
-        label = "L (mm)" if name == "push-length" else "world"
-        section += "\n".join(["", *model_table(figures, label, f"{name}-model.csv"), ""])
-    _update_report(out / "report.md", name, section)
+    def interrupted() -> ExperimentInterrupted:
+        return ExperimentInterrupted(name, journal.path, len(done), len(specs))
+
+    with staged(out, interrupted) as staging:
+        write_csv(done, staging / f"{name}.csv")
+        section = experiment.report(done, staging)
+        if world == "model":
+            heading, _, rest = section.partition("\n")
+            section = (f"{heading}\n\nLearnt on the simulator's dense empirical model ({model_samples} "
+                       f"tries of every action from every state; `--world model`), not on the "
+                       f"simulator itself.\n{rest}")
+            for made in staging.glob(f"{name}.*"):  # the model world's own names (not the sim's)
+                made.rename(staging / f"{stem}{made.suffix}")
+            section = section.replace(f"]({name}.png)", f"]({stem}.png)")
+            figures = model_figures(specs, model_paths, _model_overrides)
+            write_model_csv(figures, staging / f"{name}-model.csv")
+            label = "L (mm)" if name == "push-length" else "world"
+            section += "\n".join(["", *model_table(figures, label, f"{name}-model.csv"), ""])
+        (staging / REPORT).write_text(updated_report(out / REPORT, stem, section))
     journal.remove()
     return {"experiment": name, "runs": len(done), "reused_runs": reused, "episodes": episodes,
             "wall_s": round(wall, 1), "world": world, "model_wall_s": round(model_s, 1),
-            "executor": executor.name, "csv": str(out / f"{name}.csv"),
-            "plot": str(out / f"{name}.png"), "report": str(out / "report.md"),
+            "executor": executor.name, "csv": str(out / f"{stem}.csv"),
+            "plot": str(out / f"{stem}.png"), "report": str(out / REPORT),
             "results": {_result_key(r.spec): r.steps_per_episode for r in done},
             **({"model_csv": str(out / f"{name}-model.csv")} if world == "model" else {})}
 
@@ -168,19 +185,9 @@ def _run_efficiency(*, runs, out, executor, progress, overrides) -> dict:
     start = time.perf_counter()
     summary = run_efficiency_experiment(runs=runs, out=out, executor=executor, progress=progress,
                                         overrides=overrides)
-    _update_report(out / "report.md", "efficiency", summary["section"])
     return {"experiment": "efficiency", "runs": len(summary["results"]),
             "wall_s": round(time.perf_counter() - start, 1), "executor": executor.name,
             "optimum_mean_steps": round(summary["optimum"], 3), "csv": str(out / "efficiency.csv"),
             "plot": str(out / "efficiency.png"), "report": str(out / "report.md"),
             "results": {f"{r['learner']}/seed{r['seed']}": r["pushes_to_near_optimal"]
                         for r in summary["results"]}}
-
-
-def _update_report(path: Path, name: str, section: str) -> None:
-    """Replace experiment `name`'s section of the report (or add it)."""
-    text = path.read_text() if path.exists() else "# microbench experiments\n\n"
-    pattern = re.compile(rf"<!-- {re.escape(name)} -->.*?<!-- /{re.escape(name)} -->\n", re.S)
-    block = f"<!-- {name} -->\n{section}<!-- /{name} -->\n"
-    text = pattern.sub(lambda _m: block, text) if pattern.search(text) else text + block + "\n"
-    path.write_text(text)

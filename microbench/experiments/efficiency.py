@@ -25,6 +25,7 @@ import numpy as np
 
 from ..events import StatelessSink
 from .journal import ExperimentInterrupted, RunJournal, journal_key
+from .publish import REPORT, staged, updated_report
 
 INFINITE = math.inf
 
@@ -475,40 +476,46 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
         journal.close()
         if bar is not None:
             bar.close()
-    with (out / "efficiency.csv").open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["learner", "seed", "pushes", "mean_steps_to_goal", "optimum"])
-        for r in results:
-            for pushes, mean in r["curve"]:
-                w.writerow([r["learner"], r["seed"], pushes, round(mean, 3), round(optimum, 3)])
-    with (out / "efficiency-runs.csv").open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["learner", "seed", "first_episode", "pushes", "pushes_to_near_optimal"])
-        for r in results:
-            w.writerow([r["learner"], r["seed"], r["first_episode"], r["pushes"],
-                        r["pushes_to_near_optimal"] or ""])
-    _plot_efficiency(results, optimum, out / "efficiency.png")
-    lines = ["## efficiency: real pushes until the greedy policy is within 10 % of the optimum", "",
-             f"Dense empirical model of the simulator: every state x action tried {samples} times "
-             f"({next_states.shape[0]} states). Optimum (policy iteration on it): "
-             f"{optimum:.2f} mean pushes to the goal from uniform random starts. Each learner's "
-             f"greedy policy (ties at random) is evaluated exactly on the model every {eval_every} "
-             f"pushes, each start counting the expected pushes of an episode cut at {STEP_CAP}; "
-             f"budget {max_pushes} pushes.", "",
-             "| learner | runs | reached | pushes to within 10 % (median of those reached) | "
-             "best mean steps seen | first episode |", "|---|---|---|---|---|---|"]
-    for learner in learners:
-        rows = [r for r in results if r["learner"] == learner]
-        reached = [r["pushes_to_near_optimal"] for r in rows if r["pushes_to_near_optimal"]]
-        best = min(m for r in rows for _, m in r["curve"]) if any(r["curve"] for r in rows) else math.nan
-        firsts = [r["first_episode"] for r in rows if r["first_episode"] is not None]
-        lines.append(f"| {learner} | {len(rows)} | {len(reached)}/{len(rows)} | "
-                     f"{np.median(reached):.0f} | " if reached else
-                     f"| {learner} | {len(rows)} | 0/{len(rows)} | not within budget | ")
-        lines[-1] += f"{best:.1f} | {np.mean(firsts):.0f} |"
+    def interrupted() -> ExperimentInterrupted:
+        return ExperimentInterrupted("efficiency", journal.path, len(results), len(specs))
+
+    with staged(out, interrupted) as staging:
+        with (staging / "efficiency.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["learner", "seed", "pushes", "mean_steps_to_goal", "optimum"])
+            for r in results:
+                for pushes, mean in r["curve"]:
+                    w.writerow([r["learner"], r["seed"], pushes, round(mean, 3),
+                                round(optimum, 3)])
+        with (staging / "efficiency-runs.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["learner", "seed", "first_episode", "pushes", "pushes_to_near_optimal"])
+            for r in results:
+                w.writerow([r["learner"], r["seed"], r["first_episode"], r["pushes"],
+                            r["pushes_to_near_optimal"] or ""])
+        _plot_efficiency(results, optimum, staging / "efficiency.png")
+        lines = ["## efficiency: real pushes until the greedy policy is within 10 % of the optimum", "",
+                 f"Dense empirical model of the simulator: every state x action tried {samples} times "
+                 f"({next_states.shape[0]} states). Optimum (policy iteration on it): "
+                 f"{optimum:.2f} mean pushes to the goal from uniform random starts. Each learner's "
+                 f"greedy policy (ties at random) is evaluated exactly on the model every {eval_every} "
+                 f"pushes, each start counting the expected pushes of an episode cut at {STEP_CAP}; "
+                 f"budget {max_pushes} pushes.", "",
+                 "| learner | runs | reached | pushes to within 10 % (median of those reached) | "
+                 "best mean steps seen | first episode |", "|---|---|---|---|---|---|"]
+        for learner in learners:
+            rows = [r for r in results if r["learner"] == learner]
+            reached = [r["pushes_to_near_optimal"] for r in rows if r["pushes_to_near_optimal"]]
+            best = min(m for r in rows for _, m in r["curve"]) if any(r["curve"] for r in rows) else math.nan
+            firsts = [r["first_episode"] for r in rows if r["first_episode"] is not None]
+            lines.append(f"| {learner} | {len(rows)} | {len(reached)}/{len(rows)} | "
+                         f"{np.median(reached):.0f} | " if reached else
+                         f"| {learner} | {len(rows)} | 0/{len(rows)} | not within budget | ")
+            lines[-1] += f"{best:.1f} | {np.mean(firsts):.0f} |"
+        section = "\n".join([*lines, "", "![efficiency](efficiency.png)", ""])
+        (staging / REPORT).write_text(updated_report(out / REPORT, "efficiency", section))
     journal.remove()
-    return {"optimum": optimum, "results": results,
-            "section": "\n".join([*lines, "", "![efficiency](efficiency.png)", ""])}
+    return {"optimum": optimum, "results": results, "section": section}
 
 
 def _efficiency_key(spec: EfficiencySpec) -> dict:

@@ -55,14 +55,27 @@ class LocalExecutor(Executor):
             for i, spec in enumerate(specs):
                 yield i, fn(spec)
             return
-        pool = ProcessPoolExecutor(max_workers=self.workers)
+        # Workers ignore SIGINT: a terminal's Ctrl-C reaches the whole process group, and only
+        # this process should act on it (by ending the workers below, at once).
+        pool = ProcessPoolExecutor(max_workers=self.workers, initializer=_ignore_sigint)
+        finished = False
         try:
             futures = {pool.submit(fn, spec): i for i, spec in enumerate(specs)}
             for future in as_completed(futures):
                 yield futures[future], future.result()
+            finished = True
         finally:
-            # On an error or Ctrl-C the queued runs are dropped, not run to the end first.
+            if not finished:
+                # An error, Ctrl-C or a caller that stopped early: end the running runs and the
+                # ones already handed to the workers' queue instead of waiting for them.
+                for process in list((pool._processes or {}).values()):
+                    process.terminate()
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _ignore_sigint() -> None:
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class DaskExecutor(Executor):
@@ -77,13 +90,14 @@ class DaskExecutor(Executor):
             self.client, self._owned = address_or_client, False
         else:
             wait = CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
+            _probe_tcp(address_or_client, wait)
+            no_answer = (f"--dask {address_or_client}: no Dask scheduler answered in {wait:g} s "
+                         "({}); start one (`dask scheduler`) or drop --dask")
             try:
-                self.client = Client(address_or_client, timeout=f"{wait:g}s")
+                self.client = _connect(Client, address_or_client, wait)
             except (OSError, TimeoutError) as exc:
-                raise ExecutorError(
-                    f"--dask {address_or_client}: no Dask scheduler answered in {wait:g} s "
-                    f"({type(exc).__name__}); start one (`dask scheduler`) or drop --dask") from None
-            except ValueError as exc:
+                raise ExecutorError(no_answer.format(type(exc).__name__)) from None
+            except (ValueError, TypeError) as exc:  # also tls:// without a TLS setup, no ucx
                 raise ExecutorError(f"--dask {address_or_client}: {exc}; give "
                                     "tcp://HOST:PORT") from None
             self._owned = True
@@ -99,6 +113,49 @@ class DaskExecutor(Executor):
     def close(self) -> None:
         if self._owned:
             self.client.close()
+
+
+#: What the client is given beyond `timeout_s` before the connection counts as hung.
+CONNECT_GRACE_S = 5.0
+
+
+def _connect(client_class, address: str, wait_s: float):
+    """`client_class(address)` within `wait_s` (plus `CONNECT_GRACE_S`); TimeoutError after.
+    The client's own timeout does not cover a peer that takes the connection and never
+    answers (any other server on that port): it waits forever there. So the client is made in
+    a daemon thread, which is left behind if it hangs."""
+    import threading
+    made: dict = {}
+
+    def connect() -> None:
+        try:
+            made["client"] = client_class(address, timeout=f"{wait_s:g}s")
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller below
+            made["error"] = exc
+    thread = threading.Thread(target=connect, name="dask connect", daemon=True)
+    thread.start()
+    thread.join(wait_s + CONNECT_GRACE_S)
+    if "error" in made:
+        raise made["error"]
+    if "client" not in made:
+        raise TimeoutError(f"no answer from {address}")
+    return made["client"]
+
+
+def _probe_tcp(address: str, wait_s: float) -> None:
+    """Fail at once, not after the client's timeout, where no host or port can answer."""
+    import socket
+    scheme, _, rest = address.partition("://")
+    if scheme not in ("tcp", "tls", "ws", "wss"):
+        return
+    host, _, port = rest.rpartition(":")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=wait_s).close()
+    except (ConnectionRefusedError, socket.gaierror) as exc:
+        raise ExecutorError(f"--dask {address}: {exc.strerror or exc}; start a scheduler there "
+                            "(`dask scheduler`) or drop --dask") from None
+    except OSError:
+        pass  # a timeout or other trouble: the client says it, with its own wait
 
 
 def make_executor(workers: int | None = None, dask: str | None = None) -> Executor:

@@ -22,3 +22,43 @@ def test_bench_recording_reports_both_ratios_and_cleans_up(tmp_path, monkeypatch
     # a raw 128x128 frame, a push and a step per step, plus the episode's snapshot
     assert result["recording_bytes_per_step"] > 16384
     assert list(tmp_path.iterdir()) == []  # nothing left in the temporary folder
+
+
+def test_ctrl_c_stops_the_recording_benchmark_and_leaves_no_checkpoint(tmp_path, monkeypatch):
+    """Each learning of the benchmark used to catch Ctrl-C itself: that one learning ended,
+    wrote `microbench-interrupted-*.ckpt.npz` into the current folder, and the benchmark went
+    on and counted the cut round."""
+    import os
+    import signal
+    import threading
+
+    import pytest
+    monkeypatch.chdir(tmp_path)
+    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            bench_recording(episodes=3, rounds=6)
+    finally:
+        timer.cancel()
+    assert list(tmp_path.glob("*.ckpt.npz")) == []
+
+
+def test_bench_prints_figures_or_one_json_object_and_ctrl_c_exits_130(monkeypatch):
+    from click.testing import CliRunner
+
+    import microbench.benchmarks as benchmarks
+    from microbench.cli import main
+    monkeypatch.setattr(benchmarks, "bench_sim", lambda: {"sim_pushes_per_s": 2345.6})
+    text = CliRunner().invoke(main, ["bench", "--what", "sim"])
+    assert text.exit_code == 0, text.output
+    assert text.stdout == "sim_pushes_per_s: 2345.6\n"
+    assert "simulated bench" in text.stderr
+    as_json = CliRunner().invoke(main, ["bench", "--what", "sim", "--json"])
+    assert json.loads(as_json.stdout) == {"sim_pushes_per_s": 2345.6}
+
+    def interrupted():
+        raise KeyboardInterrupt
+    monkeypatch.setattr(benchmarks, "bench_sim", interrupted)
+    cut = CliRunner().invoke(main, ["bench", "--what", "sim"])
+    assert cut.exit_code == 130 and "interrupted: no figures" in cut.stderr

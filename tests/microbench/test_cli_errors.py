@@ -150,7 +150,8 @@ def test_the_viewer_is_found_beside_the_python_when_not_on_path(tmp_path, monkey
     assert viewer_executable() == str(viewer)
 
 
-@pytest.mark.parametrize("address", ["garbage", "http://x:y", "tcp://127.0.0.1"])
+@pytest.mark.parametrize("address", ["garbage", "http://x:y", "tcp://127.0.0.1",
+                                     "tcp://127.0.0.1:99999", "tcp://127.0.0.1:0"])
 def test_a_malformed_dask_address_is_a_usage_error(tmp_path, address):
     result = mb("experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out", tmp_path,
                 "--dask", address)
@@ -159,13 +160,36 @@ def test_a_malformed_dask_address_is_a_usage_error(tmp_path, address):
 
 
 def test_an_unreachable_dask_scheduler_says_what_to_do(tmp_path, monkeypatch):
+    import socket
+    import time
+
     from microbench.experiments import executor
     monkeypatch.setattr(executor, "CONNECT_TIMEOUT_S", 1.0)
+    monkeypatch.setattr(executor, "CONNECT_GRACE_S", 1.0)
     result = mb("experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out",
                 tmp_path / "exp", "--dask", "tcp://127.0.0.1:1")
-    assert_error(result, 2, "--dask tcp://127.0.0.1:1", "no Dask scheduler answered",
-                 "dask scheduler", "drop --dask")
+    assert_error(result, 2, "--dask tcp://127.0.0.1:1", "refused", "dask scheduler",
+                 "drop --dask")
     assert not (tmp_path / "exp").exists()  # nothing made for a command that did not start
+    # a port that takes the connection but never speaks: the client's wait, then the same advice
+    with socket.create_server(("127.0.0.1", 0)) as silent:
+        address = f"tcp://127.0.0.1:{silent.getsockname()[1]}"
+        result = mb("experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out",
+                    tmp_path / "exp", "--dask", address)
+    assert_error(result, 2, f"--dask {address}", "no Dask scheduler answered", "drop --dask")
+
+
+@pytest.mark.parametrize("scheme", ["tls", "ucx"])
+def test_a_dask_scheme_this_machine_cannot_speak_is_a_usage_error(tmp_path, scheme):
+    result = mb("experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out", tmp_path,
+                "--dask", f"{scheme}://127.0.0.1:1")
+    assert_error(result, 2, f"--dask {scheme}://127.0.0.1:1")
+
+
+def test_workers_and_dask_together_are_refused(tmp_path):
+    result = mb("experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out", tmp_path,
+                "--workers", "2", "--dask", "tcp://127.0.0.1:8786")
+    assert_error(result, 2, "--workers and --dask")
 
 
 def test_ctrl_c_in_an_experiment_says_which_runs_the_same_command_reuses(tmp_path, monkeypatch):

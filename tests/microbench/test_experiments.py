@@ -378,9 +378,9 @@ def test_an_interrupted_experiment_keeps_its_finished_runs_and_the_same_command_
     out = tmp_path / "cut"
     with pytest.raises(ExperimentInterrupted) as cut:
         run_experiment("compare", out=out, executor=_StopAfter(3), **kwargs)
-    journal = out / "compare.runs.jsonl"
+    journal = out / "compare-model-world.runs.jsonl"
     assert (cut.value.finished, cut.value.total, cut.value.journal) == (3, 14, journal)
-    assert not (out / "compare.csv").exists() and not (out / "report.md").exists()
+    assert not (out / "compare-model-world.csv").exists() and not (out / "report.md").exists()
     header, *runs = [json.loads(line) for line in journal.read_text().splitlines()]
     assert header["experiment"] == "compare" and len(runs) == 3
 
@@ -388,7 +388,8 @@ def test_an_interrupted_experiment_keeps_its_finished_runs_and_the_same_command_
     again = run_experiment("compare", out=out, executor=resumed, **kwargs)
     assert len(resumed.asked) == 11 and again["reused_runs"] == 3
     assert again["results"] == whole["results"]
-    assert (out / "compare.csv").read_text() == (tmp_path / "whole" / "compare.csv").read_text()
+    assert (out / "compare-model-world.csv").read_text() == \
+        (tmp_path / "whole" / "compare-model-world.csv").read_text()
     assert not journal.exists()  # written: the journal is done with
 
 
@@ -397,7 +398,7 @@ def test_a_journal_of_other_code_is_set_aside_and_a_torn_line_is_run_again(tmp_p
     kwargs = dict(runs=2, episodes=2, overrides={**TINY, **QUICK}, world="model", model_samples=1)
     with pytest.raises(ExperimentInterrupted):
         run_experiment("epsilon", out=tmp_path, executor=_StopAfter(3), **kwargs)
-    path = tmp_path / "epsilon.runs.jsonl"
+    path = tmp_path / "epsilon-model-world.runs.jsonl"
     text = path.read_text()
     path.write_text(text[:-20])  # the last run was being written when the machine went down
     torn = _StopAfter(None)
@@ -409,4 +410,69 @@ def test_a_journal_of_other_code_is_set_aside_and_a_torn_line_is_run_again(tmp_p
     other = _StopAfter(None)
     summary = run_experiment("epsilon", out=tmp_path, executor=other, **kwargs)
     assert summary["reused_runs"] == 0 and len(other.asked) == summary["runs"]
-    assert (tmp_path / "epsilon.runs.stale.jsonl").exists() and not path.exists()
+    assert (tmp_path / "epsilon-model-world.runs.stale.jsonl").exists() and not path.exists()
+
+
+def _sleep_then_mark(spec):
+    """A worker run: sleep `spec[1]` s, then leave a marker file named after the run."""
+    import time
+    from pathlib import Path
+    folder, seconds, index = spec
+    time.sleep(seconds)
+    (Path(folder) / f"run{index}").touch()
+    return index
+
+
+def test_stopping_local_workers_drops_the_runs_they_hold_instead_of_finishing_them(tmp_path):
+    """Ctrl-C (or any error) while the pool works: the running runs and those already handed to
+    the workers are ended, not run to the end first (whose results are then thrown away)."""
+    import time
+    specs = [(str(tmp_path), 1.5, i) for i in range(8)]
+    with LocalExecutor(workers=2) as executor:
+        runs = executor.imap(_sleep_then_mark, specs)
+        next(runs)
+        time.sleep(0.3)  # the next two runs are under way, a third one queued
+        finished = len(list(tmp_path.iterdir()))
+        runs.close()  # what a KeyboardInterrupt in the consumer does
+    time.sleep(2.0)
+    assert len(list(tmp_path.iterdir())) == finished <= 2
+
+
+def test_ctrl_c_while_the_outputs_are_written_leaves_the_last_ones_whole(tmp_path, monkeypatch):
+    from microbench.experiments import ExperimentInterrupted, definitions
+    kwargs = dict(runs=1, episodes=2, out=tmp_path, overrides={**TINY, **QUICK}, world="model",
+                  model_samples=1)
+    with LocalExecutor(workers=1) as executor:
+        run_experiment("epsilon", executor=executor, **kwargs)
+        before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+        experiment = definitions.EXPERIMENTS["epsilon"]
+
+        def plotting_interrupted(results, out):
+            (out / "epsilon.png").write_bytes(b"half a plot")
+            raise KeyboardInterrupt
+        import dataclasses
+        monkeypatch.setitem(definitions.EXPERIMENTS, "epsilon",
+                            dataclasses.replace(experiment, report=plotting_interrupted))
+        with pytest.raises(ExperimentInterrupted) as cut:
+            run_experiment("epsilon", executor=executor, **{**kwargs, "episodes": 3})
+    assert cut.value.finished == cut.value.total == 4
+    after = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    journal = after.pop("epsilon-model-world.runs.jsonl")
+    assert after == before and len(journal.splitlines()) == 1 + 4  # the runs are kept
+    assert not [p for p in tmp_path.iterdir() if p.is_dir()]  # no staging folder left
+
+
+def test_the_two_worlds_results_share_an_output_folder(tmp_path):
+    kwargs = dict(runs=1, episodes=2, out=tmp_path, overrides={**TINY, **QUICK})
+    with LocalExecutor(workers=1) as executor:
+        sim = run_experiment("epsilon", executor=executor, **kwargs)
+        model = run_experiment("epsilon", executor=executor, world="model", model_samples=1,
+                               **kwargs)
+    assert sim["csv"] == str(tmp_path / "epsilon.csv")
+    assert model["csv"] == str(tmp_path / "epsilon-model-world.csv")
+    for name in ("epsilon.csv", "epsilon.png", "epsilon-model-world.csv",
+                 "epsilon-model-world.png", "epsilon-model.csv"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    report = (tmp_path / "report.md").read_text()
+    assert report.count("<!-- epsilon -->") == report.count("<!-- epsilon-model-world -->") == 1
+    assert "](epsilon.png)" in report and "](epsilon-model-world.png)" in report
