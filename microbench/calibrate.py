@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import signal
 import sys
+from pathlib import Path
 
 import click
 
@@ -123,4 +124,18 @@ def calibrate(config_path, backend, out, seed, step_mm, steps, passes, no_prompt
         click.echo(f"  pusher {p.pusher}: tip at stage 0 mm ({p.home_px[0]:.2f}, {p.home_px[1]:.2f}) px, "
                    f"direction ({p.direction[0]:+.4f}, {p.direction[1]:+.4f}), {p.contact_points} contacts, "
                    f"rms {p.contact_rms_px:.3f} px")
-    click.echo(f"written to {path}; set real.calibration = \"{path}\" in the configuration")
+    click.echo(f"written to {path}; set real.calibration = \"{_as_seen_from(path, config_path)}\" "
+               f"in {config_path or 'the configuration'}")
+
+
+def _as_seen_from(path, config_path: str | None) -> str:
+    """`path` as `real.calibration` must name it in the configuration at `config_path`: a
+    relative path is taken beside that file (absolute when there is none, or another drive)."""
+    import os
+    absolute = Path(path).resolve()
+    if config_path is None:
+        return str(absolute)
+    try:
+        return os.path.relpath(absolute, Path(config_path).resolve().parent)
+    except ValueError:
+        return str(absolute)

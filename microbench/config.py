@@ -212,7 +212,8 @@ def _check_backend(config: Config, where: str) -> None:
     known = backend_names()
     if name not in known:
         raise ConfigError(f"{where}: backend = {config.backend!r} is not a known backend; "
-                          f"expected one of {', '.join(sorted(known))} (replay:PATH.mcap)")
+                          f"expected one of {', '.join(sorted(known))} (hil:daisy for one "
+                          "daisy-chained emulator port, replay:PATH.mcap)")
 
 
 def _check_learner(config: Config, where: str) -> None:

@@ -19,8 +19,9 @@ from .config import Config, config_from_dict, config_to_toml
 from .events import SessionStarted, StatelessSink
 from .interrupts import signals_interrupt
 from .session import Session, SessionResult
-from .session_files import (SessionFileError, check_new_session, check_resume_checkpoint,
-                            check_resumed_recording, remove_segments)
+from .session_files import (SessionFileError, check_checkpoint_apart_from_recording,
+                            check_new_session, check_resume_checkpoint, check_resumed_recording,
+                            remove_segments)
 from .sinks import ProgressSink, RecorderSink
 from .task import PushTask
 
@@ -163,19 +164,13 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
         session_id = restored.meta["session_id"]
         config = _resumed_config(restored, resume, episodes)
         checkpoint = checkpoint or resume
-        check_resume_checkpoint(checkpoint, resume, session_id, force)
         recorder_state = restored.meta.get("sinks", {}).get("recorder")
+        if recorder_state is not None:  # never, --force or not, over the session's recording
+            check_checkpoint_apart_from_recording(checkpoint, recorder_state, resume)
+        check_resume_checkpoint(checkpoint, resume, session_id, force)
         if recorder_state is not None:
             first, old_segments = check_resumed_recording(recorder_state, resume, session_id,
                                                           force)
-            from replay import find_segments
-            from replay.records import RecorderPosition
-            from replay.writer import segment_path
-            nxt = segment_path(first, RecorderPosition.from_dict(recorder_state["position"]).segment + 1)
-            if any(Path(checkpoint).resolve() == Path(f).resolve()
-                   for f in [*find_segments(first), nxt]):
-                raise SessionFileError(f"--checkpoint {checkpoint} is a file of the session's "
-                                       "recording; give the checkpoint another name")
         else:
             first = None
     else:

@@ -116,6 +116,21 @@ def check_resume_checkpoint(checkpoint: str, resume: str, session_id: str, force
                                f"{resume}'s; pick another --checkpoint or pass --force to replace it")
 
 
+def check_checkpoint_apart_from_recording(checkpoint: str, state: dict, resume: str) -> None:
+    """A resumed session's checkpoint file is none of its recording's files: neither a segment
+    written so far nor the one the resumed run will write (`SessionFileError`, whatever
+    --force says: the first checkpoint would replace the recording)."""
+    from replay import find_segments
+    from replay.records import RecorderPosition
+    from replay.writer import segment_path
+    first = recording_path(state, resume)
+    upcoming = segment_path(first, RecorderPosition.from_dict(state["position"]).segment + 1)
+    files = [*(find_segments(first) if first.exists() else []), upcoming]
+    if any(os.path.realpath(checkpoint) == os.path.realpath(f) for f in files):
+        raise SessionFileError(f"--checkpoint {checkpoint} is a file of the session's recording; "
+                               "give the checkpoint another name")
+
+
 def stored_recording_path(first: Path, checkpoint: str | Path | None) -> str:
     """The recording's first file as a checkpoint keeps it: relative to its folder."""
     base = Path(checkpoint).parent if checkpoint else Path(".")

@@ -327,10 +327,12 @@ def test_resume_never_checkpoints_over_the_sessions_own_recording(tmp_path, targ
     write) is refused even with --force: it was replaced by the first checkpoint."""
     learn_tiny(tmp_path, episodes=1)
     before = (tmp_path / "run.mcap").read_bytes()
-    result = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 2,
-                "--checkpoint", tmp_path / target, "--force")
-    assert result.exit_code == 2, result.output
-    assert f"--checkpoint {tmp_path / target} is a file of the session's recording" in result.stderr
+    for force in ([], ["--force"]):  # the same refusal: --force would not help
+        result = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 2,
+                    "--checkpoint", tmp_path / target, *force)
+        assert result.exit_code == 2, result.output
+        assert f"--checkpoint {tmp_path / target} is a file of the session's recording" \
+            in result.stderr and "--force" not in result.stderr
     assert (tmp_path / "run.mcap").read_bytes() == before
     assert not (tmp_path / "run.seg1.mcap").exists()
 

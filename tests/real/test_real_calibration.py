@@ -141,3 +141,20 @@ def test_what_calibration_does_not_measure_comes_from_the_configuration(tmp_path
     assert "differs" not in caplog.text  # the same design: nothing to say
     with pytest.raises(BackendError, match="made for 128x128 px frames.*calibrate again"):
         bench_geometry(BenchSettings(geometry=GeometryConfig(frame_width_px=160)), str(path))
+
+
+def test_the_calibration_hint_names_the_file_as_the_configuration_resolves_it(tmp_path, monkeypatch):
+    """`calibrate` ends with `set real.calibration = "..."`: a relative path there is taken
+    beside the configuration, so the hint must be relative to the configuration's folder."""
+    from microbench.calibrate import _as_seen_from
+    from microbench.config import load_config
+    (tmp_path / "cfg").mkdir()
+    (tmp_path / "cal").mkdir()
+    calibration = tmp_path / "cal" / "c.json"
+    calibration.write_text("{}")
+    monkeypatch.chdir(tmp_path)
+    hint = _as_seen_from("cal/c.json", "cfg/bench.toml")
+    assert hint == "../cal/c.json"
+    (tmp_path / "cfg" / "bench.toml").write_text(f'[real]\ncalibration = "{hint}"\n')
+    assert load_config("cfg/bench.toml").real.calibration == str(calibration)
+    assert _as_seen_from("cal/c.json", None) == str(calibration)
