@@ -51,8 +51,10 @@ class NotReferencedError(DeviceError):
 class PartNotFound(DeviceError):
     """The part could not be located in a frame; `reason` says why.
 
-    Raised by a push (the part not found in the frame after it), `report` is that push's
-    `PushReport` (its `moved_px` NaN): the stages did move. None when no push was made.
+    Raised by a push, `report` is that push's `PushReport` (its `moved_px` NaN): after it, the
+    part not found in the frame and the stages did move; before it (the bench looking again
+    after retracting a tip), a report of no push (`contact` False, its positions NaN, no
+    duration) and nothing moved. None when raised by `observe` alone.
     """
 
     def __init__(self, reason: str, report=None) -> None:

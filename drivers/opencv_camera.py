@@ -269,6 +269,16 @@ class OpenCVCamera:
             raise DeviceConnectionError(
                 f"{self.name}: OpenCV cannot open {source!r} ({self.kind}); check the device index "
                 "(`microbench devices` lists the cameras it can open), the path or the URL")
+        try:  # a file (also one served over a URL) has a frame count; a live source has none
+            frames = float(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        except Exception:  # noqa: BLE001 - a backend may throw for unknown properties
+            frames = 0.0
+        #: Whether the source is a camera or a live stream, whose end means it was lost (a
+        #: device, or a URL without a frame count); not a file, a sequence or a folder.
+        self.live = self.kind == "device" or (self.kind == "url"
+                                              and not (math.isfinite(frames) and frames > 0))
+        if mode == "auto":  # a live source's newest frame; every frame of a file
+            self.mode = "latest" if self.live else "every"
         for prop, value, label in ((cv2.CAP_PROP_FRAME_WIDTH, width_px, "width_px"),
                                    (cv2.CAP_PROP_FRAME_HEIGHT, height_px, "height_px"),
                                    (cv2.CAP_PROP_EXPOSURE, exposure, "exposure"),

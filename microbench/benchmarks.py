@@ -1,4 +1,5 @@
-"""`microbench bench`: measured throughput figures, printed as JSON (ratios from the same run)."""
+"""`microbench bench`: measured throughput figures (ratios from the same run), a dict that the
+command prints as `name: value` lines or, with --json, as one JSON object."""
 
 from __future__ import annotations
 

@@ -68,17 +68,17 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
     locator = PartLocator(geometry, config.locator)
     positions, errors = [], []
     last = None
-    ended = None
+    ended = lost = None
     start = time.perf_counter()
     try:
         for _ in range(frames):
             try:
                 frame = cam.grab()
             except DeviceConnectionError as exc:
-                if cam.kind in ("device", "url"):  # a camera or stream lost: a device error
-                    cam.close()
-                    device_fail(exc)
-                ended = str(exc)  # a file, sequence or folder has no more frames
+                if cam.live:  # a camera or a live stream lost: a device error, after the summary
+                    lost = exc
+                else:  # a file, sequence or folder has no more frames
+                    ended = str(exc)
                 break
             except DeviceError as exc:
                 device_fail(exc)
@@ -99,6 +99,8 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
         cam.close()
     grabbed = len(positions)
     if grabbed == 0:
+        if lost is not None:
+            device_fail(lost)
         _fail(ended or "no frame grabbed")
     if snapshot and last is not None:
         import cv2
@@ -114,16 +116,18 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
            "fps": round(fps, 2) if fps else None, "dropped": cam.dropped_frames,
            "width_px": cam.width_px, "height_px": cam.height_px,
            "unsupported": cam.unsupported, "positions": positions, "errors": errors,
-           "ended": ended}
+           "ended": ended, "lost": None if lost is None else str(lost)}
     if as_json:
         click.echo(json.dumps(out))
-        return
-    if ended:
-        click.echo(f"note: {ended}", err=True)
-    click.echo(f"{grabbed} frames of {cam.width_px}x{cam.height_px} px at {out['fps']} fps, "
-               f"{cam.dropped_frames} dropped; part located in {located}")
-    if cam.unsupported:
-        click.echo(f"the source ignored: {', '.join(cam.unsupported)}")
+    else:
+        if ended:
+            click.echo(f"note: {ended}", err=True)
+        click.echo(f"{grabbed} frames of {cam.width_px}x{cam.height_px} px at {out['fps']} fps, "
+                   f"{cam.dropped_frames} dropped; part located in {located}")
+        if cam.unsupported:
+            click.echo(f"the source ignored: {', '.join(cam.unsupported)}")
+    if lost is not None:  # the frames before are reported; the loss is a device error
+        device_fail(lost)
 
 
 def _geometry(config):

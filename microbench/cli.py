@@ -319,8 +319,13 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
                                          executor=executor, progress=not as_json, world=world,
                                          model_samples=model_samples)
             except KeyboardInterrupt as exc:
-                click.echo(f"interrupted: {each}'s CSV, plot and report section are as they "
-                           f"were (a run is never cut short); {_kept_runs_text(exc)}", err=True)
+                if getattr(exc, "written", False):
+                    click.echo(f"interrupted: just after {each}'s CSV, plot and report section "
+                               "were written", err=True)
+                else:
+                    click.echo(f"interrupted: {each}'s CSV, plot and report section are as they "
+                               f"were (a run is never cut short); {_kept_runs_text(exc)}",
+                               err=True)
                 sys.exit(interrupted_status(signal.SIGINT))
             except OSError as exc:
                 _fail(write_error_text(exc.filename or out, exc))

@@ -309,8 +309,9 @@ def check_sim_design(config: Config, where: str) -> None:
     """On the simulated backends (sim, hil), the design is one the simulated bench can run:
     the frame holds the whole barrier, the locator can find the part the camera renders, every
     state has a push that touches the part, the retracted tips leave the part's disc free, and
-    (sim) `push.move_timeout_s` covers the slowest move. Each of these otherwise fails on every
-    observation or push of a session, with an error that names a stage or a frame, not the key.
+    (sim) `push.move_timeout_s` covers the slowest move. Otherwise observations or pushes fail
+    (all of them, or those where the part lies near the barrier or a tip) with an error that
+    names a stage or a frame, not the key, or an episode starts where it can never end.
     Checked for a configuration a user gives, as `check_real_travel`."""
     import math
 
@@ -322,19 +323,22 @@ def check_sim_design(config: Config, where: str) -> None:
         return
     design, sim, locator, push = config.geometry, config.sim, config.locator, config.push
     ppm = design.px_per_mm
-    needed_px = 2 * math.ceil(design.barrier_radius_mm * ppm + 1) + 1  # the barrier, 1 px spare
-    if min(design.frame_width_px, design.frame_height_px) < needed_px:
+    # the barrier's disc, centred on the frame with a quarter pixel to spare: a part against the
+    # barrier then never touches the frame's edge (measured: 102 px across in 103 px does)
+    span_px = 2 * design.barrier_radius_mm * ppm
+    needed_px = math.ceil(span_px + 1.25)
+    if min(design.frame_width_px, design.frame_height_px) - 1 < span_px + 0.25:
         raise ConfigError(
             f"{where}: geometry.frame_width_px x geometry.frame_height_px = "
             f"{design.frame_width_px} x {design.frame_height_px} is too small for "
             f"geometry.barrier_radius_mm = {design.barrier_radius_mm:g} at geometry.px_per_mm = "
             f"{ppm:g}: the part would be cut by the image edge; make both at least {needed_px}")
     radius_px = design.part_radius_mm * ppm
-    if radius_px < 2.0 or math.pi * radius_px ** 2 <= 2 * locator.speck_area_px:
+    if radius_px < 2.0 or math.pi * radius_px ** 2 <= locator.speck_area_px:
         raise ConfigError(
             f"{where}: geometry.part_radius_mm = {design.part_radius_mm:g} is {radius_px:.2f} px "
             f"at geometry.px_per_mm = {ppm:g}: too small for the locator to tell from noise; it "
-            f"needs a radius of 2 px or more and an area well above locator.speck_area_px = "
+            f"needs a radius of 2 px or more and an area above locator.speck_area_px = "
             f"{locator.speck_area_px}")
     contrast = sim.background_level - sim.part_level
     if contrast < locator.min_contrast:
@@ -369,9 +373,9 @@ def check_sim_design(config: Config, where: str) -> None:
             "nearer the centre")
     if push.home_mm > closest:
         raise ConfigError(
-            f"{where}: push.home_mm = {push.home_mm:g} leaves a retracted tip inside the "
-            f"barrier, where the part can be (a tip touches it from stage {closest:.3f} mm on); "
-            "retract the tips further")
+            f"{where}: push.home_mm = {push.home_mm:g} leaves a retracted tip where the part can "
+            f"be (a tip touches it from stage {closest:.3f} mm on): a reset could not place it "
+            f"there; retract the tips to {math.floor(closest * 1000) / 1000:g} mm or less")
     if name != "sim":
         return  # hil's timeouts are wall seconds, its moves emulated ones (hil.time_scale)
     legs = {"push.push_velocity_mm_s": (push.approach_gap_mm + push.long_push_mm)

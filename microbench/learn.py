@@ -82,6 +82,7 @@ class LearnOutcome:
     checkpoint: str | None
     session_id: str
     signal: int | None = None  # the signal that interrupted the session, if one did
+    recording_first: str | None = None  # the session's first file (`recording` is this run's)
 
     def to_json(self) -> dict:
         r = self.result
@@ -208,7 +209,8 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
         outcome = LearnOutcome(result=result, config=config, n_states=task.n_states,
                                recording=recording, checkpoint=session.checkpoint_path,
                                session_id=session_id,
-                               signal=noter.signal if result.interrupted else None)
+                               signal=noter.signal if result.interrupted else None,
+                               recording_first=None if first is None else str(first))
     except BaseException as exc:
         _close_all(sinks, bench, pending=exc)
         if restored is None and session is not None and session.progress.global_step == 0:

@@ -190,8 +190,7 @@ def _print_learn_summary(out: dict, outcome) -> None:
                    f"{sum(tail) / len(tail):.1f} steps")
     click.echo(f"  final Q sha256 {out['q_sha256']}")
     if out["recording"]:
-        import re
-        first = re.sub(r"\.seg\d+\.mcap$", ".mcap", out["recording"])  # info reads the session from its first file
+        first = outcome.recording_first or out["recording"]  # info reads a session from its first file
         click.echo(f"  recording {out['recording']} (see `microbench info {first}`)")
     if outcome.checkpoint:
         click.echo(f"  checkpoint {outcome.checkpoint}")

@@ -127,14 +127,16 @@ class EndOfRecording(StatelessSink):
             self.session.request_stop()
 
 
-def _run_loop(config, sinks=()):
-    """Run the session loop on config.backend; (result or None, error or None, bench, task,
-    learner, session, wall_s). A sink with a `session` attribute is given the session."""
+def _run_loop(config, sinks=(), session_rules: int | None = None):
+    """Run the session loop on config.backend (under `session_rules`, default the current
+    ones); (result or None, error or None, bench, task, learner, session, wall_s). A sink with
+    a `session` attribute is given the session."""
     bench = open_bench(config.backend, config.bench, seed=config.seed)
     try:
         task = PushTask(bench.geometry, config.task)
         learner = build_learner(config, task)
-        session = Session(bench, task, learner, config, session_id="replay", sinks=list(sinks))
+        session = Session(bench, task, learner, config, session_id="replay", sinks=list(sinks),
+                          **({} if session_rules is None else {"session_rules": session_rules}))
         for sink in sinks:
             if hasattr(sink, "session"):
                 sink.session = session
@@ -177,7 +179,10 @@ def _strict_one(recording, *, learner=None, episodes=None) -> dict:
                               backend=spec)
     comparer = StepComparer(recording.steps())
     end = EndOfRecording(recorded_steps if partial > 0 else None, n - 1)
-    result, error, bench, task, lrn, session, wall = _run_loop(config, [comparer, end])
+    # the loop's rules of the session's first segment (a recording made before they were
+    # kept follows the first ones)
+    rules = int(recording.session.get("session_rules") or 1)
+    result, error, bench, task, lrn, session, wall = _run_loop(config, [comparer, end], rules)
     steps = session.progress.global_step
     final_q = q_sha256(lrn.values())
     recorded_q = snapshots.get(n - 1)

@@ -42,6 +42,7 @@ from drivers.errors import PartNotFound
 from drivers.types import N_ACTIONS, Action, Observation
 from learners import Learner
 from replay.records import EpisodeRecord, SnapshotRecord, StepRecord, q_sha256
+from replay.schema import SESSION_RULES
 
 from .checkpoint import Checkpoint, write_atomically
 from .config import Config, config_to_toml
@@ -108,8 +109,12 @@ class Session:
 
     def __init__(self, bench, task: PushTask, learner: Learner, config: Config, *,
                  session_id: str, sinks: list[Sink] | None = None,
-                 checkpoint_path: str | None = None, handle_signals: bool = True) -> None:
+                 checkpoint_path: str | None = None, handle_signals: bool = True,
+                 session_rules: int = SESSION_RULES) -> None:
         self.bench = bench
+        #: The loop's rules (`replay.schema.SESSION_RULES`): strict replay of an older recording
+        #: follows the rules it was made under.
+        self.session_rules = int(session_rules)
         #: False: SIGINT / SIGTERM keep their own handlers (an experiment's run raises
         #: KeyboardInterrupt instead of returning a shortened, "interrupted" result).
         self.handle_signals = handle_signals
@@ -433,7 +438,7 @@ class Session:
                 p.state = task.state_of(before.location)
                 self._emit(FrameObserved(before.frame, before, p.episode, p.step))
                 self._mid_step = False
-                if task.is_terminal(p.state):
+                if self.session_rules >= 2 and task.is_terminal(p.state):
                     terminal = True
                     break
             self._mid_step = True
@@ -449,7 +454,8 @@ class Session:
                 before = self.bench.last_observation
                 p.state = task.state_of(before.location)
                 self._mid_step = False
-                terminal = task.is_terminal(p.state)  # found again on the goal: the episode ends
+                if self.session_rules >= 2:  # found again on the goal: the episode ends
+                    terminal = task.is_terminal(p.state)
                 continue
             next_state = task.state_of(after.location)
             reward = task.reward(next_state)

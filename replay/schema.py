@@ -33,6 +33,11 @@ from .proto import microbench_recording_pb2 as pb
 from .records import EpisodeRecord, PushRecord, SnapshotRecord, StepRecord, q_sha256
 
 SCHEMA_VERSION = 2
+#: The session loop's rules a recording was made under (`session_rules` in the session record;
+#: absent: 1), which strict replay must follow to take the same steps. 1: a lost push, or a
+#: re-observation, that found the part on the goal did not end the episode (the learner acted
+#: from the goal); 2: it ends the episode there.
+SESSION_RULES = 2
 READABLE_SCHEMA_VERSIONS = (1, 2)
 
 TOPIC_FRAME = "/camera/image"

@@ -315,6 +315,7 @@ class SessionRecorder:
                 "session_id": self.session_id,
                 "segment": str(self.segment),
                 "schema_version": str(S.SCHEMA_VERSION),
+                "session_rules": str(S.SESSION_RULES),
                 "learner": str(learner),
                 "seed": "" if seed is None else str(int(seed)),
                 "frame_format": frame_format,

@@ -14,7 +14,7 @@ from .definitions import EXPERIMENTS, write_csv
 from .executor import DaskExecutor, Executor, LocalExecutor, make_executor
 from .journal import ExperimentInterrupted, RunJournal, journal_key
 from .model_figures import model_figures, model_table, write_model_csv
-from .publish import REPORT, staged, updated_report
+from .publish import REPORT, Staged, updated_report
 from .runs import RunResult, RunSpec, run_learning
 
 __all__ = ["EXPERIMENTS", "DaskExecutor", "Executor", "ExperimentInterrupted", "LocalExecutor",
@@ -45,7 +45,7 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
 
     The files are `OUT/STEM.csv`, `OUT/STEM.png` and the report section `STEM` of
     `OUT/report.md` (`output_stem`: NAME on the simulator, `NAME-model-world` on the model), all
-    replaced together at the end (`publish.staged`). Each finished run is kept in
+    replaced together at the end (`publish.Staged`). Each finished run is kept in
     `OUT/STEM.runs.jsonl` (`journal.RunJournal`) until then; run again after an interruption,
     the experiment reuses those runs and runs only the others. Ctrl-C raises
     `ExperimentInterrupted` (a KeyboardInterrupt) and leaves OUT's outputs as they were."""
@@ -108,10 +108,12 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
             bar.close()
     wall = time.perf_counter() - start
     done = [r for r in results if r is not None]
-    def interrupted() -> ExperimentInterrupted:
-        return ExperimentInterrupted(name, journal.path, len(done), len(specs))
+    def interrupted(written: bool = False) -> ExperimentInterrupted:
+        return ExperimentInterrupted(name, None if written else journal.path, len(done),
+                                     len(specs), written=written)
 
-    with staged(out, interrupted) as staging:
+    publishing = Staged(out, interrupted)
+    with publishing as staging:
         write_csv(done, staging / f"{name}.csv")
         section = experiment.report(done, staging)
         if world == "model":
@@ -121,13 +123,14 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
                        f"simulator itself.\n{rest}")
             for made in staging.glob(f"{name}.*"):  # the model world's own names (not the sim's)
                 made.rename(staging / f"{stem}{made.suffix}")
-            section = section.replace(f"]({name}.png)", f"]({stem}.png)")
+                section = section.replace(made.name, f"{stem}{made.suffix}")
             figures = model_figures(specs, model_paths, _model_overrides)
             write_model_csv(figures, staging / f"{name}-model.csv")
             label = "L (mm)" if name == "push-length" else "world"
             section += "\n".join(["", *model_table(figures, label, f"{name}-model.csv"), ""])
         (staging / REPORT).write_text(updated_report(out / REPORT, stem, section))
     journal.remove()
+    publishing.deliver_deferred()
     return {"experiment": name, "runs": len(done), "reused_runs": reused, "episodes": episodes,
             "wall_s": round(wall, 1), "world": world, "model_wall_s": round(model_s, 1),
             "executor": executor.name, "csv": str(out / f"{stem}.csv"),

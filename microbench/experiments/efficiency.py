@@ -25,7 +25,7 @@ import numpy as np
 
 from ..events import StatelessSink
 from .journal import ExperimentInterrupted, RunJournal, journal_key
-from .publish import REPORT, staged, updated_report
+from .publish import REPORT, Staged, updated_report
 
 INFINITE = math.inf
 
@@ -476,10 +476,12 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
         journal.close()
         if bar is not None:
             bar.close()
-    def interrupted() -> ExperimentInterrupted:
-        return ExperimentInterrupted("efficiency", journal.path, len(results), len(specs))
+    def interrupted(written: bool = False) -> ExperimentInterrupted:
+        return ExperimentInterrupted("efficiency", None if written else journal.path,
+                                     len(results), len(specs), written=written)
 
-    with staged(out, interrupted) as staging:
+    publishing = Staged(out, interrupted)
+    with publishing as staging:
         with (staging / "efficiency.csv").open("w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["learner", "seed", "pushes", "mean_steps_to_goal", "optimum"])
@@ -515,6 +517,7 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
         section = "\n".join([*lines, "", "![efficiency](efficiency.png)", ""])
         (staging / REPORT).write_text(updated_report(out / REPORT, "efficiency", section))
     journal.remove()
+    publishing.deliver_deferred()
     return {"optimum": optimum, "results": results, "section": section}
 
 

@@ -53,14 +53,17 @@ def run_code_digest() -> str:
 
 
 class ExperimentInterrupted(KeyboardInterrupt):
-    """Ctrl-C during an experiment: its CSV, plot and report section are not written, and the
+    """Ctrl-C during an experiment: its CSV, plot and report section are as they were, and the
     `finished` runs are kept in `journal` (None when there are none) for the same command to
-    reuse."""
+    reuse. `written`: the Ctrl-C came as the outputs were moved into place, and they were
+    (all of them; nothing is kept to reuse)."""
 
-    def __init__(self, experiment: str, journal: Path | None, finished: int, total: int) -> None:
+    def __init__(self, experiment: str, journal: Path | None, finished: int, total: int,
+                 written: bool = False) -> None:
         super().__init__(experiment)
         self.experiment, self.journal, self.finished, self.total = (experiment, journal,
                                                                     finished, total)
+        self.written = written
 
 
 def journal_key(fields: dict[str, Any]) -> str:

@@ -344,3 +344,9 @@ def test_a_resumed_summary_points_info_at_the_sessions_first_file(tmp_path):
     assert f"recording {tmp_path / 'run.seg1.mcap'} (see `microbench info {tmp_path / 'run.mcap'}`)" \
         in result.stdout
     assert mb("info", tmp_path / "run.mcap").exit_code == 0
+
+
+def test_the_info_hint_names_a_first_file_whose_name_looks_like_a_segment(tmp_path):
+    result = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "x.seg1.mcap")
+    assert result.exit_code == 0, result.output
+    assert f"(see `microbench info {tmp_path / 'x.seg1.mcap'}`)" in result.stdout

@@ -59,7 +59,8 @@ def test_bom_and_non_utf8_configurations(tmp_path):
 
 @pytest.mark.parametrize("text, words", [
     ("[geometry]\nframe_width_px = 64\nframe_height_px = 64\n",
-     ["geometry.frame_width_px x geometry.frame_height_px = 64 x 64", "at least 105"]),
+     ["geometry.frame_width_px x geometry.frame_height_px = 64 x 64", "at least 104"]),
+    ("[geometry]\nframe_width_px = 103\nframe_height_px = 140\n", ["= 103 x 140", "at least 104"]),
     ("[geometry]\npusher_offset_mm = 1.5\n",
      ["geometry.pusher_offset_mm = 1.5", "406 of 3112 states where every push misses"]),
     ("[sim]\npart_level = 200\n", ["sim.background_level - sim.part_level = 210 - 200 = 10",
@@ -69,7 +70,8 @@ def test_bom_and_non_utf8_configurations(tmp_path):
      ["geometry.part_radius_mm = 0.05 is 1.00 px"]),
     ("[locator]\nthreshold = 20\n", ["locator.threshold = 20 does not separate the part"]),
     ("[push]\nhome_mm = -0.5\n", ["push.home_mm = -0.5", "geometry.travel_mm = 6"]),
-    ("[push]\nhome_mm = 1.5\n", ["push.home_mm = 1.5 leaves a retracted tip inside the barrier"]),
+    ("[push]\nhome_mm = 1.5\n", ["push.home_mm = 1.5 leaves a retracted tip where the part",
+                                  "retract the tips to 0.375 mm or less"]),
     ("[push]\npush_velocity_mm_s = 0.02\n",
      ["push.push_velocity_mm_s = 0.02 takes up to 55.0 s", "push.move_timeout_s = 30"]),
     ("[push]\nfast_velocity_mm_s = 0.1\n", ["push.fast_velocity_mm_s = 0.1 takes up to 60.0 s"]),
@@ -85,14 +87,24 @@ def test_a_simulated_design_every_session_would_fail_on_is_refused_naming_the_ke
 
 
 def test_the_simulated_design_checks_leave_other_backends_and_recorded_configs_alone(tmp_path):
-    """They are about the simulated bench, and about what a user gives: a recorded or
-    checkpointed configuration is still read (it replays and resumes)."""
-    from microbench.config import config_from_dict
+    """They are about the simulated bench, and about what a user gives: a session recorded with
+    a design they refuse (made from Python, or before they existed) still replays and resumes."""
+    from microbench.config import Config
+    from microbench.learn import learn
     path = tmp_path / "r.toml"
     path.write_text('backend = "real"\n[sim]\npart_level = 200\n')
     assert mb("config", "--config", path).exit_code == 0
-    config = config_from_dict({"sim": {"part_level": 200}})
-    assert config.sim.part_level == 200
+    refused = tmp_path / "refused.toml"
+    refused.write_text("[push]\nhome_mm = 0.5\n")
+    assert mb("config", "--config", refused).exit_code == 2
+    config = Config().replace(push_home_mm=0.5, session_episodes=1,
+                              session_max_steps_per_episode=60, seed=4)
+    record, ckpt = tmp_path / "run.mcap", tmp_path / "run.ckpt.npz"
+    learn(config, record=str(record), checkpoint=str(ckpt), progress=False)
+    replayed = mb("replay", record, "--json")
+    assert replayed.exit_code == 0, replayed.output
+    resumed = mb("learn", "--resume", ckpt, "--episodes", 2, "--json")
+    assert resumed.exit_code == 0, resumed.output
 
 
 @pytest.mark.parametrize("learner", ["stmq", "qlearning", "dynaq", "prioritized", "stmq-mbie",

@@ -476,3 +476,61 @@ def test_the_two_worlds_results_share_an_output_folder(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert report.count("<!-- epsilon -->") == report.count("<!-- epsilon-model-world -->") == 1
     assert "](epsilon.png)" in report and "](epsilon-model-world.png)" in report
+
+
+def test_a_ctrl_c_while_the_outputs_are_moved_in_is_acted_on_once_they_all_are(tmp_path,
+                                                                               monkeypatch):
+    """A signal mask would not hold it (the kernel may hand SIGINT to numpy's thread): the
+    signal is deferred until every file is in place, then raised as `written`."""
+    import os
+    import signal
+
+    from microbench.experiments import ExperimentInterrupted, publish
+    (tmp_path / "a.csv").write_text("old")
+    (tmp_path / "b.png").write_text("old")
+    real_replace = os.replace
+    sent = []
+
+    def replace(src, dst):
+        if not sent:
+            sent.append(True)
+            signal.raise_signal(signal.SIGINT)  # Ctrl-C after the first file
+        real_replace(src, dst)
+    monkeypatch.setattr(publish.os, "replace", replace)
+    staged = publish.Staged(tmp_path, lambda written=False: ExperimentInterrupted(
+        "x", None, 1, 1, written=written))
+    with staged as staging:
+        (staging / "a.csv").write_text("new")
+        (staging / "b.png").write_text("new")
+    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.png").read_text() == "new"
+    with pytest.raises(ExperimentInterrupted) as cut:
+        staged.deliver_deferred()
+    assert cut.value.written
+    assert not list(tmp_path.glob(".staging-*"))
+
+
+def test_a_staging_folder_a_killed_process_left_is_removed_by_the_next(tmp_path):
+    import os
+    import time
+
+    from microbench.experiments import ExperimentInterrupted, publish
+    old = tmp_path / ".staging-killed"
+    old.mkdir()
+    (old / "epsilon.csv").write_text("half")
+    past = time.time() - publish.STALE_STAGING_S - 5
+    os.utime(old, (past, past))
+    recent = tmp_path / ".staging-writing"
+    recent.mkdir()
+    with publish.Staged(tmp_path, lambda written=False: ExperimentInterrupted("x", None, 0, 0)):
+        pass
+    assert not old.exists() and recent.exists()
+
+
+def test_the_model_worlds_value_map_names_its_own_data(tmp_path):
+    with LocalExecutor(workers=1) as executor:
+        run_experiment("value-map", runs=1, episodes=2, out=tmp_path, executor=executor,
+                       overrides={**TINY, **QUICK}, world="model", model_samples=1)
+    report = (tmp_path / "report.md").read_text()
+    assert "value-map-model-world.npy" in report and "value-map.npy" not in report
+    assert (tmp_path / "value-map-model-world.npy").exists()
+    assert (tmp_path / "value-map-model-world.png").exists()

@@ -483,6 +483,37 @@ def test_a_push_lost_with_the_part_found_again_on_the_goal_ends_the_episode(tmp_
     assert replayed["ok"] and replayed["states_match"], replayed
 
 
+def test_a_recording_made_under_the_earlier_rule_still_replays_strictly(tmp_path, monkeypatch):
+    """Before session rules 2, a lost push that left the part on the goal did not end the
+    episode; recordings made then keep replaying (their session record has no rules: 1)."""
+    import replay.schema
+    from drivers.errors import PartNotFound
+    from microbench.replay_cmd import run_replay
+    calls = {"n": 0}
+
+    def hook(session):
+        session.session_rules = 1
+        locator, task = session.bench.locator, session.task
+        locate = locator.locate
+
+        def flaky(frame):
+            calls["n"] += 1
+            if calls["n"] == 100:
+                session.bench._placer(*task.geometry.px_to_mm(*task.goal_px))
+                raise PartNotFound("dust on the back light")
+            return locate(frame)
+        locator.locate = flaky
+        hook.goal = task.goal_state
+
+    monkeypatch.setattr(replay.schema, "SESSION_RULES", 1)
+    path = tmp_path / "old.mcap"
+    learn(_tiny(seed=9, session_episodes=1), record=str(path), progress=False, session_hook=hook)
+    assert [s for s in open_recording(path).steps() if s.state == hook.goal]  # the old rule
+    assert open_recording(path).session["session_rules"] == "1"
+    replayed = run_replay([str(path)], mode="strict")
+    assert replayed["ok"] and replayed["states_match"] and replayed["divergences"] == 0, replayed
+
+
 def test_a_sink_failing_as_the_session_starts_leaves_no_signal_handler_behind():
     """In-process callers (notebooks, the API) keep their Ctrl-C."""
     class Fails(StatelessSink):

@@ -206,6 +206,26 @@ def test_a_stream_lost_mid_run_is_a_device_error_not_the_end_of_a_file():
     result = CliRunner().invoke(camera_cmd, [url, "--frames", "20", "--timeout-s", "2"])
     assert result.exit_code == 3, result.output
     assert "error: DeviceConnectionError" in result.stderr
+    assert "frames of 128x128 px" in result.stdout  # what came before the loss is reported
+
+
+def test_a_video_file_served_over_http_ends_like_a_file(tmp_path):
+    import functools
+    import http.server
+    video = write_video(tmp_path / "v.avi", POSITIONS[:6])
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(tmp_path))
+    handler.log_message = lambda *a: None
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}/{video.name}"
+        result = CliRunner().invoke(camera_cmd, [url, "--frames", "20", "--json"])
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.stdout.strip().splitlines()[-1])
+    assert out["frames"] == 6 and out["ended"] and out["lost"] is None
 
 
 def test_a_url_that_never_answers_gives_up_after_the_timeout():
