@@ -274,9 +274,11 @@ class OpenCVCamera:
         except Exception:  # noqa: BLE001 - a backend may throw for unknown properties
             frames = 0.0
         #: Whether the source is a camera or a live stream, whose end means it was lost (a
-        #: device, or a URL without a frame count); not a file, a sequence or a folder.
-        self.live = self.kind == "device" or (self.kind == "url"
-                                              and not (math.isfinite(frames) and frames > 0))
+        #: device index or /dev path, or a URL without a frame count); not a file, a sequence
+        #: or a folder.
+        counted = math.isfinite(frames) and frames > 0
+        self.live = (self.kind == "device" or (self.kind == "url" and not counted)
+                     or (self.kind == "file" and str(source).startswith("/dev/")))
         if mode == "auto":  # a live source's newest frame; every frame of a file
             self.mode = "latest" if self.live else "every"
         for prop, value, label in ((cv2.CAP_PROP_FRAME_WIDTH, width_px, "width_px"),

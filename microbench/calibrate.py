@@ -134,8 +134,8 @@ def _as_seen_from(path, config_path: str | None) -> str:
     import os
     absolute = Path(path).resolve()
     if config_path is None:
-        return str(absolute)
-    try:
-        return os.path.relpath(absolute, Path(config_path).resolve().parent)
+        return absolute.as_posix()
+    try:  # forward slashes: a TOML string takes them as they are (a backslash is an escape)
+        return Path(os.path.relpath(absolute, Path(config_path).resolve().parent)).as_posix()
     except ValueError:
-        return str(absolute)
+        return absolute.as_posix()

@@ -318,6 +318,7 @@ def check_sim_design(config: Config, where: str) -> None:
     from drivers.backends import parse_spec
     from drivers.geometry import BenchGeometry
     from drivers.pixel_grid import PixelGrid
+    from drivers.sim.world import TIP_OVERLAP_TOLERANCE_MM
     name, _ = parse_spec(config.backend)
     if name not in ("sim", "hil"):
         return
@@ -334,7 +335,9 @@ def check_sim_design(config: Config, where: str) -> None:
             f"geometry.barrier_radius_mm = {design.barrier_radius_mm:g} at geometry.px_per_mm = "
             f"{ppm:g}: the part would be cut by the image edge; make both at least {needed_px}")
     radius_px = design.part_radius_mm * ppm
-    if radius_px < 2.0 or math.pi * radius_px ** 2 <= locator.speck_area_px:
+    # the locator measures a blob by its contour through the edge pixels' centres: about
+    # pi (r - 0.5)^2, which must stay above the specks it discards as noise
+    if radius_px < 2.0 or math.pi * (radius_px - 0.5) ** 2 <= locator.speck_area_px:
         raise ConfigError(
             f"{where}: geometry.part_radius_mm = {design.part_radius_mm:g} is {radius_px:.2f} px "
             f"at geometry.px_per_mm = {ppm:g}: too small for the locator to tell from noise; it "
@@ -357,8 +360,12 @@ def check_sim_design(config: Config, where: str) -> None:
     geometry = BenchGeometry.from_design(design)
     grid = PixelGrid(geometry)
     stuck, closest = [], math.inf
+    reach_mm = geometry.centroid_radius_mm
     for x_px, y_px in grid.state_pixels:
         part_mm = geometry.px_to_mm(float(x_px), float(y_px))
+        r_mm = math.hypot(*part_mm)
+        if r_mm > reach_mm:  # a rim pixel: the part lies as far out as it can (task starts)
+            part_mm = (part_mm[0] * reach_mm / r_mm, part_mm[1] * reach_mm / r_mm)
         contacts = [c for c in (geometry.contact_stage_mm(i, *part_mm)
                                 for i in range(len(geometry.pushers))) if c is not None]
         if not contacts:
@@ -371,10 +378,13 @@ def check_sim_design(config: Config, where: str) -> None:
             f"{len(stuck)} of {grid.n_states} states where every push misses the part (pixel "
             f"{stuck[0]} is one): an episode started there never ends; bring the pushers' axes "
             "nearer the centre")
+    # a start lies anywhere within 0.45 px of its pixel's centre (`PushTask.start_position_mm`),
+    # up to that much nearer a tip; placing the part allows a small overlap
+    closest += TIP_OVERLAP_TOLERANCE_MM - 0.45 * math.sqrt(2.0) / ppm
     if push.home_mm > closest:
         raise ConfigError(
             f"{where}: push.home_mm = {push.home_mm:g} leaves a retracted tip where the part can "
-            f"be (a tip touches it from stage {closest:.3f} mm on): a reset could not place it "
+            f"be (a start may lie against a tip from stage {closest:.3f} mm on): a reset could not place it "
             f"there; retract the tips to {math.floor(closest * 1000) / 1000:g} mm or less")
     if name != "sim":
         return  # hil's timeouts are wall seconds, its moves emulated ones (hil.time_scale)

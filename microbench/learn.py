@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import signal
 import uuid
 from pathlib import Path
 from dataclasses import dataclass
@@ -16,7 +15,6 @@ from learners import LEARNERS, distance_initial_values, make_learner
 from .checkpoint import Checkpoint, CheckpointError
 from .config import LEARNER_PARAM_KEYS as _PARAM_KEYS
 from .config import Config, config_from_dict, config_to_toml
-from .events import SessionStarted, StatelessSink
 from .interrupts import signals_interrupt
 from .session import Session, SessionResult
 from .session_files import (SessionFileError, check_checkpoint_apart_from_recording,
@@ -96,33 +94,6 @@ class LearnOutcome:
                 "session_id": self.session_id}
 
 
-class _SignalNoter(StatelessSink):
-    """A sink that notes which signal stops the session: on `SessionStarted` (the session's
-    handlers are installed by then) it wraps them; they are put back when the session ends."""
-
-    name = "signals"
-
-    def __init__(self) -> None:
-        self.signal: int | None = None
-
-    def handle(self, event) -> None:
-        if not isinstance(event, SessionStarted):
-            return
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                handler = signal.getsignal(sig)
-                if callable(handler):
-                    signal.signal(sig, self._noting(handler))
-            except ValueError:  # not the main thread: the session installed none either
-                pass
-
-    def _noting(self, handler):
-        def noted(signum, frame):
-            self.signal = self.signal or signum
-            handler(signum, frame)
-        return noted
-
-
 def _resumed_config(restored: Checkpoint, resume: str, episodes: int | None) -> Config:
     """The checkpoint's configuration, with `episodes` (more than the episodes done) if given;
     `SessionComplete` when no episode is left."""
@@ -181,7 +152,6 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
     with signals_interrupt(handle_signals):  # referencing moves: Ctrl-C / SIGTERM stop it
         bench = open_bench(config.backend, config.bench, seed=config.seed)
     sinks = []
-    noter = _SignalNoter()
     session = None
     try:
         task = PushTask(bench.geometry, config.task)
@@ -197,10 +167,10 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
                                       learner=config.learner.name, resume_state=recorder_state,
                                       frame_format=config.session.frame_format,
                                       overwrite=force, checkpoint_path=checkpoint,
-                                      geometry=task.geometry.to_dict()))
+                                      geometry=task.geometry.to_dict(),
+                                      session_rules=session.session_rules))
         sinks.append(ProgressSink(enabled=progress))
         sinks.extend(extra_sinks)
-        sinks.append(noter)
         session.sinks = sinks
         if session_hook is not None:
             session_hook(session)
@@ -209,7 +179,7 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
         outcome = LearnOutcome(result=result, config=config, n_states=task.n_states,
                                recording=recording, checkpoint=session.checkpoint_path,
                                session_id=session_id,
-                               signal=noter.signal if result.interrupted else None,
+                               signal=session.stop_signal if result.interrupted else None,
                                recording_first=None if first is None else str(first))
     except BaseException as exc:
         _close_all(sinks, bench, pending=exc)

@@ -42,7 +42,7 @@ from drivers.errors import PartNotFound
 from drivers.types import N_ACTIONS, Action, Observation
 from learners import Learner
 from replay.records import EpisodeRecord, SnapshotRecord, StepRecord, q_sha256
-from replay.schema import SESSION_RULES
+from replay import schema as replay_schema
 
 from .checkpoint import Checkpoint, write_atomically
 from .config import Config, config_to_toml
@@ -110,11 +110,12 @@ class Session:
     def __init__(self, bench, task: PushTask, learner: Learner, config: Config, *,
                  session_id: str, sinks: list[Sink] | None = None,
                  checkpoint_path: str | None = None, handle_signals: bool = True,
-                 session_rules: int = SESSION_RULES) -> None:
+                 session_rules: int | None = None) -> None:
         self.bench = bench
         #: The loop's rules (`replay.schema.SESSION_RULES`): strict replay of an older recording
         #: follows the rules it was made under.
-        self.session_rules = int(session_rules)
+        self.session_rules = int(replay_schema.SESSION_RULES if session_rules is None
+                                 else session_rules)
         #: False: SIGINT / SIGTERM keep their own handlers (an experiment's run raises
         #: KeyboardInterrupt instead of returning a shortened, "interrupted" result).
         self.handle_signals = handle_signals
@@ -127,7 +128,8 @@ class Session:
         self.progress = Progress()
         self.rng = np.random.default_rng([config.seed, 2])  # resets only
         self._stop_requested = False
-        self._stopped_by_signal = False
+        #: The signal (SIGINT, SIGTERM) whose handler stopped the session, if one did.
+        self.stop_signal: int | None = None
         self._resumed = False
         self._last_checkpoint_step = 0
         self._last_checkpoint_wall_s = time.monotonic()
@@ -143,6 +145,8 @@ class Session:
         meta = checkpoint.meta
         if meta.get("session_id") != self.session_id:
             raise ValueError("checkpoint belongs to another session")
+        # a session keeps the rules it began under (a checkpoint made before they were kept: 1)
+        self.session_rules = int(meta.get("session_rules", 1))
         self.progress = Progress.from_dict(meta["progress"])
         self.rng.bit_generator.state = json.loads(meta["reset_rng"])
         self.learner.load_state_dict(checkpoint.learner_state)
@@ -158,6 +162,7 @@ class Session:
             "config_toml": config_to_toml(self.config),
             "seed": self.config.seed,
             "learner": self.learner.name,
+            "session_rules": self.session_rules,
             "progress": self.progress.to_dict(),
             "reset_rng": json.dumps(self.rng.bit_generator.state),
             "bench": self.bench.state_dict(),
@@ -195,8 +200,8 @@ class Session:
         if isinstance(event, FrameObserved):
             self.progress.frames += 1
 
-    def _stop_on_signal(self) -> None:
-        self._stopped_by_signal = True
+    def _stop_on_signal(self, signum: int) -> None:
+        self.stop_signal = self.stop_signal or int(signum)
         self.request_stop()
 
     def request_stop(self) -> None:
@@ -323,7 +328,7 @@ class Session:
         previous = {}
         for sig in (signal.SIGINT, signal.SIGTERM) if self.handle_signals else ():
             try:
-                previous[sig] = signal.signal(sig, lambda _signum, _frame: self._stop_on_signal())
+                previous[sig] = signal.signal(sig, lambda signum, _frame: self._stop_on_signal(signum))
             except ValueError:  # not the main thread
                 pass
         restore_wakeup = self._wake_loop_on_signals() if previous else None
@@ -362,7 +367,7 @@ class Session:
                 restore_wakeup()
         self.bench.stop()
         if not self._mid_step:  # else the last checkpoint is the last complete step
-            if interrupted and self._stopped_by_signal and not self.checkpoint_path:
+            if interrupted and self.stop_signal and not self.checkpoint_path:
                 # Stopped by a signal without a checkpoint file: keep the work in one anyway.
                 self.checkpoint_path = f"microbench-interrupted-{self.session_id[:8]}.ckpt.npz"
             if interrupted or (self.checkpoint_path

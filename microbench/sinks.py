@@ -36,13 +36,14 @@ class RecorderSink:
     def __init__(self, path: str | Path, *, session_id: str, config_toml: str, seed: int,
                  learner: str, resume_state: dict | None = None, frame_format: str = "raw",
                  overwrite: bool = False, checkpoint_path: str | Path | None = None,
-                 geometry: dict | None = None) -> None:
+                 geometry: dict | None = None, session_rules: int | None = None) -> None:
         """`path` is the session's first file (a resumed session's too, resolved by
         `session_files.recording_path`). An existing file is never replaced unless
         `overwrite` (FileExistsError); a missing folder is created. The checkpoint state
         keeps `path` relative to the folder of `checkpoint_path` (the working folder when
         None), so that the session folder can move. `geometry` is the bench's
-        (`BenchGeometry.to_dict()`), recorded so that replay numbers states as it did."""
+        (`BenchGeometry.to_dict()`), recorded so that replay numbers states as it did;
+        `session_rules` the session loop's (None: the current ones)."""
         self.first_path = Path(path)
         self.checkpoint_path = checkpoint_path
         resume_from = None
@@ -55,7 +56,7 @@ class RecorderSink:
         self.recorder = SessionRecorder(
             self.path, session_id=session_id, segment=segment, config_toml=config_toml,
             geometry=geometry, seed=seed, learner=learner, resume_from=resume_from,
-            frame_format=frame_format, overwrite=overwrite)
+            frame_format=frame_format, overwrite=overwrite, session_rules=session_rules)
         self._push: PushDone | None = None  # held: the push of the step in progress
         self._frame: FrameObserved | None = None  # held: the frame after it
 

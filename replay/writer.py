@@ -236,6 +236,7 @@ class SessionRecorder:
         metadata: Mapping[str, Mapping[str, str]] | None = None,
         resume_from: RecorderPosition | None = None,
         frame_format: str = "raw",
+        session_rules: int | None = None,
         compression: str = "none",
         steps_per_chunk: int = 1,
         fsync: bool = False,
@@ -315,7 +316,8 @@ class SessionRecorder:
                 "session_id": self.session_id,
                 "segment": str(self.segment),
                 "schema_version": str(S.SCHEMA_VERSION),
-                "session_rules": str(S.SESSION_RULES),
+                "session_rules": str(S.SESSION_RULES if session_rules is None
+                                     else int(session_rules)),
                 "learner": str(learner),
                 "seed": "" if seed is None else str(int(seed)),
                 "frame_format": frame_format,

@@ -47,7 +47,8 @@ class Staged:
     def __init__(self, out: Path, interrupted: Callable[..., ExperimentInterrupted]) -> None:
         self.out = Path(out)
         self.interrupted = interrupted
-        self.deferred: int | None = None  # the signal that came while the files were moved
+        #: (signal, the handler it would have met) that came while the files were moved
+        self.deferred: tuple[int, object] | None = None
         self.path: Path | None = None
 
     def __enter__(self) -> Path:
@@ -58,7 +59,16 @@ class Staged:
     def __exit__(self, kind, exc, tb) -> bool:
         try:
             if exc is None:
-                self.deferred = _replace_all(self.path, self.out)
+                noted: list[tuple[int, object]] = []
+                try:
+                    _replace_all(self.path, self.out, noted)
+                except BaseException as error:  # a move failed: a signal meanwhile still counts
+                    self.deferred = noted[0] if noted else None
+                    if self.deferred is not None and self.deferred[0] == signal.SIGINT:
+                        raise self.interrupted() from error
+                    self.deliver_deferred()
+                    raise
+                self.deferred = noted[0] if noted else None
             elif isinstance(exc, KeyboardInterrupt) and not isinstance(exc, ExperimentInterrupted):
                 raise self.interrupted() from exc
         finally:
@@ -66,11 +76,20 @@ class Staged:
         return False
 
     def deliver_deferred(self) -> None:
-        """Act on a signal deferred while the outputs were moved into place (or do nothing)."""
-        if self.deferred == signal.SIGINT:
+        """Act on a signal deferred while the outputs were moved into place, as its handler
+        then would have (nothing for a signal the process ignores, or none)."""
+        if self.deferred is None:
+            return
+        signum, handler = self.deferred
+        self.deferred = None
+        if handler == signal.SIG_IGN:
+            return
+        if signum == signal.SIGINT and handler is signal.default_int_handler:
             raise self.interrupted(written=True)
-        if self.deferred is not None:
-            signal.raise_signal(self.deferred)
+        if callable(handler):
+            handler(signum, None)
+        else:  # SIG_DFL: terminate as the signal would have
+            signal.raise_signal(signum)
 
 
 def updated_report(path: Path, marker: str, section: str) -> str:
@@ -80,21 +99,20 @@ def updated_report(path: Path, marker: str, section: str) -> str:
     return pattern.sub(lambda _m: block, text) if pattern.search(text) else text + block + "\n"
 
 
-def _replace_all(staging: Path, out: Path) -> int | None:
-    """Move every file of `staging` into `out`, SIGINT and SIGTERM deferred; the first signal
-    that came meanwhile, if one did."""
-    noted: list[int] = []
-    previous = {}
+def _replace_all(staging: Path, out: Path, noted: list) -> None:
+    """Move every file of `staging` into `out`, SIGINT and SIGTERM deferred: each that came
+    meanwhile is appended to `noted` with the handler it would have met."""
+    previous: dict = {}
     if threading.current_thread() is threading.main_thread():
         for signum in (signal.SIGINT, signal.SIGTERM):
-            previous[signum] = signal.signal(signum, lambda n, _frame: noted.append(n))
+            previous[signum] = signal.signal(
+                signum, lambda n, _frame: noted.append((n, previous.get(n))))
     try:
         for file in sorted(staging.iterdir()):
             os.replace(file, out / file.name)
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
-    return noted[0] if noted else None
 
 
 def _remove_stale_staging(out: Path) -> None:

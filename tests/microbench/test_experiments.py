@@ -534,3 +534,29 @@ def test_the_model_worlds_value_map_names_its_own_data(tmp_path):
     assert "value-map-model-world.npy" in report and "value-map.npy" not in report
     assert (tmp_path / "value-map-model-world.npy").exists()
     assert (tmp_path / "value-map-model-world.png").exists()
+
+
+def test_a_signal_the_process_ignores_stays_ignored_while_outputs_are_moved_in(tmp_path,
+                                                                              monkeypatch):
+    """`nohup ... &` from a script ignores SIGINT: a Ctrl-C of the terminal must not stop it."""
+    import os
+    import signal
+
+    from microbench.experiments import ExperimentInterrupted, publish
+    real_replace = os.replace
+
+    def replace(src, dst):
+        signal.raise_signal(signal.SIGINT)
+        real_replace(src, dst)
+    monkeypatch.setattr(publish.os, "replace", replace)
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        staged = publish.Staged(tmp_path, lambda written=False: ExperimentInterrupted(
+            "x", None, 1, 1, written=written))
+        with staged as staging:
+            (staging / "a.csv").write_text("new")
+        staged.deliver_deferred()  # nothing to act on
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert (tmp_path / "a.csv").read_text() == "new"

@@ -492,7 +492,6 @@ def test_a_recording_made_under_the_earlier_rule_still_replays_strictly(tmp_path
     calls = {"n": 0}
 
     def hook(session):
-        session.session_rules = 1
         locator, task = session.bench.locator, session.task
         locate = locator.locate
 
@@ -506,12 +505,25 @@ def test_a_recording_made_under_the_earlier_rule_still_replays_strictly(tmp_path
         hook.goal = task.goal_state
 
     monkeypatch.setattr(replay.schema, "SESSION_RULES", 1)
-    path = tmp_path / "old.mcap"
-    learn(_tiny(seed=9, session_episodes=1), record=str(path), progress=False, session_hook=hook)
+    path, ckpt = tmp_path / "old.mcap", tmp_path / "old.ckpt.npz"
+    learn(_tiny(seed=9, session_episodes=1), record=str(path), checkpoint=str(ckpt),
+          progress=False, session_hook=hook)
     assert [s for s in open_recording(path).steps() if s.state == hook.goal]  # the old rule
     assert open_recording(path).session["session_rules"] == "1"
     replayed = run_replay([str(path)], mode="strict")
     assert replayed["ok"] and replayed["states_match"] and replayed["divergences"] == 0, replayed
+    # resumed by today's code from a checkpoint that did not keep the rules: the session goes
+    # on under its own (1), and its segments replay as one
+    monkeypatch.setattr(replay.schema, "SESSION_RULES", 2)
+    old = Checkpoint.load(ckpt)
+    old.meta.pop("session_rules")
+    old.save(ckpt)
+    learn(None, resume=str(ckpt), episodes=2, progress=False)
+    from replay import find_segments
+    chain = open_recording(find_segments(path))
+    assert [seg.session["session_rules"] for seg in chain.segments] == ["1", "1"]
+    replayed = run_replay([str(path)], mode="strict")
+    assert replayed["ok"] and replayed["divergences"] == 0, replayed
 
 
 def test_a_sink_failing_as_the_session_starts_leaves_no_signal_handler_behind():
@@ -636,3 +648,13 @@ def test_a_checkpoint_write_removes_what_a_killed_writer_left_beside_it(tmp_path
     write_atomically(tmp_path / "run.ckpt.npz", b"data")
     assert (tmp_path / "run.ckpt.npz").read_bytes() == b"data"
     assert not old.exists() and fresh.exists() and other.exists()
+
+
+def test_an_in_process_learning_without_signal_handling_leaves_sigint_as_it_was():
+    """Experiments and benchmarks learn with `handle_signals=False`: afterwards Ctrl-C must
+    meet the process's own handler, not a stale one of the finished session's event loop."""
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    learn(_tiny(session_episodes=1), progress=False, handle_signals=False)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    learn(_tiny(session_episodes=1), progress=False)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
