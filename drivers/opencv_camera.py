@@ -278,7 +278,7 @@ class OpenCVCamera:
         #: or a folder.
         counted = math.isfinite(frames) and frames > 0
         self.live = (self.kind == "device" or (self.kind == "url" and not counted)
-                     or (self.kind == "file" and str(source).startswith("/dev/")))
+                     or (self.kind == "file" and str(source).strip().startswith("/dev/")))
         if mode == "auto":  # a live source's newest frame; every frame of a file
             self.mode = "latest" if self.live else "every"
         for prop, value, label in ((cv2.CAP_PROP_FRAME_WIDTH, width_px, "width_px"),

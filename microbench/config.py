@@ -359,33 +359,40 @@ def check_sim_design(config: Config, where: str) -> None:
                           f"stages' travel, 0 to geometry.travel_mm = {design.travel_mm:g} mm")
     geometry = BenchGeometry.from_design(design)
     grid = PixelGrid(geometry)
-    stuck, closest = [], math.inf
+    stuck = []
     reach_mm = geometry.centroid_radius_mm
     for x_px, y_px in grid.state_pixels:
         part_mm = geometry.px_to_mm(float(x_px), float(y_px))
         r_mm = math.hypot(*part_mm)
         if r_mm > reach_mm:  # a rim pixel: the part lies as far out as it can (task starts)
             part_mm = (part_mm[0] * reach_mm / r_mm, part_mm[1] * reach_mm / r_mm)
-        contacts = [c for c in (geometry.contact_stage_mm(i, *part_mm)
-                                for i in range(len(geometry.pushers))) if c is not None]
-        if not contacts:
+        if all(geometry.contact_stage_mm(i, *part_mm) is None
+               for i in range(len(geometry.pushers))):
             stuck.append((int(x_px), int(y_px)))
-        else:
-            closest = min(closest, min(contacts))
     if stuck:
         raise ConfigError(
             f"{where}: geometry.pusher_offset_mm = {design.pusher_offset_mm:g} leaves "
             f"{len(stuck)} of {grid.n_states} states where every push misses the part (pixel "
             f"{stuck[0]} is one): an episode started there never ends; bring the pushers' axes "
             "nearer the centre")
-    # a start lies anywhere within 0.45 px of its pixel's centre (`PushTask.start_position_mm`),
-    # up to that much nearer a tip; placing the part allows a small overlap
-    closest += TIP_OVERLAP_TOLERANCE_MM - 0.45 * math.sqrt(2.0) / ppm
+    # The farthest a tip may rest: where it first comes within a part's reach of the disc the
+    # part's centre can occupy, |H + s u| = centroid radius + contact width (placing the part
+    # allows a small overlap).
+    clear_mm = reach_mm + geometry.contact_width_mm
+    entering = []
+    for i, axis in enumerate(geometry.pushers):
+        hx, hy = geometry.px_to_mm(*axis.home_px)
+        along = hx * axis.direction[0] + hy * axis.direction[1]
+        gap = along * along - (hx * hx + hy * hy) + clear_mm * clear_mm
+        if gap >= 0.0:
+            entering.append(-along - math.sqrt(gap))
+    closest = min(entering, default=math.inf) + TIP_OVERLAP_TOLERANCE_MM
     if push.home_mm > closest:
         raise ConfigError(
             f"{where}: push.home_mm = {push.home_mm:g} leaves a retracted tip where the part can "
-            f"be (a start may lie against a tip from stage {closest:.3f} mm on): a reset could not place it "
-            f"there; retract the tips to {math.floor(closest * 1000) / 1000:g} mm or less")
+            f"be (a tip reaches the part's disc from stage {closest:.3f} mm on): a reset could "
+            f"not place the part there; retract the tips to "
+            f"{math.floor(closest * 1000) / 1000:g} mm or less")
     if name != "sim":
         return  # hil's timeouts are wall seconds, its moves emulated ones (hil.time_scale)
     legs = {"push.push_velocity_mm_s": (push.approach_gap_mm + push.long_push_mm)

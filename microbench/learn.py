@@ -94,6 +94,12 @@ class LearnOutcome:
                 "session_id": self.session_id}
 
 
+def _recorded_rules(first) -> int:
+    """The session loop's rules a recording's first segment was made under (absent: 1)."""
+    from replay import open_recording
+    return int(open_recording(first).session.get("session_rules") or 1)
+
+
 def _resumed_config(restored: Checkpoint, resume: str, episodes: int | None) -> Config:
     """The checkpoint's configuration, with `episodes` (more than the episodes done) if given;
     `SessionComplete` when no episode is left."""
@@ -159,6 +165,8 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
         session = Session(bench, task, learner, config, session_id=session_id,
                           checkpoint_path=checkpoint, handle_signals=handle_signals)
         sink_states = session.restore(restored) if restored is not None else {}
+        if restored is not None and "session_rules" not in restored.meta and first is not None:
+            session.session_rules = _recorded_rules(first)
         recorder_state = sink_states.get("recorder")
         if first is not None:
             remove_segments(old_segments)

@@ -145,8 +145,9 @@ class Session:
         meta = checkpoint.meta
         if meta.get("session_id") != self.session_id:
             raise ValueError("checkpoint belongs to another session")
-        # a session keeps the rules it began under (a checkpoint made before they were kept: 1)
-        self.session_rules = int(meta.get("session_rules", 1))
+        # a session keeps the rules it began under (a checkpoint made before they were kept in
+        # it does not say: the caller asks its recording, `learn`)
+        self.session_rules = int(meta.get("session_rules", self.session_rules))
         self.progress = Progress.from_dict(meta["progress"])
         self.rng.bit_generator.state = json.loads(meta["reset_rng"])
         self.learner.load_state_dict(checkpoint.learner_state)

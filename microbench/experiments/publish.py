@@ -60,15 +60,10 @@ class Staged:
         try:
             if exc is None:
                 noted: list[tuple[int, object]] = []
-                try:
-                    _replace_all(self.path, self.out, noted)
-                except BaseException as error:  # a move failed: a signal meanwhile still counts
-                    self.deferred = noted[0] if noted else None
-                    if self.deferred is not None and self.deferred[0] == signal.SIGINT:
-                        raise self.interrupted() from error
-                    self.deliver_deferred()
-                    raise
+                moved = _replace_all(self.path, self.out, noted)
                 self.deferred = noted[0] if noted else None
+                if moved.get("interrupted"):  # a Ctrl-C just after the handlers were put back
+                    self.deferred = self.deferred or (signal.SIGINT, signal.default_int_handler)
             elif isinstance(exc, KeyboardInterrupt) and not isinstance(exc, ExperimentInterrupted):
                 raise self.interrupted() from exc
         finally:
@@ -99,9 +94,12 @@ def updated_report(path: Path, marker: str, section: str) -> str:
     return pattern.sub(lambda _m: block, text) if pattern.search(text) else text + block + "\n"
 
 
-def _replace_all(staging: Path, out: Path, noted: list) -> None:
+def _replace_all(staging: Path, out: Path, noted: list) -> dict:
     """Move every file of `staging` into `out`, SIGINT and SIGTERM deferred: each that came
-    meanwhile is appended to `noted` with the handler it would have met."""
+    meanwhile is appended to `noted` with the handler it would have met. A move that fails
+    raises (OSError: the outputs may be mixed, and the error says which file; a deferred
+    signal is dropped, the command failing anyway). Returns {"interrupted": True} when a
+    KeyboardInterrupt came as the handlers were put back, after the last move."""
     previous: dict = {}
     if threading.current_thread() is threading.main_thread():
         for signum in (signal.SIGINT, signal.SIGTERM):
@@ -111,8 +109,18 @@ def _replace_all(staging: Path, out: Path, noted: list) -> None:
         for file in sorted(staging.iterdir()):
             os.replace(file, out / file.name)
     finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
+        restored = _restore_handlers(previous)  # SIGTERM first, SIGINT last
+    return restored
+
+
+def _restore_handlers(previous: dict) -> dict:
+    state: dict = {}
+    for signum in sorted(previous, key=lambda n: n == signal.SIGINT):
+        try:
+            signal.signal(signum, previous[signum])
+        except KeyboardInterrupt:  # only SIGINT's own handler, back already, can raise here
+            state["interrupted"] = True
+    return state
 
 
 def _remove_stale_staging(out: Path) -> None:

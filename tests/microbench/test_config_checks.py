@@ -71,7 +71,7 @@ def test_bom_and_non_utf8_configurations(tmp_path):
     ("[locator]\nthreshold = 20\n", ["locator.threshold = 20 does not separate the part"]),
     ("[push]\nhome_mm = -0.5\n", ["push.home_mm = -0.5", "geometry.travel_mm = 6"]),
     ("[push]\nhome_mm = 1.5\n", ["push.home_mm = 1.5 leaves a retracted tip where the part",
-                                  "retract the tips to 0.361 mm or less"]),
+                                  "retract the tips to 0.393 mm or less"]),
     ("[push]\npush_velocity_mm_s = 0.02\n",
      ["push.push_velocity_mm_s = 0.02 takes up to 55.0 s", "push.move_timeout_s = 30"]),
     ("[push]\nfast_velocity_mm_s = 0.1\n", ["push.fast_velocity_mm_s = 0.1 takes up to 60.0 s"]),

@@ -560,3 +560,30 @@ def test_a_signal_the_process_ignores_stays_ignored_while_outputs_are_moved_in(t
     finally:
         signal.signal(signal.SIGINT, previous)
     assert (tmp_path / "a.csv").read_text() == "new"
+
+
+def test_a_move_that_fails_is_the_error_it_is_even_after_a_ctrl_c(tmp_path, monkeypatch):
+    """The outputs may then be mixed: the command must fail on the write error (naming the
+    file), not say they are as they were."""
+    import errno
+    import os
+    import signal
+
+    from microbench.experiments import ExperimentInterrupted, publish
+    real_replace = os.replace
+    calls = []
+
+    def replace(src, dst):
+        calls.append(dst)
+        if len(calls) == 1:
+            signal.raise_signal(signal.SIGINT)
+            return real_replace(src, dst)
+        raise OSError(errno.ENOSPC, "No space left on device", str(dst))
+    monkeypatch.setattr(publish.os, "replace", replace)
+    staged = publish.Staged(tmp_path, lambda written=False: ExperimentInterrupted(
+        "x", None, 1, 1, written=written))
+    with pytest.raises(OSError, match="No space left"):
+        with staged as staging:
+            (staging / "a.csv").write_text("new")
+            (staging / "b.png").write_text("new")
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

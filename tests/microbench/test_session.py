@@ -658,3 +658,17 @@ def test_an_in_process_learning_without_signal_handling_leaves_sigint_as_it_was(
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
     learn(_tiny(session_episodes=1), progress=False)
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+def test_a_checkpoint_that_does_not_say_its_rules_resumes_under_its_recordings(tmp_path):
+    """Checkpoints written under rules 2 before the checkpoint kept them: the recording says."""
+    from replay import find_segments
+    path, ckpt = tmp_path / "r.mcap", tmp_path / "r.ckpt.npz"
+    learn(_tiny(seed=9, session_episodes=1), record=str(path), checkpoint=str(ckpt),
+          progress=False)
+    old = Checkpoint.load(ckpt)
+    old.meta.pop("session_rules")
+    old.save(ckpt)
+    learn(None, resume=str(ckpt), episodes=2, progress=False)
+    chain = open_recording(find_segments(path))
+    assert [seg.session["session_rules"] for seg in chain.segments] == ["2", "2"]
