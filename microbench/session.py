@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import signal
 import socket
 import time
@@ -38,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.bench import stop_after_error
-from drivers.errors import PartNotFound
+from drivers.errors import PartNotFound, PushAborted
 from drivers.types import N_ACTIONS, Action, Observation
 from learners import Learner
 from replay.records import EpisodeRecord, SnapshotRecord, StepRecord, q_sha256
@@ -50,6 +51,7 @@ from .events import (CheckpointWritten, EpisodeEnded, FrameObserved, PushDone, S
                      SessionStarted, Sink, StepDone)
 from .task import PushTask
 
+log = logging.getLogger(__name__)
 
 @dataclass
 class Progress:
@@ -237,6 +239,9 @@ class Session:
             raise _PushLost(self._announce_lost(exc, step, observation), False) from None
         except Exception as exc:
             if self._stop_requested:
+                if not isinstance(exc, PushAborted):  # the stop's own error says nothing new
+                    log.warning("%s failed as the session was stopping (the stop is reported): "
+                                "%s: %s", action, type(exc).__name__, exc)
                 raise _PushLost(self._announce_lost(exc, step), True) from None
             raise
 

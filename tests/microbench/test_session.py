@@ -672,3 +672,29 @@ def test_a_checkpoint_that_does_not_say_its_rules_resumes_under_its_recordings(t
     learn(None, resume=str(ckpt), episodes=2, progress=False)
     chain = open_recording(find_segments(path))
     assert [seg.session["session_rules"] for seg in chain.segments] == ["2", "2"]
+
+
+def test_a_push_error_as_the_session_stops_is_not_lost(caplog):
+    """A stop requested mid-push ends the session as interrupted; another error of that push
+    (a soft limit, a timeout) is still told, as a warning naming it."""
+    import logging
+
+    from drivers.errors import LimitError
+
+    def hook(session):
+        push = session.bench.push
+        calls = {"n": 0}
+
+        def failing(action):
+            calls["n"] += 1
+            if calls["n"] == 20:
+                session.request_stop()  # Ctrl-C, as the push runs
+                raise LimitError("sim stage 1: target 7 mm is outside the soft limits [0, 6]")
+            return push(action)
+        session.bench.push = failing
+
+    with caplog.at_level(logging.WARNING, logger="microbench.session"):
+        out = learn(_tiny(session_episodes=1), progress=False, session_hook=hook)
+    assert out.result.interrupted and out.result.global_step == 19
+    assert any("failed as the session was stopping" in r.getMessage()
+               and "LimitError: sim stage 1: target 7 mm" in r.getMessage() for r in caplog.records)
