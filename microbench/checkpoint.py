@@ -20,11 +20,12 @@ import io
 import json
 import os
 import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .outputs import remove_stale
 
 FORMAT = "microbench-checkpoint"
 FORMAT_VERSION = 1
@@ -139,7 +140,7 @@ def write_atomically(path: Path, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
-    _remove_stale_temporaries(path)
+    remove_stale(path.parent, f".{glob.escape(path.name)}.*.tmp", STALE_TEMPORARY_S)
     try:
         dir_fd = os.open(path.parent, os.O_RDONLY)
         try:
@@ -148,13 +149,3 @@ def write_atomically(path: Path, data: bytes) -> None:
             os.close(dir_fd)
     except OSError:
         pass
-
-
-def _remove_stale_temporaries(path: Path) -> None:
-    now = time.time()
-    for leftover in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
-        try:
-            if now - leftover.stat().st_mtime > STALE_TEMPORARY_S:
-                leftover.unlink()
-        except OSError:
-            pass

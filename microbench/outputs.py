@@ -8,6 +8,8 @@ temporary file, removed at once: permission bits alone do not say so, e.g. for r
 `check_output_dir(path, option)` does the same for a folder that receives files.
 `check_new_file(path, option, force_option)` refuses a file that already exists (unless the
 user passed `force_option`), for outputs that would otherwise be replaced silently.
+`remove_stale(folder, pattern, older_than_s)` removes what a killed writer left beside its
+outputs (temporary files, staging folders) once nothing has touched it for `older_than_s`.
 Each raises `OutputPathError` (a ValueError) whose message names the option and the path and
 says what to do; nothing is written at `path` itself.
 """
@@ -15,7 +17,9 @@ says what to do; nothing is written at `path` itself.
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
+import time
 from pathlib import Path
 
 
@@ -88,3 +92,19 @@ def check_output_dir(path: str | Path, option: str) -> Path:
         raise OutputPathError(f"{option} {path}: is a file, not a folder; give a folder")
     _probe_folder(path, option, str(path))
     return path
+
+
+def remove_stale(folder: Path, pattern: str, older_than_s: float) -> None:
+    """Remove the files and folders in `folder` matching the glob `pattern` whose last change
+    is more than `older_than_s` ago; what cannot be removed is left."""
+    now = time.time()
+    for leftover in Path(folder).glob(pattern):
+        try:
+            if now - leftover.stat().st_mtime <= older_than_s:
+                continue
+            if leftover.is_dir():
+                shutil.rmtree(leftover, ignore_errors=True)
+            else:
+                leftover.unlink()
+        except OSError:
+            pass

@@ -29,10 +29,10 @@ import shutil
 import signal
 import tempfile
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 
+from ..outputs import remove_stale
 from .journal import ExperimentInterrupted
 
 REPORT = "report.md"
@@ -52,7 +52,7 @@ class Staged:
         self.path: Path | None = None
 
     def __enter__(self) -> Path:
-        _remove_stale_staging(self.out)
+        remove_stale(self.out, f"{STAGING_PREFIX}*", STALE_STAGING_S)
         self.path = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=self.out))
         return self.path
 
@@ -121,13 +121,3 @@ def _restore_handlers(previous: dict) -> dict:
         except KeyboardInterrupt:  # only SIGINT's own handler, back already, can raise here
             state["interrupted"] = True
     return state
-
-
-def _remove_stale_staging(out: Path) -> None:
-    now = time.time()
-    for folder in out.glob(f"{STAGING_PREFIX}*"):
-        try:
-            if folder.is_dir() and now - folder.stat().st_mtime > STALE_STAGING_S:
-                shutil.rmtree(folder, ignore_errors=True)
-        except OSError:
-            pass

@@ -515,13 +515,7 @@ def test_a_recording_made_under_the_earlier_rule_still_replays_strictly(tmp_path
     # resumed by today's code from a checkpoint that did not keep the rules: the session goes
     # on under its own (1), and its segments replay as one
     monkeypatch.setattr(replay.schema, "SESSION_RULES", 2)
-    old = Checkpoint.load(ckpt)
-    old.meta.pop("session_rules")
-    old.save(ckpt)
-    learn(None, resume=str(ckpt), episodes=2, progress=False)
-    from replay import find_segments
-    chain = open_recording(find_segments(path))
-    assert [seg.session["session_rules"] for seg in chain.segments] == ["1", "1"]
+    assert _resumed_without_rules(ckpt, path) == ["1", "1"]
     replayed = run_replay([str(path)], mode="strict")
     assert replayed["ok"] and replayed["divergences"] == 0, replayed
 
@@ -662,16 +656,21 @@ def test_an_in_process_learning_without_signal_handling_leaves_sigint_as_it_was(
 
 def test_a_checkpoint_that_does_not_say_its_rules_resumes_under_its_recordings(tmp_path):
     """Checkpoints written under rules 2 before the checkpoint kept them: the recording says."""
-    from replay import find_segments
     path, ckpt = tmp_path / "r.mcap", tmp_path / "r.ckpt.npz"
     learn(_tiny(seed=9, session_episodes=1), record=str(path), checkpoint=str(ckpt),
           progress=False)
+    assert _resumed_without_rules(ckpt, path) == ["2", "2"]
+
+
+def _resumed_without_rules(ckpt, first) -> list[str]:
+    """Resume `ckpt` for one more episode as a checkpoint written before the loop's rules were
+    kept in it; the rules each segment of the recording `first` was then made under."""
+    from replay import find_segments
     old = Checkpoint.load(ckpt)
     old.meta.pop("session_rules")
     old.save(ckpt)
     learn(None, resume=str(ckpt), episodes=2, progress=False)
-    chain = open_recording(find_segments(path))
-    assert [seg.session["session_rules"] for seg in chain.segments] == ["2", "2"]
+    return [seg.session["session_rules"] for seg in open_recording(find_segments(first)).segments]
 
 
 def test_a_push_error_as_the_session_stops_is_not_lost(caplog):
