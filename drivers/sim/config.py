@@ -21,9 +21,8 @@ class SimConfig:
     adhesion_probability: float = setting(
         0.3, 0.0, 1.0, "chance that the part sticks to a retracting tip")
     adhesion_mean_mm: float = setting(
-        0.02, 0.0, 1.0, "mean distance a sticking part follows a retracting tip (it lets go at "
-                        "the end of the physics step that passes it: at least about one "
-                        "physics_step_mm)")
+        0.02, 0.0, 1.0, "mean distance a sticking part follows a retracting tip (exponential; "
+                        "the weak glue lets the part lag a few micrometres)")
     physics_step_mm: float = setting(
         0.05, 0.001, 0.5, "tip travel per physics step while a tip is near the part")
     frame_period_s: float = setting(0.01, 1e-4, 1.0, "time between camera frames")

@@ -224,7 +224,31 @@ class SimWorld:
         self.space.add(glue)
         self._adhesion[pusher] = (glue, self.carriage_mm(pusher) - distance_mm, pusher)
 
-    def _release_adhesion(self) -> None:
+    def _release_times_ns(self, t0: int) -> list[int]:
+        """When each carriage holding the part by adhesion reaches its release point (after
+        `t0`), so that a step ends there and the part is dragged the drawn distance."""
+        times = []
+        for i, held in enumerate(self._adhesion):
+            if held is None:
+                continue
+            m = self.motions[i]
+            release_mm = held[1]
+            if m.signed_velocity < 0 and m.target_mm < release_mm < m.position_mm(t0):
+                fraction = (m.start_mm - release_mm) / (m.start_mm - m.target_mm)
+                t = m.start_ns + math.ceil(fraction * (m.end_ns - m.start_ns))
+                if t > t0:
+                    times.append(t)
+        return times
+
+    def _release_adhesion(self, dt_s: float) -> None:
+        """Let go of a part whose glued tip has reached its release point (or stopped).
+
+        Chipmunk moves a body by the velocity it had at the end of the step before, so the
+        glue's last pull would show only in the next step, over that step's length: about one
+        `physics_step_mm` at the retract speed, whatever distance was drawn. The part is moved
+        by that velocity over the step that gave it (`dt_s`) and stops there: its coast under
+        table friction, v^2 / (2 mu g), is under 0.005 mm at the default retract velocity.
+        """
         for i, held in enumerate(self._adhesion):
             if held is None:
                 continue
@@ -232,6 +256,11 @@ class SimWorld:
             if self.carriage_mm(i) <= release_mm or not self.motions[i].is_moving(self.time_ns):
                 self.space.remove(glue)
                 self._adhesion[i] = None
+                vx, vy = self.part.velocity
+                x, y = self.part.position
+                self.part.position = (x + vx * dt_s, y + vy * dt_s)
+                self.part.velocity = (0.0, 0.0)
+                self.space.reindex_shapes_for_body(self.part)
 
     # --- time -------------------------------------------------------------------------
     def _part_at_rest(self) -> bool:
@@ -313,7 +342,8 @@ class SimWorld:
         motions = self.motions
         active = [i for i, m in enumerate(motions)
                   if t0 < m.end_ns or self.tip_stage_mm[i] != m.position_mm(t0)]
-        segment_end = min([limit_ns, *(motions[i].end_ns for i in active if t0 < motions[i].end_ns)])
+        segment_end = min([limit_ns, *(motions[i].end_ns for i in active if t0 < motions[i].end_ns),
+                           *self._release_times_ns(t0)])
         speed = max((abs(motions[i].velocity_at(t0)) for i in active), default=0.0)
         nominal_ns = (self.physics.physics_step_mm / speed if speed > 0 else _SETTLE_DT_S) * NS_PER_S
         n_steps = max(1, math.ceil((segment_end - t0) / nominal_ns))
@@ -346,8 +376,8 @@ class SimWorld:
             tip = self.tips[i]
             tip.position = self._axis_point(i, s1)
             tip.velocity = (0.0, 0.0)
+        self._release_adhesion(dt)
         self._keep_inside_barrier()
-        self._release_adhesion()
         if all(t1 >= m.end_ns for m in motions):
             self._settle()
 

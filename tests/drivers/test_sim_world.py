@@ -246,3 +246,43 @@ def test_a_push_advanced_past_its_end_in_one_call_pushes_as_in_two(past_end_s):
         ends.append(world.part_position_mm)
     assert math.dist(start, ends[0]) == pytest.approx(0.05, abs=0.005)
     assert ends[1] == ends[0]
+
+
+def test_a_sticking_part_follows_the_retracting_tip_by_the_drawn_distance(monkeypatch):
+    """Adhesion lets the part go where its drawn distance ends. It used to let go at the end of
+    the physics step that passed that point, and the glue's last pull then showed over one more
+    step: every sticking part was dragged about one physics_step_mm (0.05 mm) whatever was
+    drawn, which undid a short push. The glue is weak (1.5 times the table's friction), so the
+    part lags the tip by a few micrometres while it gathers speed, and is never dragged further
+    than drawn."""
+    from drivers.sim.config import SimConfig
+    from drivers.sim.world import SimWorld
+
+    stuck = []
+    original = SimWorld._maybe_stick
+
+    def recording_stick(self, pusher):
+        original(self, pusher)
+        if self._adhesion[pusher] is not None:
+            release_mm = self._adhesion[pusher][1]
+            stuck.append((pusher, self.carriage_mm(pusher) - release_mm, self.part_position_mm))
+
+    monkeypatch.setattr(SimWorld, "_maybe_stick", recording_stick)
+    errors_mm, drawn_mm = [], []
+    for seed in range(12):
+        bench = open_bench("sim", BenchSettings(sim=SimConfig(adhesion_probability=1.0,
+                                                              adhesion_mean_mm=0.02)), seed=seed)
+        pusher = seed % 3
+        bench.reset_part(*_on_axis_point(bench, pusher, 0.3))
+        stuck.clear()
+        report, _ = bench.push(Action(pusher, True))
+        assert report.contact and len(stuck) == 1
+        _, drawn, (sx, sy) = stuck[0]
+        ux, uy = bench.geometry.pushers[pusher].direction
+        ex, ey = bench.world.part_position_mm
+        dragged = -((ex - sx) * ux + (ey - sy) * uy)
+        assert -1e-6 <= dragged <= drawn + 1e-6, (seed, dragged, drawn)
+        errors_mm.append(drawn - dragged)
+        drawn_mm.append(drawn)
+    assert 0.005 < float(np.mean(drawn_mm)) < 0.04  # the draws are the configured scale
+    assert float(np.mean(errors_mm)) < 0.004, (errors_mm, drawn_mm)

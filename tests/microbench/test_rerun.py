@@ -467,7 +467,7 @@ def test_a_resumed_hil_session_goes_on_along_the_frame_timeline(tmp_path):
                      session_hook=lambda session: setattr(stop, "session", session), **kwargs)
 
     config = load_config(Path(__file__).resolve().parents[2] / "recordings" / "tiny-capped.toml")
-    config = config.replace(backend="hil", seed=4, session_episodes=2)
+    config = config.replace(backend="hil", seed=5, session_episodes=3)  # 120 steps: no goal
     rec, ckpt = tmp_path / "run.mcap", tmp_path / "run.ckpt.npz"
     assert run(30, "a.rrd", config=config, record=str(rec), checkpoint=str(ckpt)).result.interrupted
     assert run(60, None, config=None, resume=str(ckpt)).result.interrupted  # no viewer

@@ -101,10 +101,13 @@ def _interrupted_learn(config, record, checkpoint, stop_after, by_signal=True):
         L.Session.run = original
 
 
-@pytest.mark.parametrize("stop_after", [5, 650])
-def test_interrupt_then_resume_gives_the_uninterrupted_q(tmp_path, stop_after):
+@pytest.mark.parametrize("where", ["in the first episode", "in the last episode"])
+def test_interrupt_then_resume_gives_the_uninterrupted_q(tmp_path, where):
     config = _small(episodes=3, seed=2, learner_q0=0.5)
     full = learn(config, progress=False)
+    steps = full.result.steps_per_episode
+    stop_after = 5 if where == "in the first episode" else sum(steps[:-1]) + steps[-1] // 2
+    assert 0 < stop_after < sum(steps) and steps[-1] >= 2
     ckpt = tmp_path / "c.npz"
     rec = tmp_path / "r.mcap"
     first = _interrupted_learn(config, str(rec), str(ckpt), stop_after)
@@ -323,7 +326,12 @@ def test_kill_9_at_random_moments_then_recover_and_resume(tmp_path):
         rec, ckpt = tmp_path / f"t{trial}.mcap", tmp_path / f"t{trial}.npz"
         proc = subprocess.Popen(_learn_cmd(rec, ckpt, seed, episodes), stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
-        time.sleep(float(rng.uniform(2.5, 7.0)))
+        # kill at a random moment after the first checkpoint (step 1000), within the time the
+        # whole session took in this process: mid-session whatever the machine's speed
+        started = time.monotonic()
+        while not ckpt.exists() and proc.poll() is None and time.monotonic() - started < 120:
+            time.sleep(0.01)
+        time.sleep(float(rng.uniform(0.05, 0.6)) * reference.result.wall_s)
         if proc.poll() is not None:
             continue  # the session ended before the kill: nothing to recover on this machine
         proc.kill()
