@@ -21,6 +21,7 @@ from .exits import checked as _checked
 from .exits import config_or_fail as _load
 from .exits import device_fail, interrupted_status, plain_warnings
 from .exits import fail as _fail
+from .interrupts import signals_interrupt
 from .learn_cmd import learn
 from .outputs import check_image_file, check_output_dir, check_output_file, write_error_text
 from .replay_cmd import replay
@@ -239,6 +240,19 @@ def _check_dask(ctx, param, value):
     return value
 
 
+def _stop_signal(interrupt: BaseException) -> int:
+    """The signal behind a KeyboardInterrupt: that of the `Interrupted` it was raised from (the
+    experiments wrap it in their own), SIGINT for Python's own Ctrl-C."""
+    from .interrupts import Interrupted
+    seen = set()
+    while interrupt is not None and id(interrupt) not in seen:
+        if isinstance(interrupt, Interrupted):
+            return interrupt.signum
+        seen.add(id(interrupt))
+        interrupt = interrupt.__cause__ or interrupt.__context__
+    return signal.SIGINT
+
+
 def _kept_runs_text(interrupt: KeyboardInterrupt) -> str:
     """What the same command will reuse after Ctrl-C (`ExperimentInterrupted`), if anything."""
     from .experiments import ExperimentInterrupted
@@ -312,21 +326,26 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
         executor.close()
         raise
     out = str(Path(out).resolve())  # Dask workers run elsewhere: they get absolute paths
-    with executor:
+    # SIGTERM and a closed terminal's SIGHUP stop an experiment as Ctrl-C does: the finished
+    # runs kept, the local workers ended (they would otherwise run on, orphaned)
+    with executor, signals_interrupt():
         for each in names:
             try:
                 summary = run_experiment(each, runs=runs, episodes=episodes, out=out,
                                          executor=executor, progress=not as_json, world=world,
                                          model_samples=model_samples)
             except KeyboardInterrupt as exc:
+                signum = _stop_signal(exc)
+                how = "interrupted" if signum == signal.SIGINT else \
+                    f"stopped by {signal.Signals(signum).name}"
                 if getattr(exc, "written", False):
-                    click.echo(f"interrupted: just after {each}'s CSV, plot and report section "
+                    click.echo(f"{how}: just after {each}'s CSV, plot and report section "
                                "were written", err=True)
                 else:
-                    click.echo(f"interrupted: {each}'s CSV, plot and report section are as they "
+                    click.echo(f"{how}: {each}'s CSV, plot and report section are as they "
                                f"were (a run is never cut short); {_kept_runs_text(exc)}",
                                err=True)
-                sys.exit(interrupted_status(signal.SIGINT))
+                sys.exit(interrupted_status(signum))
             except OSError as exc:
                 _fail(write_error_text(exc.filename or out, exc))
             summaries.append(summary)

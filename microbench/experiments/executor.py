@@ -57,7 +57,7 @@ class LocalExecutor(Executor):
             return
         # Workers ignore SIGINT: a terminal's Ctrl-C reaches the whole process group, and only
         # this process should act on it (by ending the workers below, at once).
-        pool = ProcessPoolExecutor(max_workers=self.workers, initializer=_ignore_sigint)
+        pool = ProcessPoolExecutor(max_workers=self.workers, initializer=_leave_stops_to_the_parent)
         finished = False
         try:
             futures = {pool.submit(fn, spec): i for i, spec in enumerate(specs)}
@@ -73,9 +73,16 @@ class LocalExecutor(Executor):
             pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _ignore_sigint() -> None:
+def _leave_stops_to_the_parent() -> None:
+    """A worker ignores what the terminal sends its whole process group, Ctrl-C (SIGINT) and
+    the hangup of a closed terminal (SIGHUP): the experiment stops, keeps the finished runs and
+    ends its workers itself, with SIGTERM, which kills a worker at once (a forked worker would
+    otherwise inherit the experiment's own handler, which raises `Interrupted`)."""
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
 
 class DaskExecutor(Executor):

@@ -8,11 +8,13 @@ or report: `out` keeps the last complete outputs, and the caller's journal still
 finished runs. A KeyboardInterrupt within the block becomes `interrupted()` (an
 `ExperimentInterrupted`, which says how many runs are kept).
 
-A SIGINT or SIGTERM that comes while the files are moved is deferred, not blocked: the kernel
-may hand a signal to any thread (numpy's among them), and Python then runs its handler in the
-main one, so a signal mask would not hold it. The caller acts on it with `deliver_deferred()`
+A SIGINT, SIGTERM or SIGHUP that comes while the files are moved is deferred, not blocked: the
+kernel may hand a signal to any thread (numpy's among them), and Python then runs its handler in
+the main one, so a signal mask would not hold it. The caller acts on it with `deliver_deferred()`
 once it has done its own bookkeeping (removed the journal of a written experiment): SIGINT
-raises `interrupted(written=True)`, SIGTERM terminates as it would have.
+raises `interrupted(written=True)` (so does any signal whose handler raises KeyboardInterrupt,
+as `microbench.interrupts.signals_interrupt` installs), SIGTERM without a handler terminates as
+it would have.
 
 Staging folders a killed process left (`.staging-*`, untouched for `STALE_STAGING_S`) are
 removed when the next one is made.
@@ -41,6 +43,7 @@ try:
 except ImportError:  # not POSIX: reports are then not locked against a concurrent writer
     fcntl = None  # type: ignore[assignment]
 
+from ..interrupts import stop_signals
 from ..outputs import remove_stale
 from .journal import ExperimentInterrupted
 
@@ -108,7 +111,10 @@ class Staged:
         if signum == signal.SIGINT and handler is signal.default_int_handler:
             raise self.interrupted(written=True)
         if callable(handler):
-            handler(signum, None)
+            try:
+                handler(signum, None)
+            except KeyboardInterrupt as exc:  # a handler that stops the command (`Interrupted`)
+                raise self.interrupted(written=True) from exc
         else:  # SIG_DFL: terminate as the signal would have
             signal.raise_signal(signum)
 
@@ -135,14 +141,15 @@ def _report_locked(out: Path) -> Iterator[None]:
 
 
 def _replace_all(staging: Path, out: Path, noted: list) -> dict:
-    """Move every file of `staging` into `out`, SIGINT and SIGTERM deferred: each that came
+    """Move every file of `staging` into `out`, SIGINT, SIGTERM and SIGHUP (`stop_signals`)
+    deferred: each that came
     meanwhile is appended to `noted` with the handler it would have met. A move that fails
     raises (OSError: the outputs may be mixed, and the error says which file; a deferred
     signal is dropped, the command failing anyway). Returns {"interrupted": True} when a
     KeyboardInterrupt came as the handlers were put back, after the last move."""
     previous: dict = {}
     if threading.current_thread() is threading.main_thread():
-        for signum in (signal.SIGINT, signal.SIGTERM):
+        for signum in stop_signals():
             previous[signum] = signal.signal(
                 signum, lambda n, _frame: noted.append((n, previous.get(n))))
     try:

@@ -307,9 +307,31 @@ def test_the_model_cache_serves_only_a_table_of_the_same_world_and_code(tmp_path
         assert efficiency.model_path(tmp_path, 1, TINY) != cached
 
 
+def _processes_in_group(pgid: int) -> list[int]:
+    """The live processes of process group `pgid` (Linux /proc; zombies left out)."""
+    import os
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = open(f"/proc/{entry}/stat").read()
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        if fields[0] != "Z" and int(fields[2]) == pgid:
+            found.append(int(entry))
+    return found
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("workers", [1, 2])
-def test_ctrl_c_stops_an_experiment_without_writing_cut_runs(tmp_path, workers):
+@pytest.mark.parametrize("workers, how", [(1, "SIGINT"), (2, "SIGINT"), (2, "SIGTERM"),
+                                          (2, "SIGHUP")])
+def test_a_stop_signal_ends_an_experiment_and_its_workers_without_writing_cut_runs(
+        tmp_path, workers, how):
+    """Ctrl-C and a closed terminal's hangup reach the whole process group, `kill` (SIGTERM)
+    the experiment alone: each stops it at once with the signal's status, the runs kept, and
+    no worker is left running on its own."""
     import os
     import signal
     import subprocess
@@ -322,13 +344,20 @@ def test_ctrl_c_stops_an_experiment_without_writing_cut_runs(tmp_path, workers):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(3.0)  # the runs have started; 21 learnings take a minute or more
     assert proc.poll() is None
-    os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group
+    signum = getattr(signal, how)
+    if how == "SIGTERM":
+        proc.send_signal(signum)
+    else:
+        os.killpg(proc.pid, signum)
     start = time.monotonic()
     _, stderr = proc.communicate(timeout=60)
     stopped_s = time.monotonic() - start
-    assert proc.returncode == 130, stderr
-    assert "interrupted: compare's CSV" in stderr and "Traceback" not in stderr
+    assert proc.returncode == 128 + signum, stderr
+    said = "interrupted" if how == "SIGINT" else f"stopped by {how}"
+    assert f"{said}: compare's CSV" in stderr
+    assert "Traceback" not in stderr and "Exception ignored" not in stderr  # workers too
     assert stopped_s < 15.0  # the queued runs were dropped, not run first (21 runs queued)
+    assert _processes_in_group(proc.pid) == []  # the workers ended with it
     assert not (out / "compare.csv").exists()
     assert not list(tmp_path.glob("microbench-interrupted-*.ckpt.npz"))
 
@@ -692,3 +721,34 @@ def test_a_ctrl_c_while_report_md_is_read_under_its_lock_is_the_experiments_inte
     assert not cut.value.written
     assert (tmp_path / "a.csv").read_text() == "old"
     assert not list(tmp_path.glob(".staging-*"))
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGHUP"])
+def test_a_stop_signal_while_the_outputs_are_moved_in_stops_once_they_all_are(tmp_path,
+                                                                             monkeypatch, how):
+    """Under the experiment command's handlers (`signals_interrupt`), SIGTERM and SIGHUP are
+    deferred while the files are moved like Ctrl-C, then stop the command as written, with the
+    signal's own status."""
+    import os
+    import signal
+
+    from microbench.cli import _stop_signal
+    from microbench.experiments import ExperimentInterrupted, publish
+    from microbench.interrupts import signals_interrupt
+    signum = getattr(signal, how)
+    real_replace = os.replace
+
+    def replace(src, dst):
+        signal.raise_signal(signum)
+        real_replace(src, dst)
+    monkeypatch.setattr(publish.os, "replace", replace)
+    staged = publish.Staged(tmp_path, lambda written=False: ExperimentInterrupted(
+        "x", None, 1, 1, written=written))
+    with signals_interrupt():
+        with staged as staging:
+            (staging / "a.csv").write_text("new")
+            (staging / "b.png").write_text("new")
+        assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.png").read_text() == "new"
+        with pytest.raises(ExperimentInterrupted) as cut:
+            staged.deliver_deferred()
+    assert cut.value.written and _stop_signal(cut.value) == signum
