@@ -92,7 +92,7 @@ def check_new_session(record: str | None, checkpoint: str | None, force: bool) -
                                "default RUN.ckpt.npz beside --record RUN.mcap), or pass --force "
                                "to replace it")
     if record:
-        check_output_file(record, "--record")
+        check_output_file(record, "--record", (".mcap",))
     if checkpoint:
         check_output_file(checkpoint, "--checkpoint")
     return later

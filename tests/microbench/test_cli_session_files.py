@@ -492,3 +492,12 @@ def test_an_interrupted_session_that_kept_no_checkpoint_says_so(tmp_path, monkey
     result = mb("learn", "--config", TINY, "--episodes", 1, "--seed", 3)
     assert result.exit_code == 130
     assert "--resume None" not in result.stderr and "No checkpoint was kept" in result.stderr
+
+
+def test_a_recording_must_be_named_as_an_mcap_file(tmp_path):
+    """Its segments (RUN.seg1.mcap), `info`, `replay` and the viewers go by the extension: a
+    recording named otherwise is refused before the bench opens."""
+    result = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "run.txt")
+    assert result.exit_code == 2
+    assert "--record" in result.output and "run.txt" in result.output and ".mcap" in result.output
+    assert not list(tmp_path.iterdir())
