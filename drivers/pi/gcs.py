@@ -26,7 +26,10 @@ that this stop sets on the controllers is cleared before their next checked comm
 that vanishes raises `DeviceConnectionError` and stays failed until reopened. After a
 timeout the controller's answer may still come, late; the next exchange first asks `*IDN?`
 and drops everything before its known answer, so a late `POS?` answer is never taken for the
-next query's (the same form, another value). A port that
+next query's (the same form, another value); so is the rest of a garbled answer. A write
+that times out (the controller not reading) may leave half a command line in the controller,
+which the next line end would complete into another command: the connection then refuses
+every later exchange (`DeviceConnectionError`) until reopened. A port that
 sends back what it is sent (a loopback, a modem, a terminal server with echo on) raises
 `GCSEchoError`: PI controllers never echo, and the echo of `SAI?` is no axis list.
 """
@@ -182,7 +185,10 @@ class GCSConnection:
         self._unanswered: set[int | None] = set()
         #: Each controller's `*IDN?` answer, the marker `_resync` waits for.
         self._identity: dict[int | None, str] = {}
+        #: Why the line failed for good (a vanished port, a half-sent command); None while
+        #: it works.
         self._broken: str | None = None
+        self._half_sent = False
         self._closed = False
         self._refs = 1
         factory = serial_factory or serial.Serial  # looked up now: tests may patch serial.Serial
@@ -384,7 +390,9 @@ class GCSConnection:
         if self._closed or self._broken is not None:
             return
         try:
-            if self.daisy_chain:
+            # After a half-sent line only the bare 0x18 (it acts at once, reaching every
+            # controller of a chain): an `STP` line's end would complete the half line.
+            if self.daisy_chain and not self._half_sent:
                 for target in sorted(self._targets):
                     self._write(frame_line("STP", target))
             else:
@@ -399,7 +407,7 @@ class GCSConnection:
             raise DeviceConnectionError(f"{self.port}: connection is closed; open a new one")
         if self._broken is not None:
             raise DeviceConnectionError(
-                f"{self.port}: the port vanished earlier ({self._broken}); check the cable / "
+                f"{self.port}: the line failed earlier ({self._broken}); check the cable / "
                 "USB link and reconnect"
             )
         try:
@@ -407,6 +415,9 @@ class GCSConnection:
         except (DeviceTimeout, GCSProtocolError):
             if self.stop_on_fault:
                 self._fault_stop()
+            if self._half_sent:  # after the stop: 0x18 acts at once, whatever the line holds
+                self._broken = ("a write timed out, and the controller may hold half a command "
+                                "line that the next line end would complete; power-cycle it")
             raise
         except (serial.SerialException, OSError, *_LINE_ERRORS) as exc:
             self._broken = str(exc) or type(exc).__name__
@@ -421,6 +432,7 @@ class GCSConnection:
             self._ser.write(data)
             self._ser.flush()
         except serial.SerialTimeoutException as exc:
+            self._half_sent = True
             raise DeviceTimeout(
                 f"{self.port}: writing {data!r} did not finish within {self.timeout_s:g} s; the "
                 "controller is not reading - power-cycle it and check the cable"
@@ -510,6 +522,7 @@ class GCSConnection:
                 for byte in chunk:
                     ok = 0x20 <= byte < 0x7F or byte in (0x0A, 0x0D)
                     if not ok and not (ready and byte in (READY_BYTE, BUSY_BYTE)):
+                        self._unanswered.add(target)  # the rest of the answer may follow
                         raise GCSProtocolError(
                             f"{self.port}: garbage in the answer to {data!r}: {bytes(buf + chunk)!r}; "
                             "every axis was sent a stop. Check the baud rate (8N1, "

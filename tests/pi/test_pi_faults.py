@@ -296,3 +296,63 @@ def test_one_dead_controller_of_a_chain_does_not_hold_up_the_others():
     assert b"2 *IDN?\n" not in line.sent
     with pytest.raises(DeviceTimeout, match="still gives no answer"):  # 2 itself: resync first
         conn.query_one("POS? 1", 2)
+
+
+class _GarbledLine(ScriptedLine):
+    """Answers `POS?` with a garbage byte at once and the rest of the answer 50 ms later."""
+
+    def write(self, data: bytes) -> int:
+        if data.startswith(b"POS?"):
+            now = time.monotonic()
+            self._last_s = max(now + 0.05, self._last_s + 0.02)
+            self._pending += [(now + 0.001, b"\xfe"), (self._last_s, b"1=5.000000\n")]
+            return len(data)
+        return super().write(data)
+
+
+def test_the_rest_of_a_garbled_answer_is_not_taken_for_the_next_querys():
+    from drivers.pi.gcs import GCSConnection
+    line = _GarbledLine()
+    conn = GCSConnection("scripted", timeout_s=LINE_TIMEOUT_S, serial_factory=lambda **kw: line)
+    conn.query_one("*IDN?")
+    with pytest.raises(GCSProtocolError, match="garbage"):
+        conn.query_one("POS? 1")
+    assert conn.query_one("TMX? 1") == "1=15.000000"  # not the garbled POS? answer's rest
+
+
+class _StalledWriteLine(ScriptedLine):
+    """A controller that stops reading: the next line's write times out half-way."""
+
+    def __init__(self, **kw) -> None:
+        super().__init__(**kw)
+        self.stalled = False
+        self.written: list[bytes] = []
+
+    def write(self, data: bytes) -> int:
+        import serial
+        self.written.append(data)
+        if self.stalled and len(data) > 1:
+            raise serial.SerialTimeoutException("Write timeout")
+        return super().write(data)
+
+
+@pytest.mark.parametrize("daisy_chain", [False, True])
+def test_a_write_that_times_out_stops_with_the_bare_byte_and_refuses_what_follows(daisy_chain):
+    """Half a command line may wait in the controller, and the next line end would complete it
+    into another command: the stop is the bare 0x18 (no `STP` line, even on a daisy chain), and
+    the connection refuses every later exchange, saying why."""
+    from drivers.pi.gcs import STOP_ALL, GCSConnection
+    line = _StalledWriteLine()
+    conn = GCSConnection("scripted", timeout_s=LINE_TIMEOUT_S, daisy_chain=daisy_chain,
+                         targets=(1, 2) if daisy_chain else (),
+                         serial_factory=lambda **kw: line)
+    target = 1 if daisy_chain else None
+    line.stalled = True
+    with pytest.raises(DeviceTimeout, match="did not finish"):
+        conn.send("MOV 1 3.5", target)
+    assert line.written[-1] == bytes([STOP_ALL])
+    assert not any(b"STP" in data for data in line.written)
+    assert not conn.is_open
+    line.stalled = False
+    with pytest.raises(DeviceConnectionError, match="half a command"):
+        conn.query_one("POS? 1", target)
