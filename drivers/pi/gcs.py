@@ -279,10 +279,11 @@ class GCSConnection:
 
     def query_one(self, cmd: str, target: int | None = None, timeout_s: float | None = None) -> str:
         """`query` for an answer of exactly one line."""
-        lines = self.query(cmd, target, timeout_s)
-        if len(lines) != 1:
-            self._fault_stop()
-            raise GCSProtocolError(f"{cmd!r} expected one answer line, got {lines!r}")
+        with self.lock:  # the stop must not cut into another thread's exchange
+            lines = self.query(cmd, target, timeout_s)
+            if len(lines) != 1:
+                self._fault_stop()
+                raise GCSProtocolError(f"{cmd!r} expected one answer line, got {lines!r}")
         return lines[0]
 
     def single_byte(
