@@ -6,7 +6,8 @@ README's "simulator, 4 runs" columns of Fig. 7. Run from the repository root:
 Lengths default to 0.3, 0.4 and 1 mm (a few minutes on 2 cores). At 0.2 mm the centre basin can
 hold a first episode for the whole 10^6-push cap, and 8 learnings took about 2.4 hours of CPU.
 Writes docs/results/push-length-sim.csv (one row per learner, length and seed: first episode,
-50th episode, mean of episodes 41-50, all pushes, wall time) and prints each group's means.
+50th episode, mean of episodes 41-50, all pushes, wall time), replacing the rows of the lengths
+run and keeping the others, and prints each group's means.
 """
 
 from __future__ import annotations
@@ -37,14 +38,24 @@ def main(lengths_mm: tuple[float, ...] = (0.3, 0.4, 1.0)) -> None:
                   f"{result.spec.seed}: first {steps[0]}, 50th {steps[-1]}, "
                   f"{result.wall_s:.0f} s", flush=True)
     out = Path(__file__).with_name("push-length-sim.csv")
+    run_lengths = {f"{length:g}" for length in lengths_mm}
+    kept = []
+    if out.exists():
+        with open(out, newline="") as f:
+            kept = [row for row in csv.DictReader(f) if row["long_push_mm"] not in run_lengths]
+    rows = kept + [{"learner": r.spec.learner, "long_push_mm": r.spec.group,
+                    "seed": str(r.spec.seed), "first_episode": r.steps_per_episode[0],
+                    "episode_50": r.steps_per_episode[-1],
+                    "mean_episodes_41_50": f"{np.mean(r.steps_per_episode[40:50]):.1f}",
+                    "all_pushes": sum(r.steps_per_episode), "wall_s": f"{r.wall_s:.1f}"}
+                   for r in results]
+    rows.sort(key=lambda row: (LEARNERS.index(row["learner"]), float(row["long_push_mm"]),
+                               int(row["seed"])))
     with open(out, "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["learner", "long_push_mm", "seed", "first_episode", "episode_50",
-                         "mean_episodes_41_50", "all_pushes", "wall_s"])
-        for r in results:
-            steps = r.steps_per_episode
-            writer.writerow([r.spec.learner, r.spec.group, r.spec.seed, steps[0], steps[-1],
-                             f"{np.mean(steps[40:50]):.1f}", sum(steps), f"{r.wall_s:.1f}"])
+        writer = csv.DictWriter(f, ["learner", "long_push_mm", "seed", "first_episode",
+                                    "episode_50", "mean_episodes_41_50", "all_pushes", "wall_s"])
+        writer.writeheader()
+        writer.writerows(rows)
     for learner in LEARNERS:
         for length in lengths_mm:
             group = [r.steps_per_episode for r in results

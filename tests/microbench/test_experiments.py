@@ -517,14 +517,23 @@ def test_the_two_worlds_results_share_an_output_folder(tmp_path):
     assert "](epsilon.png)" in report and "](epsilon-model-world.png)" in report
 
 
-def test_a_ctrl_c_while_the_outputs_are_moved_in_is_acted_on_once_they_all_are(tmp_path,
-                                                                               monkeypatch):
-    """A signal mask would not hold it (the kernel may hand SIGINT to numpy's thread): the
-    signal is deferred until every file is in place, then raised as `written`."""
+@pytest.mark.parametrize("how, handlers", [("SIGINT", "Python's"), ("SIGINT", "the command's"),
+                                           ("SIGTERM", "the command's"),
+                                           ("SIGHUP", "the command's")])
+def test_a_stop_signal_while_the_outputs_are_moved_in_is_acted_on_once_they_all_are(
+        tmp_path, monkeypatch, how, handlers):
+    """A signal mask would not hold it (the kernel may hand a signal to numpy's thread): the
+    signal is deferred until every file is in place, then raised as `written`. Under Python's
+    own Ctrl-C handler, and under the experiment command's (`signals_interrupt`), where SIGTERM
+    and SIGHUP stop it too, with the signal's own status."""
+    import contextlib
     import os
     import signal
 
+    from microbench.cli import _stop_signal
     from microbench.experiments import ExperimentInterrupted, publish
+    from microbench.interrupts import signals_interrupt
+    signum = getattr(signal, how)
     (tmp_path / "a.csv").write_text("old")
     (tmp_path / "b.png").write_text("old")
     real_replace = os.replace
@@ -533,18 +542,20 @@ def test_a_ctrl_c_while_the_outputs_are_moved_in_is_acted_on_once_they_all_are(t
     def replace(src, dst):
         if not sent:
             sent.append(True)
-            signal.raise_signal(signal.SIGINT)  # Ctrl-C after the first file
+            signal.raise_signal(signum)  # after the first file
         real_replace(src, dst)
     monkeypatch.setattr(publish.os, "replace", replace)
     staged = publish.Staged(tmp_path, lambda written=False: ExperimentInterrupted(
         "x", None, 1, 1, written=written))
-    with staged as staging:
-        (staging / "a.csv").write_text("new")
-        (staging / "b.png").write_text("new")
-    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.png").read_text() == "new"
-    with pytest.raises(ExperimentInterrupted) as cut:
-        staged.deliver_deferred()
-    assert cut.value.written
+    command = signals_interrupt() if handlers == "the command's" else contextlib.nullcontext()
+    with command:
+        with staged as staging:
+            (staging / "a.csv").write_text("new")
+            (staging / "b.png").write_text("new")
+        assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.png").read_text() == "new"
+        with pytest.raises(ExperimentInterrupted) as cut:
+            staged.deliver_deferred()
+    assert cut.value.written and _stop_signal(cut.value) == signum
     assert not list(tmp_path.glob(".staging-*"))
 
 
@@ -721,34 +732,3 @@ def test_a_ctrl_c_while_report_md_is_read_under_its_lock_is_the_experiments_inte
     assert not cut.value.written
     assert (tmp_path / "a.csv").read_text() == "old"
     assert not list(tmp_path.glob(".staging-*"))
-
-
-@pytest.mark.parametrize("how", ["SIGTERM", "SIGHUP"])
-def test_a_stop_signal_while_the_outputs_are_moved_in_stops_once_they_all_are(tmp_path,
-                                                                             monkeypatch, how):
-    """Under the experiment command's handlers (`signals_interrupt`), SIGTERM and SIGHUP are
-    deferred while the files are moved like Ctrl-C, then stop the command as written, with the
-    signal's own status."""
-    import os
-    import signal
-
-    from microbench.cli import _stop_signal
-    from microbench.experiments import ExperimentInterrupted, publish
-    from microbench.interrupts import signals_interrupt
-    signum = getattr(signal, how)
-    real_replace = os.replace
-
-    def replace(src, dst):
-        signal.raise_signal(signum)
-        real_replace(src, dst)
-    monkeypatch.setattr(publish.os, "replace", replace)
-    staged = publish.Staged(tmp_path, lambda written=False: ExperimentInterrupted(
-        "x", None, 1, 1, written=written))
-    with signals_interrupt():
-        with staged as staging:
-            (staging / "a.csv").write_text("new")
-            (staging / "b.png").write_text("new")
-        assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.png").read_text() == "new"
-        with pytest.raises(ExperimentInterrupted) as cut:
-            staged.deliver_deferred()
-    assert cut.value.written and _stop_signal(cut.value) == signum
