@@ -72,6 +72,9 @@ _POLL_S = 0.01
 #: Without a known identity, a resynchronisation waits for the line to be this long quiet.
 _RESYNC_QUIET_S = 0.05
 _T = TypeVar("_T")
+#: Why a connection whose write timed out refuses every later exchange.
+_HALF_SENT = ("a write timed out, and the controller may hold half a command line that the "
+              "next line end would complete; power-cycle it")
 
 
 #: A late bare 0xB0/0xB1 (a `#7` answer without LF), maybe daisy-chain prefixed, runs into
@@ -390,10 +393,11 @@ class GCSConnection:
         """Best-effort stop after a fault; marks the error 10 it causes as stale."""
         if self._closed or self._broken is not None:
             return
+        stop_lines = self.daisy_chain and not self._half_sent
         try:
             # After a half-sent line only the bare 0x18 (it acts at once, reaching every
             # controller of a chain): an `STP` line's end would complete the half line.
-            if self.daisy_chain and not self._half_sent:
+            if stop_lines:
                 for target in sorted(self._targets):
                     self._write(frame_line("STP", target))
             else:
@@ -402,6 +406,13 @@ class GCSConnection:
             log.warning("%s: fault; sent stop to every axis", self.port)
         except Exception as exc:  # noqa: BLE001 - the line is failing; the typed error follows
             log.error("%s: could not send the stop after a fault: %s", self.port, exc)
+            if stop_lines and self._half_sent:  # an `STP` line cut short: the bare byte
+                try:
+                    self._write(bytes([STOP_ALL]))
+                except Exception:  # noqa: BLE001 - as above
+                    pass
+        if self._half_sent:  # here too (`emergency_stop`, outside an exchange's `_guard`)
+            self._broken = _HALF_SENT
 
     def _guard(self, fn: Callable[[], _T]) -> _T:
         if self._closed:
@@ -417,8 +428,7 @@ class GCSConnection:
             if self.stop_on_fault:
                 self._fault_stop()
             if self._half_sent:  # after the stop: 0x18 acts at once, whatever the line holds
-                self._broken = ("a write timed out, and the controller may hold half a command "
-                                "line that the next line end would complete; power-cycle it")
+                self._broken = _HALF_SENT
             raise
         except (serial.SerialException, OSError, *_LINE_ERRORS) as exc:
             self._broken = str(exc) or type(exc).__name__

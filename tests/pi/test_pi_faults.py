@@ -356,3 +356,23 @@ def test_a_write_that_times_out_stops_with_the_bare_byte_and_refuses_what_follow
     line.stalled = False
     with pytest.raises(DeviceConnectionError, match="half a command"):
         conn.query_one("POS? 1", target)
+
+
+def test_a_stop_line_that_times_out_in_an_emergency_stop_fails_the_connection_too():
+    """`emergency_stop` (a stage's bad answer, a session's stop) writes outside an exchange: a
+    daisy chain's `STP` line cut short there leaves half a line in a controller as surely as a
+    command's, so the connection must refuse the next line (whose end would complete it, e.g.
+    `2 ` + `1 MOV 1 3.5` into a move of controller 2), and the bare 0x18 is still tried."""
+    from drivers.pi.gcs import STOP_ALL, GCSConnection
+    line = _StalledWriteLine()
+    conn = GCSConnection("scripted", timeout_s=LINE_TIMEOUT_S, daisy_chain=True, targets=(1, 2),
+                         serial_factory=lambda **kw: line)
+    line.stalled = True
+    conn.emergency_stop()  # never raises
+    assert line.written[-1] == bytes([STOP_ALL])
+    assert not conn.is_open
+    line.stalled = False
+    line.written.clear()
+    with pytest.raises(DeviceConnectionError, match="half a command"):
+        conn.send("MOV 1 3.5", 1)
+    assert line.written == []
