@@ -541,7 +541,11 @@ class GCSConnection:
                         )
                 buf += chunk
         text = bytes(buf).decode("latin-1")
-        return split_answer(text, target)
+        try:
+            return split_answer(text, target)
+        except GCSProtocolError:  # another controller's (late) answer: this one's may follow
+            self._unanswered.add(target)
+            raise
 
 
 # ---------------------------------------------------------------------- shared ports

@@ -376,3 +376,31 @@ def test_a_stop_line_that_times_out_in_an_emergency_stop_fails_the_connection_to
     with pytest.raises(DeviceConnectionError, match="half a command"):
         conn.send("MOV 1 3.5", 1)
     assert line.written == []
+
+
+class _LateOtherLine(_ChainedScriptedLine):
+    """Controller 2's late answer comes just before controller 1's answer to `POS?`."""
+
+    def write(self, data: bytes) -> int:
+        if data == b"1 POS? 1\n" and 2 in self.dead:
+            self.dead.discard(2)
+            self._pending.append((time.monotonic() + 0.001, b"0 2 1=7.000000\n"))
+            self._last_s = time.monotonic() + 0.001
+        return super().write(data)
+
+
+def test_the_own_answer_after_another_controllers_late_one_is_not_taken_for_the_next_querys():
+    """A daisy chain: controller 2's late answer, refused by an exchange with controller 1
+    (its prefix), is followed by controller 1's own answer, which must be dropped as the rest
+    of a garbled answer is, not read as the answer to the next query to controller 1."""
+    from drivers.pi.gcs import GCSConnection
+    line = _LateOtherLine()
+    conn = GCSConnection("scripted", timeout_s=LINE_TIMEOUT_S, daisy_chain=True,
+                         targets=(1, 2), serial_factory=lambda **kw: line)
+    for target in (1, 2):
+        assert conn.query_one("*IDN?", target) == ScriptedLine.IDN
+    line.dead.add(2)
+    timed(lambda: conn.query_one("POS? 1", 2), DeviceTimeout)
+    with pytest.raises(GCSProtocolError, match="prefix"):
+        conn.query_one("POS? 1", 1)
+    assert conn.query_one("TMX? 1", 1) == "1=15.000000"  # not 1's answer to POS?
