@@ -19,7 +19,7 @@ from .config import config_docs
 from .devices_cmd import devices
 from .exits import checked as _checked
 from .exits import config_or_fail as _load
-from .exits import device_fail, interrupted_status, plain_warnings
+from .exits import device_fail, echo_interrupted, interrupted_status, plain_warnings
 from .exits import fail as _fail
 from .interrupts import signals_interrupt
 from .learn_cmd import learn
@@ -338,13 +338,15 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
                 signum = _stop_signal(exc)
                 how = "interrupted" if signum == signal.SIGINT else \
                     f"stopped by {signal.Signals(signum).name}"
+                # echo_interrupted: after a hang-up the terminal may be gone (EIO), and the
+                # status must still say which signal stopped the experiment
                 if getattr(exc, "written", False):
-                    click.echo(f"{how}: just after {each}'s CSV, plot and report section "
-                               "were written", err=True)
+                    echo_interrupted(f"{how}: just after {each}'s CSV, plot and report section "
+                                     "were written")
                 else:
-                    click.echo(f"{how}: {each}'s CSV, plot and report section are as they "
-                               f"were (a run is never cut short); {_kept_runs_text(exc)}",
-                               err=True)
+                    echo_interrupted(f"{how}: {each}'s CSV, plot and report section are as "
+                                     f"they were (a run is never cut short); "
+                                     f"{_kept_runs_text(exc)}")
                 sys.exit(interrupted_status(signum))
             except OSError as exc:
                 _fail(write_error_text(exc.filename or out, exc))

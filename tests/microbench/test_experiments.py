@@ -732,3 +732,37 @@ def test_a_ctrl_c_while_report_md_is_read_under_its_lock_is_the_experiments_inte
     assert not cut.value.written
     assert (tmp_path / "a.csv").read_text() == "old"
     assert not list(tmp_path.glob(".staging-*"))
+
+
+def test_a_hang_up_with_the_terminal_gone_still_exits_129(tmp_path, monkeypatch):
+    """SIGHUP comes as the terminal closes: the line saying what was kept cannot be written
+    (EIO), and the status must still say the hang-up stopped it (it was a traceback's 1)."""
+    import errno
+    import signal
+
+    import click
+    from click.testing import CliRunner
+
+    import microbench.experiments as experiments
+    from microbench.cli import main
+    from microbench.experiments import ExperimentInterrupted
+    from microbench.interrupts import Interrupted
+
+    def hung_up(name, **_kwargs):
+        try:
+            raise Interrupted(signal.SIGHUP)
+        except Interrupted as exc:
+            raise ExperimentInterrupted(name, None, 0, 4) from exc
+
+    echo = click.echo
+
+    def failing_echo(message=None, *args, **kwargs):
+        if kwargs.get("err"):
+            raise OSError(errno.EIO, "Input/output error")
+        return echo(message, *args, **kwargs)
+
+    monkeypatch.setattr(experiments, "run_experiment", hung_up)
+    monkeypatch.setattr(click, "echo", failing_echo)
+    result = CliRunner().invoke(main, ["experiment", "compare", "--workers", "1",
+                                       "--out", str(tmp_path / "out")])
+    assert result.exit_code == 128 + signal.SIGHUP, (result.output, result.exception)
