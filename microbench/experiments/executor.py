@@ -57,7 +57,8 @@ class LocalExecutor(Executor):
             return
         # Workers ignore SIGINT: a terminal's Ctrl-C reaches the whole process group, and only
         # this process should act on it (by ending the workers below, at once).
-        pool = ProcessPoolExecutor(max_workers=self.workers, initializer=_leave_stops_to_the_parent)
+        pool = ProcessPoolExecutor(max_workers=self.workers, initializer=_leave_stops_to_the_parent,
+                                   initargs=(_handles_hangup(),))
         finished = False
         try:
             futures = {pool.submit(fn, spec): i for i, spec in enumerate(specs)}
@@ -73,15 +74,25 @@ class LocalExecutor(Executor):
             pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _leave_stops_to_the_parent() -> None:
+def _handles_hangup() -> bool:
+    """Whether this process acts on SIGHUP with a handler of its own (`microbench experiment`'s
+    `signals_interrupt`), rather than dying of it (a script's default) or ignoring it."""
+    import signal
+    hangup = getattr(signal, "SIGHUP", None)
+    return hangup is not None and callable(signal.getsignal(hangup))
+
+
+def _leave_stops_to_the_parent(parent_handles_hangup: bool = True) -> None:
     """A worker ignores what the terminal sends its whole process group, Ctrl-C (SIGINT) and
     the hangup of a closed terminal (SIGHUP): the experiment stops, keeps the finished runs and
     ends its workers itself, with SIGTERM, which kills a worker at once (a forked worker would
-    otherwise inherit the experiment's own handler, which raises `Interrupted`)."""
+    otherwise inherit the experiment's own handler, which raises `Interrupted`). SIGHUP only
+    when the parent handles it: one that dies of it (a script on `LocalExecutor`) cannot end
+    its workers, which must then die of it too, not run on orphaned."""
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    if hasattr(signal, "SIGHUP"):
+    if parent_handles_hangup:  # else as inherited: the default, or ignored under `nohup`
         signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
 

@@ -766,3 +766,45 @@ def test_a_hang_up_with_the_terminal_gone_still_exits_129(tmp_path, monkeypatch)
     result = CliRunner().invoke(main, ["experiment", "compare", "--workers", "1",
                                        "--out", str(tmp_path / "out")])
     assert result.exit_code == 128 + signal.SIGHUP, (result.output, result.exception)
+
+
+def test_local_workers_die_with_a_script_that_a_hang_up_kills(tmp_path):
+    """Outside `microbench experiment` (a script on `LocalExecutor`, as docs/results has) the
+    process keeps SIGHUP's default: a closed terminal kills it, and its workers must go with
+    it, not run on, orphaned, to the end of their runs (they ignored SIGHUP whatever the
+    parent did)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    script = tmp_path / "script.py"
+    script.write_text(
+        "import time\n"
+        "from microbench.experiments import LocalExecutor\n"
+        "print('started', flush=True)\n"
+        "for _ in LocalExecutor(workers=2).imap(time.sleep, [30.0] * 4):\n"
+        "    pass\n")
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE,
+                            start_new_session=True, env=dict(os.environ, PYTHONPATH=str(root)))
+    try:
+        assert proc.stdout.readline() == b"started\n"
+        deadline = time.monotonic() + 30
+        while len(_processes_in_group(proc.pid)) < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(_processes_in_group(proc.pid)) >= 3  # the script and its two workers
+        os.killpg(proc.pid, signal.SIGHUP)  # the terminal closed
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 5
+        while _processes_in_group(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _processes_in_group(proc.pid) == []
+    finally:
+        for pid in _processes_in_group(proc.pid):
+            os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
