@@ -36,3 +36,26 @@ def test_recording_replays_strictly(path):
     assert out["q_match"] and out["ok"]
     assert out["max_location_error_px"] == 0.0
     assert out["paths"] == [str(p) for p in find_segments(path)]
+
+
+SIM_SESSIONS = [p for p in SESSIONS
+                if open_recording(find_segments(p)).config_toml.startswith('backend = "sim"')]
+
+
+@pytest.mark.parametrize("path", SIM_SESSIONS, ids=[p.name for p in SIM_SESSIONS])
+def test_a_sim_recording_is_what_its_configuration_makes_today(path):
+    """recordings/README.md: the simulated sessions are reproducible, the same command writing
+    the same steps and Q. A change to the simulator, the task or a learner that breaks this
+    (the recording still replays: it replays its own frames) means recording it again."""
+    import tomllib
+
+    from microbench.config import config_from_dict
+    from microbench.learn import learn
+    recording = open_recording(find_segments(path))
+    config = config_from_dict(tomllib.loads(recording.config_toml), str(path))
+    made = learn(config, progress=False).result
+    steps = [s.episode for s in recording.steps()]
+    recorded = [steps.count(e) for e in sorted(set(steps))]
+    assert made.steps_per_episode == recorded, \
+        f"{path.name}: record it again with its command in recordings/README.md"
+    assert made.q_sha256 == recording.last_snapshot().q_sha256
