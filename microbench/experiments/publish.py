@@ -142,8 +142,8 @@ def _report_locked(out: Path) -> Iterator[None]:
 
 def _replace_all(staging: Path, out: Path, noted: list) -> dict:
     """Move every file of `staging` into `out`, SIGINT, SIGTERM and SIGHUP (`stop_signals`)
-    deferred: each that came
-    meanwhile is appended to `noted` with the handler it would have met. A move that fails
+    deferred: each that came meanwhile is appended to `noted` with the handler it would have
+    met. A move that fails
     raises (OSError: the outputs may be mixed, and the error says which file; a deferred
     signal is dropped, the command failing anyway). Returns {"interrupted": True} when a
     KeyboardInterrupt came as the handlers were put back, after the last move."""
