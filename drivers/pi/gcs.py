@@ -464,7 +464,8 @@ class GCSConnection:
         `_RESYNC_QUIET_S` (the late answer of a timed-out `*IDN?` is itself the known answer,
         and this one's own comes after it). Without a known identity, the line is drained until
         it has been quiet for `_RESYNC_QUIET_S`. Raises `DeviceTimeout` when the controller
-        still does not answer."""
+        still does not answer, `GCSProtocolError` when only garbage came (garbage before the
+        known answer is dropped with the rest: a garbled answer's tail may be garbled too)."""
         identity = self._identity.get(target)
         self._ser.reset_input_buffer()
         if identity is None:  # nothing to recognise: take what is waiting, then go on
@@ -490,6 +491,11 @@ class GCSConnection:
                     self._drain_until_quiet(max(deadline, time.monotonic() + _RESYNC_QUIET_S))
                     self._unanswered.discard(target)
                     return
+        if any(not (0x20 <= b < 0x7F or b in (0x0A, 0x0D, READY_BYTE, BUSY_BYTE)) for b in buf):
+            raise GCSProtocolError(  # a line that stays garbled: what the garbage error says
+                f"{self.port}: only garbage came back within {self.timeout_s:g} s to *IDN?, "
+                f"asked after an earlier exchange failed (got {bytes(buf)!r}); every axis was "
+                f"sent a stop. Check the baud rate (8N1, {self.baud}) and the cable")
         raise DeviceTimeout(
             f"{self.port}: {'the controller' if target is None else f'controller {target}'} "
             f"still gives no answer to *IDN? within {self.timeout_s:g} s, after an earlier exchange timed out "

@@ -404,3 +404,32 @@ def test_the_own_answer_after_another_controllers_late_one_is_not_taken_for_the_
     with pytest.raises(GCSProtocolError, match="prefix"):
         conn.query_one("POS? 1", 1)
     assert conn.query_one("TMX? 1", 1) == "1=15.000000"  # not 1's answer to POS?
+
+
+class _BaudMismatchLine(ScriptedLine):
+    """Answers the identity once, then only garbage (the controller's baud rate changed)."""
+
+    def __init__(self, **kw) -> None:
+        super().__init__(**kw)
+        self.garbled = False
+
+    def write(self, data: bytes) -> int:
+        if self.garbled:
+            now = time.monotonic()
+            self._pending.append((now + 0.001, b"\xfe\x9c\xf0"))
+            return len(data)
+        return super().write(data)
+
+
+def test_a_line_that_stays_garbled_is_named_as_garbage_not_as_silence():
+    """After a garbled answer the next exchange resynchronises; when only garbage comes back to
+    its `*IDN?`, the error is the garbage one (check the baud rate), not "no answer"."""
+    from drivers.pi.gcs import GCSConnection
+    line = _BaudMismatchLine()
+    conn = GCSConnection("scripted", timeout_s=LINE_TIMEOUT_S, serial_factory=lambda **kw: line)
+    conn.query_one("*IDN?")
+    line.garbled = True
+    with pytest.raises(GCSProtocolError, match="garbage"):
+        conn.query_one("POS? 1")
+    with pytest.raises(GCSProtocolError, match="baud rate"):
+        conn.query_one("POS? 1")
