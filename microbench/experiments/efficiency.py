@@ -520,7 +520,8 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
             lines.append(f"| {learner} | {len(rows)} | {len(reached)}/{len(rows)} | "
                          f"{np.median(reached):.0f} | " if reached else
                          f"| {learner} | {len(rows)} | 0/{len(rows)} | not within budget | ")
-            lines[-1] += f"{best:.1f} | {np.mean(firsts):.0f} |"
+            first = f"{np.mean(firsts):.0f}" if firsts else f"not ended within {max_pushes}"
+            lines[-1] += (f"{best:.1f}" if math.isfinite(best) else "-") + f" | {first} |"
         section = "\n".join([*lines, "", "![efficiency](efficiency.png)", ""])
         publishing.report_section("efficiency", section)
     journal.remove()

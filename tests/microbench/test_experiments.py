@@ -160,6 +160,8 @@ def test_efficiency_experiment_on_a_small_bench(tmp_path):
                                           samples=2, eval_every=250, max_pushes=500,
                                           learners=("stmq",))
     assert again["optimum"] == summary["optimum"]
+    # 500 pushes do not end the first episode: the report says so, not "nan"
+    assert "nan" not in again["section"] and "not ended within 500" in again["section"]
     assert (tmp_path / "efficiency.csv").exists() and (tmp_path / "efficiency.png").exists()
     assert "## efficiency" in summary["section"]
     # Ctrl-C after the first run keeps it; the same call runs only the other, same figures
