@@ -278,17 +278,23 @@ class _ChainedScriptedLine(ScriptedLine):
         return len(data)
 
 
-def test_one_dead_controller_of_a_chain_does_not_hold_up_the_others():
-    """After controller 2 timed out, an exchange with controller 1 does not first wait on
-    controller 2's resynchronisation (a full timeout, then a stop of everything)."""
+def _chain_after_controller_2_timed_out(line):
+    """A daisy chain of controllers 1 and 2 on `line`, both identified, after an exchange with
+    controller 2 timed out (it went dead): (line, connection)."""
     from drivers.pi.gcs import GCSConnection
-    line = _ChainedScriptedLine()
     conn = GCSConnection("scripted", timeout_s=LINE_TIMEOUT_S, daisy_chain=True,
                          targets=(1, 2), serial_factory=lambda **kw: line)
     for target in (1, 2):
         assert conn.query_one("*IDN?", target) == ScriptedLine.IDN
     line.dead.add(2)
     timed(lambda: conn.query_one("POS? 1", 2), DeviceTimeout)
+    return line, conn
+
+
+def test_one_dead_controller_of_a_chain_does_not_hold_up_the_others():
+    """After controller 2 timed out, an exchange with controller 1 does not first wait on
+    controller 2's resynchronisation (a full timeout, then a stop of everything)."""
+    line, conn = _chain_after_controller_2_timed_out(_ChainedScriptedLine())
     line.sent.clear()
     elapsed_s = time.monotonic()
     assert conn.query_one("POS? 1", 1) == "1=5.000000"
@@ -393,14 +399,7 @@ def test_the_own_answer_after_another_controllers_late_one_is_not_taken_for_the_
     """A daisy chain: controller 2's late answer, refused by an exchange with controller 1
     (its prefix), is followed by controller 1's own answer, which must be dropped as the rest
     of a garbled answer is, not read as the answer to the next query to controller 1."""
-    from drivers.pi.gcs import GCSConnection
-    line = _LateOtherLine()
-    conn = GCSConnection("scripted", timeout_s=LINE_TIMEOUT_S, daisy_chain=True,
-                         targets=(1, 2), serial_factory=lambda **kw: line)
-    for target in (1, 2):
-        assert conn.query_one("*IDN?", target) == ScriptedLine.IDN
-    line.dead.add(2)
-    timed(lambda: conn.query_one("POS? 1", 2), DeviceTimeout)
+    line, conn = _chain_after_controller_2_timed_out(_LateOtherLine())
     with pytest.raises(GCSProtocolError, match="prefix"):
         conn.query_one("POS? 1", 1)
     assert conn.query_one("TMX? 1", 1) == "1=15.000000"  # not 1's answer to POS?
