@@ -409,6 +409,12 @@ def flush_stream(rec: rr.RecordingStream, timeout_s: float) -> None:
         raise RerunError(f"the Rerun viewer did not take the data ({exc}); {_INSTEAD}") from None
 
 
+def _server_sink_class():
+    """Rerun's serving sink: `RelayServerSink` since rerun-sdk 0.47, `GrpcServerSink` before
+    (kept there as a deprecated alias)."""
+    return getattr(rr, "RelayServerSink", None) or rr.GrpcServerSink
+
+
 def open_stream(target: str, *, bind: str = "127.0.0.1", recording_id: str | None = None,
                 application_id: str = APPLICATION_ID) -> tuple[rr.RecordingStream, str]:
     """A dedicated RecordingStream sending to `target` (spawn | serve[:PORT] | PATH.rrd) with
@@ -427,7 +433,7 @@ def open_stream(target: str, *, bind: str = "127.0.0.1", recording_id: str | Non
             spawn(executable_path=executable, default_blueprint=bp, recording=rec)
             return rec, "viewer"
         if kind == "serve":
-            server = rr.GrpcServerSink(bind_ip=bind, port=int(arg))
+            server = _server_sink_class()(bind_ip=bind, port=int(arg))
             rec.set_sinks(server, default_blueprint=bp)
             return rec, server.uri
         path = Path(arg)
