@@ -672,8 +672,16 @@ def _short(value: Any) -> str:
     return text if len(text) <= 80 else text[:77] + "..."
 
 
+def _plain_open_mode() -> int:
+    """The mode `open` gives a new file: 0666 less the process's umask."""
+    mask = os.umask(0o022)  # read by setting it and putting it back at once
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def save_state_dict(d: Mapping[str, Any], path: str | os.PathLike[str]) -> Path:
-    """Write a state dict as .npz at ``path`` atomically; refuses object arrays."""
+    """Write a state dict as .npz at ``path`` atomically, with the mode a plain `open` would
+    give it; refuses object arrays."""
     target = Path(path)
     arrays: dict[str, np.ndarray] = {}
     for key, value in d.items():
@@ -684,6 +692,7 @@ def save_state_dict(d: Mapping[str, Any], path: str | os.PathLike[str]) -> Path:
     directory = target.parent if str(target.parent) else Path(".")
     fd, tmp = tempfile.mkstemp(prefix="." + target.name + ".", suffix=".tmp", dir=directory)
     try:
+        os.fchmod(fd, _plain_open_mode())  # mkstemp's 0600 would hide the file from the group
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **arrays)
             f.flush()

@@ -331,3 +331,14 @@ def test_a_refused_checkpoint_leaves_the_learner_as_it_was(name):
     acts_twin, _ = drive(twin, mdp, s, 40, 160)
     assert acts_b == acts_twin
     assert b.values().tobytes() == twin.values().tobytes()
+
+
+def test_saved_file_has_the_mode_a_plain_open_gives(tmp_path):
+    """Not mkstemp's 0600: a learner saved on a shared bench PC is readable by the group."""
+    import stat
+    old = os.umask(0o027)
+    try:
+        build("stmq").save(tmp_path / "ckpt.npz")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "ckpt.npz").stat().st_mode) == 0o640
