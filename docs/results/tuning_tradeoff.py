@@ -1,4 +1,4 @@
-"""The trade-off of twelve tuning passes in one picture: for each simulator setting screened,
+"""The trade-off of the tuning passes in one picture: for each simulator setting screened,
 the first-episode rise from L = 0.4 to 0.2 mm (x) against STM-Q's late episodes at 0.4 mm
 (mean of episodes 41-50, y), beside the paper's point and the 25-70 band. A setting that met
 the issue's criteria would sit right of the rise line and inside the band. Run from the

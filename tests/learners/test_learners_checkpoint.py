@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import stat
 import subprocess
 import sys
 import zipfile
@@ -335,7 +336,6 @@ def test_a_refused_checkpoint_leaves_the_learner_as_it_was(name):
 
 def test_saved_file_has_the_mode_a_plain_open_gives(tmp_path):
     """Not mkstemp's 0600: a learner saved on a shared bench PC is readable by the group."""
-    import stat
     old = os.umask(0o027)
     try:
         build("stmq").save(tmp_path / "ckpt.npz")
