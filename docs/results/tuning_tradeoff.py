@@ -51,11 +51,11 @@ def main() -> None:
     ax.set_xscale("log")
     ax.set_xticks([1, 2, 5, 10, 20, 50, 100], labels=["1", "2", "5", "10", "20", "50", "100"])
     ax.minorticks_off()
-    ax.set_ylim(0, 240)
+    ax.set_ylim(0, 300)
     ax.set_xlabel("first episode at 0.2 mm / first episode at 0.4 mm (random walk)")
     ax.set_ylabel("STM-Q at 0.4 mm: mean steps of episodes 41-50")
     ax.set_title("Settings screened: first-episode rise against late episodes")
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="upper right", fontsize=8)
     key.axis("off")
     key.text(0, 1, "\n".join(lines), va="top", fontsize=8, family="monospace",
              transform=key.transAxes)
