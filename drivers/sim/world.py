@@ -392,7 +392,11 @@ class SimWorld:
             self.space.reindex_shapes_for_body(self.part)
 
     def _pressing_force(self, pusher: int, dt: float) -> float:
-        """Magnitude of the contact force the tip of `pusher` exerted in the last step."""
+        """Magnitude of the contact force the tip of `pusher` exerted in the last step.
+
+        `each_arbiter` runs its Python callback from C, where cffi prints and drops whatever
+        the callback raises; the application's signal handlers (`microbench.interrupts`)
+        therefore raise nothing while pymunk's code is on the stack."""
         impulses = []
         self.tips[pusher].each_arbiter(lambda arbiter: impulses.append(arbiter.total_impulse))
         return sum((imp.length for imp in impulses), 0.0) / dt
