@@ -2,6 +2,7 @@
 physics engine's callbacks."""
 
 import signal
+import sys
 import time
 
 import pymunk
@@ -25,6 +26,13 @@ def _touching_bodies() -> tuple[pymunk.Space, pymunk.Body]:
     return space, body
 
 
+def _dropped_by_cffi(monkeypatch) -> list:
+    """The exceptions cffi will report as "ignored" from a callback (`sys.unraisablehook`)."""
+    dropped: list = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda unraisable: dropped.append(unraisable))
+    return dropped
+
+
 def _wait_for_interrupt(seconds: float) -> None:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
@@ -32,10 +40,11 @@ def _wait_for_interrupt(seconds: float) -> None:
 
 
 @pytest.mark.parametrize("how", ["SIGINT", "SIGTERM"])
-def test_a_stop_signal_in_a_pymunk_callback_is_raised_after_it(how, capfd):
+def test_a_stop_signal_in_a_pymunk_callback_is_raised_after_it(how, monkeypatch):
     """The simulator reads contact forces through `Body.each_arbiter`, a Python callback run
     from C, where cffi prints and drops an exception: a Ctrl-C raised there would be lost and
     the command would run on. It must come out as `Interrupted` once the callback is over."""
+    dropped = _dropped_by_cffi(monkeypatch)
     _space, body = _touching_bodies()
     signum = getattr(signal, how)
     in_callback = []
@@ -50,13 +59,14 @@ def test_a_stop_signal_in_a_pymunk_callback_is_raised_after_it(how, capfd):
             _wait_for_interrupt(2.0)
     assert caught.value.signum == signum
     assert in_callback == [True]
-    assert "Exception ignored" not in capfd.readouterr().err
+    assert dropped == []
 
 
-def test_ctrl_c_in_a_pymunk_callback_is_python_s_own_keyboard_interrupt_after_it(capfd):
+def test_ctrl_c_in_a_pymunk_callback_is_python_s_own_keyboard_interrupt_after_it(monkeypatch):
     """`microbench sim` and `bench` keep Python's Ctrl-C (a bare KeyboardInterrupt), but not
     lost inside the physics engine either."""
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    dropped = _dropped_by_cffi(monkeypatch)
     _space, body = _touching_bodies()
     with pytest.raises(KeyboardInterrupt) as caught:
         with ctrl_c_outside_pymunk():
@@ -64,7 +74,7 @@ def test_ctrl_c_in_a_pymunk_callback_is_python_s_own_keyboard_interrupt_after_it
             _wait_for_interrupt(2.0)
     assert type(caught.value) is KeyboardInterrupt
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    assert "Exception ignored" not in capfd.readouterr().err
+    assert dropped == []
 
 
 def test_a_stop_signal_outside_pymunk_is_raised_at_once():
