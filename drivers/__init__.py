@@ -9,6 +9,7 @@ from .errors import (
     DeviceConnectionError,
     DeviceError,
     DeviceTimeout,
+    FrameSizeChanged,
     LimitError,
     NotReferencedError,
     PartNotFound,
@@ -18,6 +19,6 @@ from .types import N_ACTIONS, N_PUSHERS, Action, Frame, Location, Observation, P
 
 __all__ = [
     "Action", "BackendError", "Bench", "Camera", "ControllerError", "DeviceConnectionError",
-    "DeviceError", "DeviceTimeout", "Frame", "LimitError", "Location", "N_ACTIONS", "N_PUSHERS",
+    "DeviceError", "DeviceTimeout", "Frame", "FrameSizeChanged", "LimitError", "Location", "N_ACTIONS", "N_PUSHERS",
     "NotReferencedError", "Observation", "PartNotFound", "PushReport", "Stage",
 ]

@@ -25,6 +25,12 @@ class DeviceConnectionError(DeviceError, ConnectionError):
     """A port or camera could not be opened, or vanished while in use."""
 
 
+class FrameSizeChanged(DeviceConnectionError):
+    """A camera source delivered a frame of another size than its first: a camera that
+    changed resolution, or an image of a folder, sequence or video that does not fit the
+    others. Nothing after it is read (a ROI and a calibration hold for one size only)."""
+
+
 class ControllerError(DeviceError):
     """A motion controller reported an error code.
 

@@ -50,7 +50,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import DeviceConnectionError, DeviceTimeout
+from .errors import DeviceConnectionError, DeviceTimeout, FrameSizeChanged
 from .types import Frame
 
 log = logging.getLogger(__name__)
@@ -386,10 +386,13 @@ class OpenCVCamera:
             raw, time_ns, index = self._take(self.timeout_s)
             image = to_mono8(raw, self.bit_depth)
         if image.shape != (self.source_height_px, self.source_width_px):
-            raise DeviceConnectionError(
+            raise FrameSizeChanged(
                 f"{self.name}: frame {index} is {image.shape[1]}x{image.shape[0]} px, the first was "
-                f"{self.source_width_px}x{self.source_height_px}; the source changed resolution - "
-                "reopen the camera (and recalibrate if the scale changed)")
+                f"{self.source_width_px}x{self.source_height_px}; "
+                + ("the source changed resolution - reopen the camera (and recalibrate if the "
+                   "scale changed)" if self.live else
+                   f"{self._frame_name(index)} does not fit the others - remove it or give "
+                   "images of one size"))
         if self.roi:
             x, y, w, h = self.roi
             image = np.ascontiguousarray(image[y:y + h, x:x + w])
@@ -428,6 +431,15 @@ class OpenCVCamera:
             pass
 
     # ------------------------------------------------------------------ helpers
+    def _frame_name(self, index: int) -> str:
+        """What frame `index` (0-based, as read) of a file, sequence or folder is called."""
+        capture = self._reader.capture
+        if isinstance(capture, FolderCapture) and 0 <= index < len(capture.files):
+            return str(capture.files[index])
+        if self.kind == "sequence":
+            return f"the image of {self.source!r} read as frame {index}"
+        return f"that frame of {self.source!r}"
+
     def _take(self, timeout_s: float, opening: bool = False) -> tuple[np.ndarray, int, int]:
         reader = self._reader
         item = reader.take(timeout_s)

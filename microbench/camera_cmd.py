@@ -9,7 +9,9 @@ With `--config`, the camera settings (ROI, exposure, gain, timeout) come from it
 real backend pushes with: the calibration's scale (`real.calibration`, refused when made for
 another frame size), the part's size from `[geometry]`. With `--json` the last line
 of standard output is one JSON object: `frames`, `located`, `fps`, `dropped`, `width_px`,
-`height_px`, `positions` (x, y px or null per frame), `errors` (the reasons a part was not found).
+`height_px`, `positions` (x, y px or null per frame), `errors` (the reasons a part was not found),
+`ended` (a file, sequence or folder read to its end), `lost` (a camera or stream lost: exit 3
+after the summary) and `misfit` (an image of another size than the first: exit 2 after it).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import time
 
 import click
 
-from drivers.errors import DeviceConnectionError, DeviceError, PartNotFound
+from drivers.errors import DeviceConnectionError, DeviceError, FrameSizeChanged, PartNotFound
 
 from .exits import device_fail
 from .exits import fail as _fail
@@ -69,12 +71,18 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
     locator = PartLocator(geometry, config.locator)
     positions, errors = [], []
     last = None
-    ended = lost = None
+    ended = lost = misfit = None
     start = time.perf_counter()
     try:
         for _ in range(frames):
             try:
                 frame = cam.grab()
+            except FrameSizeChanged as exc:
+                if cam.live:  # a camera that changed resolution: a device error, after the summary
+                    lost = exc
+                else:  # an image that does not fit the others: bad input, after the summary
+                    misfit = exc
+                break
             except DeviceConnectionError as exc:
                 if cam.live:  # a camera or a live stream lost: a device error, after the summary
                     lost = exc
@@ -102,6 +110,8 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
     if grabbed == 0:
         if lost is not None:
             device_fail(lost)
+        if misfit is not None:
+            _fail(str(misfit))
         _fail(ended or "no frame grabbed")
     if snapshot and last is not None:
         import cv2
@@ -117,7 +127,8 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
            "fps": round(fps, 2) if fps else None, "dropped": cam.dropped_frames,
            "width_px": cam.width_px, "height_px": cam.height_px,
            "unsupported": cam.unsupported, "positions": positions, "errors": errors,
-           "ended": ended, "lost": None if lost is None else str(lost)}
+           "ended": ended, "lost": None if lost is None else str(lost),
+           "misfit": None if misfit is None else str(misfit)}
     if as_json:
         click.echo(json.dumps(out))
     else:
@@ -129,6 +140,8 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
             click.echo(f"the source ignored: {', '.join(cam.unsupported)}")
     if lost is not None:  # the frames before are reported; the loss is a device error
         device_fail(lost)
+    if misfit is not None:  # the frames before are reported; the misfit image is bad input
+        _fail(str(misfit))
 
 
 def _geometry(config):

@@ -296,6 +296,60 @@ def test_an_unreadable_image_in_a_folder_is_named(tmp_path):
     assert f"{folder / '0001.png'} is not a readable image" in result.stderr, result.output
 
 
+def test_an_image_of_another_size_in_a_folder_is_named_and_refused(tmp_path):
+    import cv2
+
+    from real_helpers import draw_scene
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in (0, 1, 3):
+        cv2.imwrite(str(folder / f"{i:04d}.png"), draw_scene(50.0, 60.0, 128))
+    cv2.imwrite(str(folder / "0002.png"), draw_scene(50.0, 60.0, 96))
+    result = CliRunner().invoke(camera_cmd, [str(folder), "--frames", "4", "--json"])
+    assert result.exit_code == 2, result.output  # bad input, not the folder's end
+    assert (f"{folder / '0002.png'} does not fit the others - remove it or give images of one "
+            "size") in result.stderr
+    assert "frame 2 is 96x96 px, the first was 128x128" in result.stderr
+    out = json.loads(result.stdout.strip().splitlines()[-1])  # the frames before are reported
+    assert out["frames"] == 2 and out["located"] == 2 and out["ended"] is None
+    assert "0002.png" in out["misfit"]
+
+
+def test_a_camera_that_changes_resolution_is_a_frame_size_error(monkeypatch):
+    from drivers import opencv_camera
+    from drivers.errors import FrameSizeChanged
+
+    class Capture:  # a live camera whose driver switched mode after the first frame
+        reads = 0
+
+        def isOpened(self):
+            return True
+
+        def read(self):
+            self.reads += 1
+            time.sleep(0.001)
+            return True, np.full((64, 64) if self.reads == 1 else (48, 64), 200, np.uint8)
+
+        def get(self, prop):
+            return 0.0
+
+        def set(self, prop, value):
+            return False
+
+        def release(self):
+            pass
+
+    monkeypatch.setattr(opencv_camera, "open_capture", lambda *a, **k: Capture())
+    cam = OpenCVCamera(0, timeout_s=1.0)
+    try:
+        assert cam.live
+        cam.grab()
+        with pytest.raises(FrameSizeChanged, match="the source changed resolution - reopen"):
+            cam.grab()
+    finally:
+        cam.close()
+
+
 def _calibration_file(path, geometry):
     from drivers.calibration import CalibrationResult, PusherFit, save_calibration
     fits = [PusherFit(i, p.home_px, p.direction, geometry.px_per_mm, 6, 0.0, 0.0)
