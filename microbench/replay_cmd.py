@@ -20,6 +20,9 @@
   simulator); the result has the coverage report of the pool and how many pushes the model
   and the fallback answered.
 
+`fallback="none"` is what strict and open-loop replay do anyway (nothing falls back) and is
+accepted there; `"sim"` is refused.
+
 Every result holds `steps`, `divergences`, `states_match`, `q_sha256` (and `coverage` for
 counterfactual runs). `ok` is what the command's exit status reports: 0 if ok, 1 if not
 (a divergence, a state or Q mismatch), 2 for unusable input (a `RecordingError`, an unrecorded
@@ -372,6 +375,8 @@ def run_replay(paths, mode: str = "strict", learner: str | None = None,
     paths = [str(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
         raise ValueError("replay needs at least one recording")
+    if fallback == "none" and mode != "counterfactual":
+        fallback = None  # what strict and open-loop do anyway: nothing falls back
     if mode == "strict":
         if fallback or seed is not None:
             raise ValueError("strict replay uses the recorded seed and takes no fallback")

@@ -60,7 +60,12 @@ def parse_argument(argument: str | None) -> tuple[list[str], dict[str, str]]:
     paths = split_paths(text)
     if not paths:
         raise BackendError(f"'replay:{argument}' names no recording")
-    options = dict(parse_qsl(query, keep_blank_values=True)) if query else {}
+    pairs = parse_qsl(query, keep_blank_values=True) if query else []
+    options = dict(pairs)
+    repeated = sorted({key for key, _ in pairs if sum(k == key for k, _ in pairs) > 1})
+    if repeated:
+        raise BackendError(f"'replay:{argument}': option(s) {', '.join(repeated)} given more than "
+                           "once; give each once")
     unknown = set(options) - {"mode", "fallback"}
     if unknown:
         raise BackendError(f"'replay:{argument}': unknown option(s) {', '.join(sorted(unknown))}; "

@@ -30,6 +30,17 @@ def test_strict_json_and_exit_zero():
     assert len(out["paths"]) == 2  # the resumed session's two segments, read as one
 
 
+def test_fallback_none_is_what_strict_and_open_loop_replay_do_anyway():
+    result, out = invoke(RESUMED, "--fallback", "none", "--json")
+    assert result.exit_code == 0, result.output
+    assert out["divergences"] == 0 and out["q_match"]
+    result, out = invoke(SHORT, "--mode", "open-loop", "--fallback", "none", "--json")
+    assert result.exit_code == 0, result.output
+    assert out["steps"] > 0
+    result, _ = invoke(RESUMED, "--fallback", "sim")  # a fallback strict cannot use
+    assert result.exit_code == 2 and "takes no fallback" in result.output
+
+
 def test_strict_with_another_learner_exits_one():
     result, out = invoke(LEARNING, "--learner", "qlearning", "--json")
     assert result.exit_code == 1

@@ -128,6 +128,8 @@ def test_backend_spec():
             parse_argument(bad)
     with pytest.raises(BackendError, match=r"unknown option\(s\) \.mcap.*'\?' in a file name is written %3F"):
         parse_argument("what?.mcap")  # a '?' left in a file name starts the options
+    with pytest.raises(BackendError, match="option\\(s\\) fallback, mode given more than once"):
+        parse_argument("a.mcap?mode=strict&fallback=sim&mode=counterfactual&fallback=none")
     settings = tiny_config().bench
     bench = open_bench(make_spec([QLEARNING], mode="strict"), settings)
     assert isinstance(bench, StrictReplayBench)
