@@ -485,7 +485,21 @@ class SimWorld:
         same length with the tips still let that happen (at most a few). They take no virtual
         time: the part stops within microseconds under table friction, far below a frame
         period. Then the part is put at rest.
+
+        The part is put at rest before them too, so that they move it only by pymunk's
+        correction of the overlaps (its bias velocity, which this leaves). The part leaves the
+        last push step at the tip's velocity whenever the bounded table friction gave way
+        within the solver's iterations (a fast push, from about 2 mm/s; or a long one, whose
+        warm-started friction impulse reaches its bound), and Chipmunk moves a body by its
+        velocity at the start of the next step, before friction acts: the first settle step
+        carried the part on by up to one `physics_step_mm` past the stopped tip (a 0.05 mm
+        push at 5 mm/s moved it by up to 0.1 mm), where Coulomb friction stops it within
+        v^2 / (2 mu g), 0.004 mm at 5 mm/s. A part already at rest (`_part_at_rest`) keeps
+        its rounding-level velocity, which moves it by nothing that shows.
         """
+        if not self._part_at_rest():
+            self.part.velocity = (0.0, 0.0)
+            self.part.angular_velocity = 0.0
         dt = self._last_dt_ns / NS_PER_S if self._last_dt_ns else _SETTLE_DT_S
         for _ in range(_MAX_SETTLE_STEPS):
             if not self._overlapping():

@@ -303,3 +303,27 @@ def test_a_fast_short_push_moves_the_part_about_its_length():
         assert report.contact
         moved.append(math.dist(start, bench.world.part_position_mm))
     assert max(moved) < 1.5 * bench.push_config.short_push_mm
+
+
+@pytest.mark.parametrize("velocity", [0.5, 2.0, 5.0, 10.0, 20.0])
+def test_a_short_push_moves_the_part_its_length_at_any_push_velocity(velocity):
+    """The part ends against the tip where the push stopped it, whatever the push velocity.
+    From about 2 mm/s up, the bounded table friction gives way within pymunk's solver
+    iterations and the part leaves the last push step at the tip's velocity; the first settle
+    step (the tip still) used to move it on by that velocity over one step, one
+    physics_step_mm: a 0.05 mm push at 5 mm/s (the fast velocity) moved it by up to 0.1 mm
+    (0.068 mm on average). Coulomb friction would stop it within v^2 / (2 mu g), 0.004 mm.
+    Measured along the push (a sticking part is dragged back, by its own drawn distance)."""
+    bench = _bench(push_velocity_mm_s=velocity)
+    rng = np.random.default_rng(3)
+    moved = []
+    for _ in range(40):
+        pusher = int(rng.integers(3))
+        start = _on_axis_point(bench, pusher, float(rng.uniform(0.1, 0.6)))
+        bench.reset_part(*start)
+        report, _ = bench.push(Action(pusher, False))
+        assert report.contact
+        ux, uy = bench.geometry.pushers[pusher].direction
+        x, y = bench.world.part_position_mm
+        moved.append((x - start[0]) * ux + (y - start[1]) * uy)
+    assert max(moved) < 1.2 * bench.push_config.short_push_mm, (velocity, max(moved))
