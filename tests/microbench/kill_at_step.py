@@ -13,9 +13,9 @@ from microbench.learn import learn
 
 
 def small_config() -> Config:
-    """Three episodes cut at 400 steps (seed 5 does not reach the goal within them):
+    """Three episodes cut at 400 steps (seed 8 does not reach the goal within them):
     checkpoints at 400 and 800 (the episode ends)."""
-    return Config().replace(session_episodes=3, seed=5, learner_q0=0.5,
+    return Config().replace(session_episodes=3, seed=8, learner_q0=0.5,
                             session_max_steps_per_episode=400)
 
 
