@@ -145,11 +145,12 @@ def test_a_session_killed_within_an_episode_replays_to_its_last_step(tmp_path):
     from replay import open_recording
     data = LEARNING.read_bytes()
     path = tmp_path / "killed.mcap"
-    path.write_bytes(data[: len(data) * 2 // 3])
+    path.write_bytes(data[: len(data) * 9 // 10])  # after the long first episode (1498 of 1785)
     with pytest.warns(UserWarning, match="cut at offset"):
         steps = _recorded_steps(path)
         complete = len(list(open_recording(path).snapshots()))
         result, out = invoke(path, "--json")
+    assert complete > 0  # the cut is within a later episode, after snapshots
     assert result.exit_code == 0, result.output
     assert out["steps"] == steps and out["partial_episode_steps"] > 0
     assert out["episodes"] == complete and out["q_match"]  # the last snapshot's Q, replayed
