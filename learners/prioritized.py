@@ -201,10 +201,10 @@ class PrioritizedSweeping(Learner):
 
     def plan(self) -> None:
         """Up to ``planning_steps`` backups, highest priority first (see module doc)."""
-        heap = self.heap
         done = 0
-        while heap and done < self.planning_steps:
-            neg, _, k = heapq.heappop(heap)
+        # self.heap, not a local name: _enqueue's pruning replaces the list during planning
+        while self.heap and done < self.planning_steps:
+            neg, _, k = heapq.heappop(self.heap)
             if self.queued.data[k] != -neg:
                 continue  # stale entry
             self.queued.data[k] = 0.0

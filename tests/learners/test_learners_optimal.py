@@ -129,3 +129,23 @@ def test_dynaq_last_outcome_model_is_biased_on_stochastic_grid():
     v = dyna.values().max(axis=1)
     target = mdp.terminal[nxt].astype(float) + GAMMA * np.where(mdp.terminal[nxt], 0.0, v[nxt])
     np.testing.assert_allclose(dyna.values()[live], target[live], atol=1e-9)
+
+
+def test_prioritized_sweeping_plans_until_every_residual_is_below_theta():
+    """With a budget it never uses up, one plan() leaves every seen pair within theta of its
+    backup on the model (the queue is empty). The queue's pruning of stale entries, which
+    happens during planning, used to leave the pairs queued after it unplanned until the next
+    step (plan() kept popping the list the pruning had replaced)."""
+    rng = np.random.default_rng(2)
+    theta = 1e-9
+    n_states, n_actions, goal = 6, 2, 5
+    learner = make_learner("prioritized", n_states=n_states, n_actions=n_actions, seed=0,
+                           gamma=GAMMA, planning_steps=10**6, theta=theta)
+    for step in range(200):
+        s, a, s2 = int(rng.integers(goal)), int(rng.integers(n_actions)), int(rng.integers(n_states))
+        reward = 1.0 if s2 == goal else float(rng.choice([0.0, 0.2]))
+        learner.observe(s, a, reward, s2, s2 == goal)
+        learner.plan()
+        residuals = [learner._priority(k) for k in range(learner.pr_state.size)]
+        assert max(residuals) <= theta, (step, max(residuals))
+        assert learner.n_queued == 0, step
