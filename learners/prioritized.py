@@ -14,8 +14,9 @@ The full backup of a pair is::
 with V = 0 for terminal states. ``observe`` updates the model and queues (x, u) with priority
 ``|B(x, u) - Q(x, u)|`` if that exceeds ``theta``; ``plan`` pops up to ``planning_steps`` pairs
 of highest priority, sets ``Q = B`` (stored as 0.0 below the value floor) and queues every
-predecessor pair of x whose own priority exceeds ``theta``. Ties in the queue go first in,
-first out; the queue is part of the checkpoint.
+predecessor pair of x whose own priority exceeds ``theta`` (as it does when x becomes
+terminal, its V then 0). Ties in the queue go first in, first out; the queue is part of the
+checkpoint.
 """
 
 from __future__ import annotations
@@ -130,6 +131,15 @@ class PrioritizedSweeping(Learner):
 
     def _on_new_terminal(self, s: int) -> None:
         self.v[s] = 0.0
+        self._enqueue_predecessors(s)
+
+    def _enqueue_predecessors(self, s: int) -> None:
+        """Queue every pair with an observed transition into ``s`` (V(s) has changed)."""
+        t = int(self.into_first[s])
+        while t >= 0:
+            kp = int(self.tr_pair.data[t])
+            self._enqueue(kp, self._priority(kp))
+            t = int(self.tr_next_into.data[t])
 
     def _refresh_v(self) -> None:
         self.v = self.q.max(axis=1)
@@ -215,11 +225,7 @@ class PrioritizedSweeping(Learner):
                 continue
             self.q[s, a] = self._floor(self._backup(k))
             self.v[s] = self.q[s].max()
-            t = int(self.into_first[s])
-            while t >= 0:
-                kp = int(self.tr_pair.data[t])
-                self._enqueue(kp, self._priority(kp))
-                t = int(self.tr_next_into.data[t])
+            self._enqueue_predecessors(s)
 
     # -- introspection ------------------------------------------------------------------
 

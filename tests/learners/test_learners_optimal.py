@@ -149,3 +149,19 @@ def test_prioritized_sweeping_plans_until_every_residual_is_below_theta():
         residuals = [learner._priority(k) for k in range(learner.pr_state.size)]
         assert max(residuals) <= theta, (step, max(residuals))
         assert learner.n_queued == 0, step
+
+
+def test_prioritized_sweeping_replans_the_predecessors_of_a_state_found_terminal():
+    """A state first seen as an ordinary state and later reported terminal has V = 0 from then
+    on: the pairs whose model leads into it are backed up again (their value was left at
+    what V had been, 0.9 here, though the model says 0)."""
+    learner = make_learner("prioritized", n_states=4, n_actions=1, seed=0, epsilon=0.0,
+                           gamma=GAMMA, planning_steps=100)
+    learner.observe(1, 0, 1.0, 2, True)
+    learner.plan()
+    learner.observe(0, 0, 0.0, 1, False)
+    learner.plan()
+    assert learner.values()[:2, 0].tolist() == [GAMMA, 1.0]
+    learner.observe(3, 0, 0.0, 1, True)  # state 1 is terminal after all
+    learner.plan()
+    assert learner.values()[:, 0].tolist() == [0.0, 0.0, 0.0, 0.0]
