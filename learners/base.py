@@ -69,6 +69,8 @@ __all__ = [
     "COMMON_PARAMS",
     "float_param",
     "int_param",
+    "model_array",
+    "model_int",
 ]
 
 StateDict = dict[str, "np.ndarray | int | float | str"]
@@ -568,13 +570,14 @@ class Learner(abc.ABC):
             }
         except ValueError as exc:
             raise LearnerStateError(f"checkpoint parameters are malformed: {exc}") from None
-        q = _entry(d, "q", lambda v: np.array(v, dtype=np.float64, order="C"), "an array of reals")
+        q = _entry(d, "q", _real_array, "an array of reals")
         terminal = _entry(d, "terminal", _bool_array, "an array of booleans")
         steps = _entry(d, "steps", _int_entry(0, 2**63 - 1), "a number of steps")
         seed = _entry(d, "seed", _int_entry(0, MAX_SEED), "a seed")
         if q.shape != (self.n_states, self.n_actions) or terminal.shape != (self.n_states,):
             raise LearnerStateError(
-                f"checkpoint arrays have shapes q {q.shape}, terminal {terminal.shape}"
+                f"checkpoint entries 'q', 'terminal' have shapes {q.shape}, {terminal.shape}; "
+                f"this learner's are {(self.n_states, self.n_actions)}, {(self.n_states,)}"
             )
         if not np.all(np.isfinite(q)):
             bad = np.argwhere(~np.isfinite(q))[0]
@@ -612,8 +615,11 @@ class Learner(abc.ABC):
         extra = {k[len("model."):]: v for k, v in d.items() if k.startswith("model.")}
         try:
             self._load_extra_state(extra)
-        except (KeyError, ValueError, IndexError, TypeError) as exc:
-            raise LearnerStateError(f"{self.name}: malformed model in checkpoint: {exc!r}") from exc
+        except KeyError as exc:
+            raise LearnerStateError(
+                f"{self.name}: checkpoint lacks the entry 'model.{exc.args[0]}'") from exc
+        except (ValueError, IndexError, TypeError) as exc:
+            raise LearnerStateError(f"{self.name}: malformed model in checkpoint: {exc}") from exc
 
     @abc.abstractmethod
     def _extra_state(self) -> dict[str, np.ndarray | int | float | str]:
@@ -656,6 +662,39 @@ class Learner(abc.ABC):
             f"{type(self).__name__}(name={self.name!r}, n_states={self.n_states}, "
             f"n_actions={self.n_actions}, seed={self.seed}, params={shown})"
         )
+
+
+def _real_array(value: Any) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.dtype.kind not in "iuf":
+        raise TypeError(f"dtype {arr.dtype}, not numbers")
+    return np.array(arr, dtype=np.float64, order="C")
+
+
+def model_array(d: Mapping[str, Any], key: str, kind: str, ndim: int = 1) -> np.ndarray:
+    """The model entry ``d[key]`` (``_load_extra_state``'s dict, keys without ``model.``) as
+    a new C-contiguous array of ``ndim`` dimensions: of integers (``kind="int"``: int64,
+    only from an integer dtype) or of reals (``kind="float"``: float64, from an integer or
+    float dtype). ``KeyError`` if it is missing; ``ValueError`` naming ``'model.<key>'``
+    if it has another dtype or dimension (a fractional float is never truncated to an index)."""
+    arr = np.asarray(d[key])
+    kinds, dtype, what = (("iu", np.int64, "integers") if kind == "int"
+                          else ("iuf", np.float64, "real numbers"))
+    if arr.dtype.kind not in kinds or arr.ndim != ndim:
+        raise ValueError(f"entry 'model.{key}' is {_short(arr)}; expected a {ndim}-D array of "
+                         f"{what}")
+    if arr.dtype.kind == "u" and arr.size and int(arr.max()) > np.iinfo(np.int64).max:
+        raise ValueError(f"entry 'model.{key}' holds integers beyond 64 bits")
+    return np.array(arr, dtype=dtype, order="C")
+
+
+def model_int(d: Mapping[str, Any], key: str) -> int:
+    """The model entry ``d[key]`` as a non-negative integer; ``KeyError`` if it is missing,
+    ``ValueError`` naming ``'model.<key>'`` otherwise."""
+    try:
+        return _int_entry(0, 2**63 - 1)(d[key])
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"entry 'model.{key}' = {_short(d[key])} is not a count ({exc})") from None
 
 
 def _bool_array(value: Any) -> np.ndarray:

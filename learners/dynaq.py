@@ -19,7 +19,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .base import COMMON_PARAMS, Param, int_param
+from .base import COMMON_PARAMS, Param, int_param, model_array
 from .defaults import DEFAULT_PLANNING_STEPS
 from .qlearning import ALPHA_PARAM, QLearning
 
@@ -114,11 +114,13 @@ class DynaQ(QLearning):
 
     def _load_extra_state(self, d: Mapping[str, Any]) -> None:
         n_pairs = self.n_states * self.n_actions
-        model_next = np.array(d["model_next"], dtype=np.int64)
-        model_reward = np.array(d["model_reward"], dtype=np.float64)
-        seen = np.array(d["seen"], dtype=np.int64)
+        model_next = model_array(d, "model_next", "int")
+        model_reward = model_array(d, "model_reward", "float")
+        seen = model_array(d, "seen", "int")
         if model_next.shape != (n_pairs,) or model_reward.shape != (n_pairs,):
-            raise ValueError("model arrays do not have one entry per pair")
+            raise ValueError(
+                f"entries 'model.model_next', 'model.model_reward' have {model_next.size} and "
+                f"{model_reward.size} entries; one per pair is {n_pairs}")
         if seen.size and (seen.min() < 0 or seen.max() >= n_pairs
                           or np.unique(seen).size != seen.size):
             raise ValueError("the list of seen pairs holds pairs out of range or twice")

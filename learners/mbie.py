@@ -32,7 +32,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from . import _kernels
-from .base import COMMON_PARAMS, float_param
+from .base import COMMON_PARAMS, float_param, model_array
 from .stmq import STMQ
 from .stmq_reference import MEMORY_PARAM
 
@@ -87,8 +87,9 @@ class STMQMBIE(STMQ):
         return d
 
     def _load_model_extras(self, d: Mapping[str, Any]) -> None:
-        count = np.asarray(d["count"], dtype=np.int64)
+        count = model_array(d, "count", "int")
         if count.shape != (self.n_h,) or (self.n_h and count.min() < 1):
-            raise ValueError("pair counts do not match the history")
+            raise ValueError(f"entry 'model.count' ({count.size} counts) does not give each of "
+                             f"the {self.n_h} pairs of the history a count of at least 1")
         self.count = np.zeros(self.pairs.shape[0], dtype=np.int64)
         self.count[: self.n_h] = count

@@ -27,7 +27,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .base import COMMON_PARAMS, Learner, float_param, int_param
+from .base import COMMON_PARAMS, Learner, float_param, int_param, model_array, model_int
 from .defaults import DEFAULT_PLANNING_STEPS
 
 
@@ -315,24 +315,31 @@ class PrioritizedSweeping(Learner):
     def _load_extra_state(self, d: Mapping[str, Any]) -> None:
         self._init_model()
         for f in self._TRANSITION_FIELDS + self._PAIR_FIELDS + ("queued",):
-            getattr(self, f).load(d[f])
-        if len({getattr(self, f).size for f in self._TRANSITION_FIELDS}) != 1:
-            raise ValueError("triple arrays differ in length")
-        if len({getattr(self, f).size for f in self._PAIR_FIELDS + ("queued",)}) != 1:
-            raise ValueError("pair arrays differ in length")
-        pair_slot = np.asarray(d["pair_slot"], dtype=_INT)
-        into_first = np.asarray(d["into_first"], dtype=_INT)
-        if pair_slot.shape != self.pair_slot.shape or into_first.shape != self.into_first.shape:
-            raise ValueError("index arrays have the wrong shape")
-        self.pair_slot, self.into_first = pair_slot.copy(), into_first.copy()
-        pri = np.asarray(d["heap_priority"], dtype=np.float64).tolist()
-        seq = np.asarray(d["heap_sequence"], dtype=np.int64).tolist()
-        pair = np.asarray(d["heap_pair"], dtype=np.int64).tolist()
+            grow = getattr(self, f)
+            grow.load(model_array(d, f, "float" if grow.data.dtype.kind == "f" else "int"))
+        for fields in (self._TRANSITION_FIELDS, self._PAIR_FIELDS + ("queued",)):
+            if len({getattr(self, f).size for f in fields}) != 1:
+                sizes = ", ".join(f"'model.{f}' {getattr(self, f).size}" for f in fields)
+                raise ValueError(f"entries of one row each differ in length: {sizes}")
+        pair_slot = model_array(d, "pair_slot", "int")
+        into_first = model_array(d, "into_first", "int")
+        for f, arr, own in (("pair_slot", pair_slot, self.pair_slot),
+                            ("into_first", into_first, self.into_first)):
+            if arr.shape != own.shape:
+                raise ValueError(f"entry 'model.{f}' has shape {arr.shape}; expected {own.shape}")
+            if arr.size and (int(arr.min()) < -1 or int(arr.max()) > np.iinfo(_INT).max):
+                raise ValueError(f"{f} holds entries out of range")
+        self.pair_slot, self.into_first = pair_slot.astype(_INT), into_first.astype(_INT)
+        pri = model_array(d, "heap_priority", "float").tolist()
+        seq = model_array(d, "heap_sequence", "int").tolist()
+        pair = model_array(d, "heap_pair", "int").tolist()
         if not len(pri) == len(seq) == len(pair):
-            raise ValueError("queue arrays differ in length")
+            raise ValueError(f"entries 'model.heap_priority', 'model.heap_sequence', "
+                             f"'model.heap_pair' differ in length ({len(pri)}, {len(seq)}, "
+                             f"{len(pair)})")
         self.heap = list(zip(pri, seq, pair))  # stored in heap order: the invariant holds
-        self.sequence = int(np.asarray(d["sequence"]).item())
+        self.sequence = model_int(d, "sequence")
         self._check_model()
         self.n_queued = int(np.count_nonzero(self.queued.used()))
         self._refresh_v()
-        self.observations = int(np.asarray(d["observations"]).item())
+        self.observations = model_int(d, "observations")

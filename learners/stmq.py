@@ -22,7 +22,7 @@ import numpy as np
 
 from . import _kernels
 from .base import COMMON_PARAMS, Learner
-from .stmq_reference import MEMORY_PARAM
+from .stmq_reference import MEMORY_PARAM, read_fifos
 
 __all__ = ["STMQ"]
 
@@ -182,13 +182,8 @@ class STMQ(Learner):
         }
 
     def _load_extra_state(self, d: Mapping[str, Any]) -> None:
-        h = np.asarray(d["history"], dtype=np.int64).reshape(-1, 2)
-        lengths = np.asarray(d["fifo_length"], dtype=np.int64)
-        nxt = np.asarray(d["fifo_next"], dtype=np.int64)
-        rew = np.asarray(d["fifo_reward"], dtype=np.float64)
+        h, lengths, nxt, rew = read_fifos(d)
         n = h.shape[0]
-        if lengths.shape != (n,) or nxt.shape != rew.shape or nxt.size != int(lengths.sum()):
-            raise ValueError("FIFO arrays are inconsistent")
         if n and (lengths.min() < 1 or lengths.max() > self.memory):
             raise ValueError(f"FIFO lengths must be in [1, {self.memory}]")
         if n and (h.min() < 0 or h[:, 0].max() >= self.n_states or h[:, 1].max() >= self.n_actions):

@@ -28,14 +28,34 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .base import COMMON_PARAMS, Learner, int_param
+from .base import COMMON_PARAMS, Learner, int_param, model_array
 from .defaults import DEFAULT_MEMORY
 
-__all__ = ["STMQReference", "MEMORY_PARAM"]
+__all__ = ["STMQReference", "MEMORY_PARAM", "read_fifos"]
 
 MEMORY_PARAM = int_param(
     "memory", DEFAULT_MEMORY, 1, 1_000_000, doc="M_max: observations kept per pair (FIFO)"
 )
+
+
+def read_fifos(d: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The canonical STM-Q model entries of a checkpoint (the reference's and the fast one's):
+    H as an ``(|H|, 2)`` int64 array, each FIFO's length, and every FIFO's (x', r) one after
+    the other, oldest first. ``KeyError`` for a missing entry, ``ValueError`` naming the
+    entries whose dtype, dimensions or lengths do not fit."""
+    h = model_array(d, "history", "int", ndim=2)
+    lengths = model_array(d, "fifo_length", "int")
+    nxt = model_array(d, "fifo_next", "int")
+    rew = model_array(d, "fifo_reward", "float")
+    if h.shape[1] != 2:
+        raise ValueError(f"entry 'model.history' has shape {h.shape}; expected (n, 2) pairs")
+    if lengths.shape != (h.shape[0],):
+        raise ValueError(f"entry 'model.fifo_length' has {lengths.size} lengths for "
+                         f"{h.shape[0]} pairs in 'model.history'")
+    if nxt.shape != rew.shape or nxt.size != int(lengths.sum()):
+        raise ValueError(f"entries 'model.fifo_next', 'model.fifo_reward' hold {nxt.size} and "
+                         f"{rew.size} outcomes; 'model.fifo_length' sums to {int(lengths.sum())}")
+    return h, lengths, nxt, rew
 
 
 class STMQReference(Learner):
@@ -97,12 +117,7 @@ class STMQReference(Learner):
         return {"history": h, "fifo_length": lengths, "fifo_next": nxt, "fifo_reward": rew}
 
     def _load_extra_state(self, d: Mapping[str, Any]) -> None:
-        h = np.asarray(d["history"], dtype=np.int64).reshape(-1, 2)
-        lengths = np.asarray(d["fifo_length"], dtype=np.int64)
-        nxt = np.asarray(d["fifo_next"], dtype=np.int64)
-        rew = np.asarray(d["fifo_reward"], dtype=np.float64)
-        if lengths.shape != (h.shape[0],) or nxt.shape != rew.shape or nxt.size != lengths.sum():
-            raise ValueError("FIFO arrays are inconsistent")
+        h, lengths, nxt, rew = read_fifos(d)
         if h.size and (h.min() < 0 or h[:, 0].max() >= self.n_states
                        or h[:, 1].max() >= self.n_actions):
             raise ValueError("history holds pairs out of range")

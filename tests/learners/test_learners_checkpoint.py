@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import stat
 import subprocess
 import sys
@@ -365,3 +366,38 @@ def test_saved_file_has_the_mode_a_plain_open_gives(tmp_path):
     finally:
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "ckpt.npz").stat().st_mode) == 0o640
+
+
+def _model_entries(name):
+    learner = build(name)
+    drive(learner, grid(), 0, 0, 120)
+    learner.observe(14, 1, 1.0, 15, True)
+    d = learner.state_dict()
+    return d, sorted(k for k in d if k.startswith("model.") or k == "q")
+
+
+def _wrong_kinds(value):
+    """Variants of a checkpoint entry of another dtype or dimension than the one saved."""
+    arr = np.asarray(value)
+    if arr.ndim == 0:
+        return {"fractional": arr.astype(np.float64) + 0.5, "array": np.stack([arr, arr])}
+    out = {"2-D": np.stack([arr, arr]), "text": arr.astype(str)}
+    if arr.dtype.kind in "iu":
+        out["fractional"] = arr.astype(np.float64) + 0.5
+    else:
+        out["booleans"] = arr != 0
+    return out
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_model_entry_of_the_wrong_dtype_or_dimension_is_refused_naming_it(name):
+    """Integer model arrays given as fractional floats were truncated, text arrays parsed,
+    and a stacked array was refused as 'FIFO arrays are inconsistent' or 'could not
+    broadcast': each is a LearnerStateError naming the entry."""
+    d, keys = _model_entries(name)
+    for key in keys:
+        for what, bad in _wrong_kinds(d[key]).items():
+            damaged = dict(d)
+            damaged[key] = bad
+            with pytest.raises(LearnerStateError, match=re.escape(repr(key))):
+                build(name).load_state_dict(damaged)
