@@ -126,5 +126,8 @@ class DynaQ(QLearning):
             raise ValueError("the list of seen pairs holds pairs out of range or twice")
         if seen.size and (model_next[seen].min() < 0 or model_next[seen].max() >= self.n_states):
             raise ValueError("the model holds next states out of range")
+        if not np.array_equal(np.sort(seen), np.flatnonzero(model_next >= 0)):
+            raise ValueError("entries 'model.seen' and 'model.model_next' disagree: the pairs "
+                             "with a modelled next state are not those listed as seen")
         self.model_next, self.model_reward = model_next, model_reward
         self.seen, self.n_seen = seen, int(seen.size)

@@ -401,3 +401,16 @@ def test_a_model_entry_of_the_wrong_dtype_or_dimension_is_refused_naming_it(name
             damaged[key] = bad
             with pytest.raises(LearnerStateError, match=re.escape(repr(key))):
                 build(name).load_state_dict(damaged)
+
+
+def test_a_dynaq_checkpoint_whose_model_and_seen_list_disagree_is_refused():
+    """Dyna-Q plans only the pairs on its list of seen pairs: a checkpoint with a modelled
+    pair missing from the list was accepted, and that pair was never planned again (its next
+    observation found it modelled and did not list it)."""
+    learner = make_learner("dynaq", n_states=5, n_actions=2, seed=0)
+    learner.observe(0, 0, 0.0, 1, False)
+    learner.observe(1, 0, 1.0, 4, True)
+    d = learner.state_dict()
+    d["model.seen"] = d["model.seen"][:1]
+    with pytest.raises(LearnerStateError, match="'model.seen'"):
+        make_learner("dynaq", n_states=5, n_actions=2, seed=0).load_state_dict(d)
