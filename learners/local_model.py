@@ -295,8 +295,9 @@ class STMQLocal(STMQ):
     # -- introspection -----------------------------------------------------------------
 
     def borrowed_outcomes(self, state: int, action: int) -> list[int]:
-        """The outcomes pair (state, action) borrows now (translated to its pixel)."""
-        p = int(state) * self.n_actions + int(action)
+        """The outcomes pair (state, action) borrows now (translated to its pixel). Raises
+        ``ValueError`` for a state or action out of range."""
+        p = self._check_state(state, "state") * self.n_actions + self._check_action(action)
         r = int(self.rank[p])
         c = int(self.model_n[r])
         return self.model_next[r, c - int(self.n_borrowed[p]) : c].tolist()

@@ -146,8 +146,10 @@ class STMQ(Learner):
         return self.pairs[: self.n_h, : _kernels.ACTION + 1].astype(np.int64)
 
     def fifo(self, state: int, action: int) -> list[tuple[int, float]]:
-        """The FIFO M(state, action), oldest first (empty if the pair was never seen)."""
-        k = int(self.pair_slot[state * self.n_actions + action])
+        """The FIFO M(state, action), oldest first (empty if the pair was never seen).
+        Raises ``ValueError`` for a state or action out of range."""
+        s = self._check_state(state, "state")
+        k = int(self.pair_slot[s * self.n_actions + self._check_action(action)])
         if k < 0:
             return []
         idx = self._ring(k)

@@ -179,3 +179,24 @@ def test_distance_initial_values():
         distance_initial_values(np.array([-1.0]), 6, 0.9, 2.0)
     learner = make_learner("stmq-goal", n_states=5, n_actions=6, seed=0, q0=q0[:, 0])
     np.testing.assert_array_equal(learner.values(), q0)
+
+
+@pytest.mark.parametrize("name", ["stmq", "stmq-local"])
+def test_model_introspection_refuses_a_pair_out_of_range(name):
+    """fifo(state, action) indexes a flat pair table: fifo(0, n_actions + 1) answered with
+    the FIFO of pair (1, 1), and a negative state with one of the last state's."""
+    kw = {}
+    if name == "stmq-local":
+        kw = dict(goal_state=4, state_pixels=np.stack([np.arange(5), np.zeros(5, int)], axis=1))
+    learner = make_learner(name, n_states=5, n_actions=2, seed=0, **kw)
+    learner.observe(1, 1, 0.0, 2, False)
+    learner.observe(4 if name == "stmq" else 3, 1, 0.0, 2, False)
+    assert learner.fifo(1, 1) == [(2, 0.0)]
+    for state, action in ((0, 3), (-1, 1), (5, 0), (0, -1)):
+        with pytest.raises(ValueError, match="out of range"):
+            learner.fifo(state, action)
+        if name == "stmq-local":
+            with pytest.raises(ValueError, match="out of range"):
+                learner.borrowed_outcomes(state, action)
+            with pytest.raises(ValueError, match="out of range"):
+                learner.model(state, action)
