@@ -280,6 +280,18 @@ class PrioritizedSweeping(Learner):
             raise ValueError("queued holds negative or non-finite priorities")
         if any(not e[0] <= 0.0 for e in self.heap):
             raise ValueError("heap_priority holds positive entries (they are stored negated)")
+        heap = self.heap
+        if any(heap[(i - 1) // 2] > heap[i] for i in range(1, len(heap))):
+            raise ValueError("heap_priority, heap_sequence, heap_pair are not in heap order")
+        if heap and max(e[1] for e in heap) >= self.sequence:
+            raise ValueError("sequence is not past every heap_sequence (ties would lose their "
+                             "first-in, first-out order)")
+        # (a pair can hold two live entries: re-queued, after a pop, with the very priority
+        # of an entry left stale before it)
+        live = {e[2] for e in heap if queued[e[2]] == -e[0]}
+        if live != set(np.flatnonzero(queued > 0.0).tolist()):
+            raise ValueError("heap_pair does not hold a live entry for every pair queued marks "
+                             "as queued, and for no other")
         pids = self.pr_state.used().astype(np.int64) * self.n_actions + self.pr_action.used()
         slots = np.flatnonzero(self.pair_slot >= 0)
         if (slots.size != n_pr or not np.array_equal(np.sort(pids), slots)

@@ -414,3 +414,30 @@ def test_a_dynaq_checkpoint_whose_model_and_seen_list_disagree_is_refused():
     d["model.seen"] = d["model.seen"][:1]
     with pytest.raises(LearnerStateError, match="'model.seen'"):
         make_learner("dynaq", n_states=5, n_actions=2, seed=0).load_state_dict(d)
+
+
+@pytest.mark.parametrize("damage", ["queued pair without an entry", "not a heap",
+                                    "sequence behind the queue"])
+def test_a_prioritized_checkpoint_with_a_damaged_queue_is_refused(damage):
+    """The queue's entries must be a heap, numbered below the next sequence number, and give
+    every pair marked queued a live entry: a pair marked queued without one was never
+    planned again (nor queued, its mark outbidding any new priority)."""
+    learner = build("prioritized")
+    drive(learner, grid(), 0, 0, 60)
+    for s in (12, 13, 14):
+        learner.observe(s, 1, 1.0, 15, True)  # queues pairs: the heap holds several entries
+    d = learner.state_dict()
+    assert d["model.heap_pair"].size >= 2
+    if damage == "queued pair without an entry":
+        key = "model.heap_pair"
+        for k in ("model.heap_priority", "model.heap_sequence", "model.heap_pair"):
+            d[k] = d[k][1:]
+    elif damage == "not a heap":
+        key = "model.heap_priority"
+        for k in ("model.heap_priority", "model.heap_sequence", "model.heap_pair"):
+            d[k] = d[k][::-1].copy()
+    else:
+        key = "model.sequence"
+        d[key] = int(d["model.heap_sequence"].max())
+    with pytest.raises(LearnerStateError, match=re.escape(key[len("model."):])):
+        build("prioritized").load_state_dict(d)
