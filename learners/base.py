@@ -367,12 +367,7 @@ class Learner(abc.ABC):
                 value=q0,
                 allowed=allowed,
             )
-        cls._check_param_combination(out)
         return out
-
-    @classmethod
-    def _check_param_combination(cls, params: dict[str, Any]) -> None:
-        """Hook for constraints that involve several parameters."""
 
     def _apply_params(self) -> None:
         p = self.params

@@ -35,7 +35,6 @@ from typing import Any
 import numpy as np
 
 from .base import COMMON_PARAMS
-from .errors import LearnerConfigError
 from .stmq import STMQ
 from .stmq_reference import MEMORY_PARAM
 
@@ -102,15 +101,4 @@ class STMQGoal(STMQ):
     PARAMS = tuple(
         replace(p, default=None, check=_q0_required, allowed=_Q0_ALLOWED) if p.name == "q0" else p
         for p in COMMON_PARAMS
-    ) + (MEMORY_PARAM,)
-
-    @classmethod
-    def _check_param_combination(cls, params: dict[str, Any]) -> None:
-        if not isinstance(params.get("q0"), np.ndarray):  # pragma: no cover - checked above
-            raise LearnerConfigError(
-                f"learner {cls.name!r}: parameter 'q0' is required; allowed: {_Q0_ALLOWED}",
-                learner=cls.name,
-                parameter="q0",
-                value=params.get("q0"),
-                allowed=_Q0_ALLOWED,
-            )
+    ) + (MEMORY_PARAM,)  # q0 is required: its default, None, fails _q0_required
