@@ -12,11 +12,11 @@ prints it as the last line of ``microbench bench --what learners --json``)::
     step_ms                    {learner: mean ms of observe + plan per real step}
     act_ms                     {learner: mean ms of act}
     step_workload              what the per-step workload is (states, actions, preload)
+    memory                     model bytes against stored observations (stmq, prioritized)
 
 The per-step workload: a stream of random (state, action) pairs of a 55 x 55 push grid, with
 their outcomes; each learner is fed the first ``preloaded_transitions``, plans a number of
 times so that values spread from the goal, then is timed on the next ``timed_steps``.
-    memory                     model bytes against stored observations (stmq, prioritized)
 
 The workloads come from ``learners.synthetic.PushGrid`` (about 3000 states, 6 actions).
 """

@@ -20,7 +20,9 @@ borrowed), Q(y, v) to the mean over its outcomes of r + gamma max_w Q(y', w); th
 nearest the goal pixel are swept first, so values spread outwards from the goal within one
 sweep. Pairs with no observation of their action within ``radius_px`` keep Q0: a state far
 from anything observed has no policy yet, while one next to observed states has one before it
-is ever visited. Once a pair holds ``borrow`` outcomes of its own it is plain STM-Q.
+is ever visited. Once a pair holds ``borrow`` outcomes of its own its backup is STM-Q's, the
+mean over its own FIFO (in another sweep order, and summed in another order, so its values
+are not bit for bit those of ``learners.stmq``).
 
 Contract
 --------
