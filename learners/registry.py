@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from .base import Learner, _entry, _int_entry, _scalar, _str_entry, read_state_dict
+from .base import Learner, _entry, _int_entry, _param_value, _str_entry, read_state_dict
 from .defaults import MAX_SEED
 from .dynaq import DynaQ
 from .errors import LearnerConfigError, LearnerStateError
@@ -75,7 +75,7 @@ def load_learner(path: str | os.PathLike[str]) -> Learner:
         raise LearnerStateError(f"{where} is of unknown learner {name!r}")
     params = {k[len("param."):]: v for k, v in d.items() if k.startswith("param.")}
     try:
-        params = {k: (v if getattr(v, "ndim", 0) > 0 else _scalar(v)) for k, v in params.items()}
+        params = {k: _param_value(v) for k, v in params.items()}
         learner = LEARNERS[name](n_states=n_states, n_actions=n_actions, seed=seed, **params)
     except (LearnerConfigError, ValueError) as exc:
         raise LearnerStateError(f"{where}: its parameters are invalid: {exc}") from exc
