@@ -7,8 +7,9 @@ Contents, in bench mm (x right, y down, origin at the barrier centre):
   collide with it);
 - three pushers: each a carriage moving along its axis and carrying a fibre tip, a small
   kinematic disc. The fibre is compliant along its axis: when the tip presses the part with
-  more than the fibre's bending force (the part is blocked by the barrier), the tip stops
-  and the fibre bends while the carriage goes on; the bend relaxes as the carriage retracts.
+  more than the fibre's bending force (the part is blocked by the barrier; the part's inertia
+  is left out, see `_fibre_bends`), the tip stops and the fibre bends while the carriage goes
+  on; the bend relaxes as the carriage retracts.
 
 Time is virtual. Each carriage follows a `Motion` (stage position over time); `advance_to`
 moves the clock, and steps the physics only while a tip is near the part or the part is
@@ -324,8 +325,9 @@ class SimWorld:
                 self.space.reindex_shapes_for_body(self.part)
 
     # --- time -------------------------------------------------------------------------
-    def _part_at_rest(self) -> bool:
-        v = self.part.velocity
+    def _part_at_rest(self, velocity: pymunk.Vec2d | None = None) -> bool:
+        """Whether the part is at rest; `velocity`, if given, is its velocity read just now."""
+        v = self.part.velocity if velocity is None else velocity
         return (abs(v.x) < _REST_SPEED_MM_S and abs(v.y) < _REST_SPEED_MM_S
                 and abs(self.part.angular_velocity) < _REST_SPIN_RAD_S)
 
@@ -395,7 +397,9 @@ class SimWorld:
         motions = self.motions
         while self.time_ns < t_ns:
             now = self.time_ns
-            if self._part_at_rest() and self._tips_relaxed() and not any(self._adhesion):
+            part_velocity = self.part.velocity  # read once, for the test and for `_step`
+            if (self._part_at_rest(part_velocity) and self._tips_relaxed()
+                    and not any(self._adhesion)):
                 jump_to = t_ns
                 for i, motion in enumerate(motions):
                     if motion.end_ns > now:
@@ -406,10 +410,11 @@ class SimWorld:
                     self.time_ns = jump_to
                     self._place_tips(jump_to)
                     continue
-            self._step(t_ns)
+            self._step(t_ns, part_velocity)
 
-    def _step(self, limit_ns: int) -> None:
-        """One physics step of equal length within the current motion segment.
+    def _step(self, limit_ns: int, part_velocity: pymunk.Vec2d) -> None:
+        """One physics step of equal length within the current motion segment; `part_velocity`
+        is the part's velocity before it (for `_fibre_bends`).
 
         Steps are sized so the fastest moving tip travels `physics_step_mm`, rounded so
         that the segment (up to the next motion end or `limit_ns`) divides evenly: no
@@ -447,7 +452,7 @@ class SimWorld:
         self.time_ns = t1
         for i, s1 in zip(active, planned):
             s0 = self.tip_stage_mm[i]
-            if s1 > s0 and self._pressing_force(i, dt) > self._bend_force:
+            if s1 > s0 and self._fibre_bends(i, dt, part_velocity):
                 s1 = s0  # the part is blocked: the fibre bends and the tip stays
             self.tip_stage_mm[i] = s1
             tip = self.tips[i]
@@ -468,14 +473,35 @@ class SimWorld:
             self.part.position = (x * limit / r, y * limit / r)
             self.space.reindex_shapes_for_body(self.part)
 
-    def _pressing_force(self, pusher: int, dt: float) -> float:
-        """Magnitude of the contact force the tip of `pusher` exerted in the last step.
+    def _fibre_bends(self, pusher: int, dt: float, part_velocity: pymunk.Vec2d) -> bool:
+        """Whether the tip of `pusher` pressed the part with more than the fibre's bending force
+        in the last step, the part's inertia left out; `part_velocity` is the part's velocity
+        before the step.
+
+        The part's momentum changed by the tip's impulse plus what everything else put against
+        it (table friction, barrier, other tips): the tip's impulse less that change is the
+        resistance the tip pressed against. In a quasi-static world the two would be equal;
+        they differ by the part's momentum change, and the fibre bends only when both exceed
+        the bending force: the smaller of the two leaves the inertia out, whether the tip
+        speeds the part up or the barrier stops it. The tip's impulse alone made a free part
+        bend the fibre at fast pushes: a part at rest that the tip sets moving at its speed
+        takes m v within one step, over a short step a force of m v^2 / physics_step_mm, 2-47
+        times the bending force from 15-20 mm/s on, and a free 1 mm push came up short (0.77 mm
+        at 20 mm/s, 0.87 at 50, 0.94 at 100). A free part's resistance is its table friction,
+        1 / fibre_force_ratio (at most 1 / 1.05) of the bending force at any push velocity; a
+        part that the barrier stops is judged by the tip's own impulse, as before. The fibre
+        bends only where it bent before, and in the default world (0.5 mm/s), where the tip's
+        impulse never reached the bending force, nothing changed.
 
         pymunk runs the callback from C, where what it raises is dropped: the callers'
         `_safe_to_interrupt` raises it after."""
         impulses = []
         self.tips[pusher].each_arbiter(lambda arbiter: impulses.append(arbiter.total_impulse))
-        return sum((imp.length for imp in impulses), 0.0) / dt
+        if sum(map(abs, impulses), 0.0) / dt <= self._bend_force:  # abs: the length
+            return False  # the common case, decided without the part's momentum
+        on_part = -sum(impulses, pymunk.Vec2d(0.0, 0.0))  # total_impulse is the tip's
+        resistance = on_part - (self.part.velocity - part_velocity) * PART_MASS
+        return resistance.length / dt > self._bend_force
 
     def _settle(self) -> None:
         """With every carriage still, let the contacts finish and bring the part to rest.

@@ -327,3 +327,86 @@ def test_a_short_push_moves_the_part_its_length_at_any_push_velocity(velocity):
         x, y = bench.world.part_position_mm
         moved.append((x - start[0]) * ux + (y - start[1]) * uy)
     assert max(moved) < 1.2 * bench.push_config.short_push_mm, (velocity, max(moved))
+
+
+def _push_past_contact(bench, pusher: int, start, past_mm: float, velocity: float) -> None:
+    """Put the part at `start`, bring the carriage of `pusher` to 0.1 mm before contact, then
+    push `past_mm` past contact at `velocity`; the carriage stops there (no retract)."""
+    bench.reset_part(*start)
+    contact = bench.geometry.contact_stage_mm(pusher, *start)
+    stage = bench.stages[pusher]
+    stage.move_to(contact - 0.1, 5.0)
+    stage.wait()
+    stage.move_to(contact + past_mm, velocity)
+    stage.wait()
+
+
+@pytest.mark.parametrize("velocity", [0.5, 15.0, 20.0, 50.0, 100.0])
+def test_a_free_long_push_moves_the_part_its_length_at_any_push_velocity(velocity):
+    """A part clear of the barrier pushed 1 mm moves 1 mm, whatever the push velocity. The
+    fibre's bend used to be decided by the tip's impulse alone, which holds the impulse m v
+    that sets the part at rest moving at the tip's speed: over one short step that read as 2
+    to 47 times the bending force from 15-20 mm/s on, the fibre bent in free pushes and the
+    part came up short: 0.91 mm on average at 15 mm/s, 0.77 at 20 (0.69 at worst), 0.87 at 50,
+    0.94 at 100 (here, without adhesion, 1.000 at 0.5 mm/s)."""
+    from drivers.sim.config import SimConfig
+
+    bench = open_bench("sim", BenchSettings(push=PushConfig(push_velocity_mm_s=velocity),
+                                            sim=SimConfig(adhesion_probability=0.0)), seed=1)
+    rng = np.random.default_rng(3)
+    moved = []
+    for _ in range(30):
+        pusher = int(rng.integers(3))
+        start = _on_axis_point(bench, pusher, float(rng.uniform(0.05, 0.4)))  # ends clear of it
+        bench.reset_part(*start)
+        report, _ = bench.push(Action(pusher, True))
+        assert report.contact
+        ux, uy = bench.geometry.pushers[pusher].direction
+        x, y = bench.world.part_position_mm
+        moved.append((x - start[0]) * ux + (y - start[1]) * uy)
+    assert min(moved) > 0.99 and max(moved) < 1.01, (velocity, min(moved), max(moved))
+
+
+@pytest.mark.parametrize("velocity", [0.5, 20.0, 100.0])
+def test_a_free_push_ends_with_the_tip_against_the_part_at_any_push_velocity(velocity):
+    """The tip goes where the carriage goes and ends against the part, where a retract can
+    take the part along by adhesion (which needs contact). From 15-20 mm/s on the fibre used to
+    bend in free pushes (see above), and the tip ended a step (0.05 mm) or more behind the
+    carriage, clear of the part: with adhesion certain, 14 of 40 short pushes and 0-6 of 40 long
+    ones stuck at 20-100 mm/s, against 40 of 40 at 0.5 mm/s (and now at any velocity)."""
+    bench = _bench(push_velocity_mm_s=velocity)
+    world = bench.world
+    for pusher in range(3):
+        _push_past_contact(bench, pusher, _on_axis_point(bench, pusher, 0.2), 1.0, velocity)
+        assert world.tip_stage_mm[pusher] == pytest.approx(world.carriage_mm(pusher), abs=1e-9)
+        assert world._in_contact(pusher)
+        bench.stages[pusher].move_to(bench.push_config.home_mm, 5.0)
+        bench.stages[pusher].wait()
+
+
+#: Pusher 0's axis through the barrier's centre and the middle of one of its 64 faces.
+_HEAD_ON = dict(pusher_offset_mm=0.0, pusher_angles_deg=(92.8125, 212.8125, 332.8125))
+
+
+@pytest.mark.parametrize("ratio", [3.0, 1.05])
+@pytest.mark.parametrize("velocity", [2.0, 5.0, 20.0, 100.0])
+def test_a_part_pushed_head_on_into_the_barrier_bends_the_fibre(velocity, ratio):
+    """The part against a face of the barrier, pushed along the face's normal, is blocked: the
+    fibre bends, the tip stays while the carriage goes on (by 0.1-0.55 mm in a push 1 mm past
+    contact). Leaving the part's inertia out of the bend test kept this as it was (before it,
+    the same bends, 0.05 mm more at 5 mm/s and up). At 0.5 mm/s, the default, this push bends
+    nothing, before and since, at either ratio: the contact force grows with the push velocity
+    (0.07 of the bending force here at 0.5 mm/s, 0.21 with `fibre_force_ratio` 1.05) and the
+    part is squeezed out sideways along the barrier first."""
+    from drivers.geometry import GeometryConfig
+    from drivers.sim.config import SimConfig
+
+    settings = BenchSettings(geometry=GeometryConfig(**_HEAD_ON),
+                             sim=SimConfig(fibre_force_ratio=ratio))
+    for seed in range(4):
+        bench = open_bench("sim", settings, seed=seed)
+        world = bench.world
+        start = _on_axis_point(bench, 0, 1.0)  # against the barrier, across from pusher 0
+        _push_past_contact(bench, 0, start, 1.0, velocity)
+        bend_mm = world.carriage_mm(0) - world.tip_stage_mm[0]
+        assert bend_mm >= 0.1 - 1e-9, (velocity, ratio, seed, bend_mm)
