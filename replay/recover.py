@@ -3,7 +3,9 @@
 Contract
 --------
 - `src` is one segment file of ours (else RecordingError, as open_recording). It is read with
-  the streaming scan up to its end, its cut (a crash), or its first corrupted record.
+  the streaming scan up to its end, its cut (a crash), or its first corrupted record: a
+  malformed record, or a message of ours that does not decode (every one is decoded, so that
+  `dst` reads); nothing from there on is kept.
 - `dst` receives a valid, indexed MCAP file (summary, chunk/message/attachment/metadata
   indexes, footer) that any MCAP reader opens: the same metadata records (so segment
   and resume information are kept), schemas and channels, every attachment read, and every
@@ -91,12 +93,14 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
         raise RecordingError("no such file", path=src)
     _read_head(src)  # identity and schema version, RecordingError if not ours
 
-    # Pass 1: which steps are complete.
-    steps = []  # (ordinal, (episode, step), next_frame_sequence, frame_sequence)
+    # Pass 1: which steps are complete, and where the file stops being readable: its end, or
+    # the first message of ours that does not decode (pass 2 copies nothing from there on).
+    steps = []  # (ordinal, (episode, step), next_frame_sequence)
     push_keys: set[tuple[int, int]] = set()
     stepless_pushes: set[int] = set()  # ordinals of reset and lost pushes
     frame_seqs: set[int] = set()
     ended = ("complete", None, "")
+    stop = None  # the ordinal of the message that does not decode
     try:
         for item in _messages(src):
             if item[0] == "end":
@@ -107,14 +111,16 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
             _, ordinal, topic, cls, event = item
             if cls is None:
                 continue
+            try:
+                rec = decode_message(src, event[1], topic, cls, event[6], event[5],
+                                     hint="nothing from this message on is kept")
+            except RecordingError as exc:
+                ended = ("corrupt", event[1], str(exc))
+                stop = ordinal
+                break
             if topic == S.TOPIC_FRAME:
                 frame_seqs.add(event[5])
             elif topic in (S.TOPIC_PUSH, S.TOPIC_STEP):
-                try:
-                    rec = decode_message(src, event[1], topic, cls, event[6], event[5])
-                except RecordingError as exc:
-                    ended = ("corrupt", event[1], str(exc))
-                    break
                 if topic == S.TOPIC_PUSH:
                     push_keys.add((rec.episode, rec.step))
                     if rec.step < 0 or rec.lost:
@@ -174,6 +180,8 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
                         )
                     continue
                 _, ordinal, topic, cls, event = item
+                if stop is not None and ordinal >= stop:
+                    break  # the message that does not decode: pass 1 read no further
                 if ordinal > last_complete and topic in (S.TOPIC_FRAME, S.TOPIC_PUSH, S.TOPIC_STEP):
                     keep = False  # the step in flight
                 elif cls is None:

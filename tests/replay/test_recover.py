@@ -101,3 +101,64 @@ def test_recovered_file_reads_without_warning(tmp_path, session):
     with warnings.catch_warnings():
         warnings.simplefilter("error", TruncatedRecordingWarning)
         assert len(list(open_recording(tmp_path / "fixed.mcap").steps())) == 4
+
+
+def _garble_message(path, topic, nth):
+    """Overwrite the protobuf bytes of the `nth` message on `topic` with 0xFF (not a protobuf),
+    in place, and recompute its chunk's CRC: every MCAP record stays valid (as after a writer
+    bug, or in a chunk written without CRC), only the message does not decode. Returns the
+    chunk's offset. The file's chunks must be uncompressed."""
+    import struct
+    import zlib
+
+    with open(path, "rb") as f:
+        channel = next(c.id for c in make_reader(f).get_summary().channels.values()
+                       if c.topic == topic)
+    data = bytearray(path.read_bytes())
+    pos, seen = 8, 0
+    while pos + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == 0x06:  # Chunk: start, end, size, crc, compression "" , records length
+            assert struct.unpack_from("<I", data, pos + 9 + 28)[0] == 0, "compressed chunk"
+            records = pos + 9 + 28 + 4 + 8
+            usize = struct.unpack_from("<Q", data, pos + 9 + 16)[0]
+            r = records
+            while r < records + usize:
+                op, n = struct.unpack_from("<BQ", data, r)
+                if op == 0x05 and struct.unpack_from("<H", data, r + 9)[0] == channel:
+                    if seen == nth:
+                        data[r + 9 + 22 : r + 9 + n] = b"\xff" * (n - 22)
+                        crc = zlib.crc32(bytes(data[records : records + usize]))
+                        struct.pack_into("<I", data, pos + 9 + 24, crc)
+                        path.write_bytes(bytes(data))
+                        return pos
+                    seen += 1
+                r += 9 + n
+        pos += 9 + length
+    raise LookupError(f"no message {nth} on {topic}")
+
+
+@pytest.mark.parametrize("topic, nth", [(S.TOPIC_STEP, 4), (S.TOPIC_FRAME, 6),
+                                         (S.TOPIC_EPISODE, 0), (S.TOPIC_SNAPSHOT, 0)])
+def test_recover_stops_at_a_message_that_does_not_decode(tmp_path, topic, nth):
+    # A message that does not decode in chunks that do is damage like any other: recover
+    # keeps what precedes it and nothing after it (as the CLI says: the bytes from there on
+    # are not read), and its output reads, where it used to copy the bad message (the output
+    # then failed as its source did, advising recover again) or everything after it (episode
+    # ends and snapshots of steps it had dropped).
+    s = write_session(tmp_path / "run.mcap", episodes=(3, 4, 3))
+    src = s.path
+    damaged_chunk = _garble_message(src, topic, nth)
+    with pytest.raises(RecordingError, match="does not decode"):
+        list(open_recording(src))
+    report = recover(src, tmp_path / "fixed.mcap")
+    assert report.ended == "corrupt" and report.offset == damaged_chunk
+    assert "microbench recover" not in report.reason
+    fixed = list(open_recording(tmp_path / "fixed.mcap", allow_truncated=False))
+    # the same records as the source up to the damage, less the step in flight there
+    good = [r for r in s.records[: len(fixed)]]
+    assert_same_records(fixed, good)
+    steps = [r for r in fixed if type(r).__name__ == "StepRecord"]
+    ends = [r for r in fixed if type(r).__name__ == "EpisodeRecord"]
+    assert all(any(st.episode == e.index for st in steps) for e in ends)
+    assert report.steps_kept == len(steps)
