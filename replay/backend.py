@@ -35,9 +35,8 @@ from urllib.parse import parse_qsl, quote, unquote
 
 from drivers.backends import register_backend
 
-from .errors import RecordingError
 from .errors import ReplaySpecError as BackendError  # also a ValueError: the CLI reports it
-from .reader import Recording, _read_head, find_segments, open_recording
+from .reader import Recording, _read_head, check_recording_path, find_segments, open_recording
 from .settings import bench_settings_from_toml
 
 MODES = ("counterfactual", "strict")
@@ -108,8 +107,7 @@ def open_sessions(paths) -> list[Recording]:
     order: list[str] = []
     for raw in paths:
         path = Path(raw)
-        if not path.is_file():
-            raise RecordingError("no such file; check the path", path=path)
+        check_recording_path(path)
         files = find_segments(path) if not re.search(r"\.seg\d+\.mcap$", path.name) else [path]
         sid = _read_head(path).session["session_id"]
         if sid not in groups:

@@ -113,6 +113,15 @@ def glob_escape(text: str) -> str:
     return re.sub(r"([*?\[])", r"[\1]", text)
 
 
+def check_recording_path(path: Path) -> None:
+    """RecordingError unless `path` is a file (a missing file, a folder)."""
+    if path.is_dir():
+        raise RecordingError("a folder, not a recording file: give one of its .mcap files",
+                             path=path)
+    if not path.is_file():
+        raise RecordingError("no such file; check the path", path=path)
+
+
 def _read_head(path: Path) -> Segment:
     """Header and metadata of a file (read until the first chunk or message)."""
     metadata: dict[str, dict[str, str]] = {}
@@ -235,8 +244,7 @@ def open_recording(
     if not paths:
         raise ValueError("open_recording needs at least one path")
     for p in paths:
-        if not p.is_file():
-            raise RecordingError("no such file", path=p)
+        check_recording_path(p)
     segments = [_read_head(p) for p in paths]
     chain, superseded = _chain(segments)
     rec = Recording(chain, superseded, allow_truncated=allow_truncated)

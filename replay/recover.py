@@ -34,7 +34,7 @@ from mcap.writer import CompressionType, Writer
 from . import _scan
 from . import schema as S
 from .errors import RecordingError
-from .reader import _read_head, check_channel, decode_message
+from .reader import _read_head, check_channel, check_recording_path, decode_message
 
 
 @dataclass
@@ -89,8 +89,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
         raise ValueError(f"recover needs another destination than its source {src}")
     if dst.exists() and not overwrite:
         raise FileExistsError(f"{dst} exists; pass overwrite=True to replace it")
-    if not src.is_file():
-        raise RecordingError("no such file", path=src)
+    check_recording_path(src)
     _read_head(src)  # identity and schema version, RecordingError if not ours
 
     # Pass 1: which steps are complete, and where the file stops being readable: its end, or

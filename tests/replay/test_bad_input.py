@@ -211,3 +211,16 @@ def test_fuzz_flipped_and_cut_bytes_give_a_read_or_a_recording_error(tmp_path):
 def test_fuzz_many(tmp_path):
     outcomes = fuzz(tmp_path, fuzz_sources(tmp_path), n=3000, seed=7)
     assert outcomes["read"] > 0 and outcomes["error"] > 0
+
+
+def test_a_missing_file_or_a_folder_is_named_with_what_to_do(tmp_path):
+    # 'no such file' alone said nothing to do, and was wrong for a folder (say, the folder
+    # of the recordings given instead of one of them).
+    folder = tmp_path / "recordings"
+    folder.mkdir()
+    for call in (open_recording, describe, lambda p: recover(p, tmp_path / "fixed.mcap")):
+        with pytest.raises(RecordingError, match=r"nope.mcap: no such file; check the path"):
+            call(tmp_path / "nope.mcap")
+        with pytest.raises(RecordingError, match=r"recordings: a folder, not a recording file: "
+                                                 r"give one of its \.mcap files"):
+            call(folder)
