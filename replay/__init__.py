@@ -10,7 +10,8 @@ UnrecordedTransition).
 Replay: script (a recording as resets, steps and episode ends), settings (the recorded
 bench settings), strict (StrictReplayBench), model (EmpiricalModel),
 counterfactual (CounterfactualBench), backend (the `replay:PATH` backend, registered with
-drivers.backends when this package is imported), replay_benchmark (strict replay throughput).
+drivers.backends when this package is imported). Strict replay's throughput is measured by
+`microbench.replay_cmd.run_replay_benchmark`.
 """
 
 from .describe import describe

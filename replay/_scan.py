@@ -5,8 +5,8 @@ instead of failing, so a record cut by a crash can come back with partial conten
 corrupted length can make it allocate or decompress arbitrary amounts. This scanner frames
 every record by its declared length against the bytes actually present, checks chunk CRCs and
 sizes before trusting them, and parses the record bodies with `mcap.records` (or by hand for
-the hot Chunk / Message path). It never raises: it yields events and ends with one terminal
-event saying how the file ended.
+the hot Chunk / Message path). It raises nothing but OSError (from reading the file): it
+yields events and ends with one terminal event saying how the file ended.
 
 Events (tuples, first item the kind):
     ("header", offset, Header)

@@ -19,7 +19,8 @@ def describe(paths: str | Path | Sequence[str | Path]) -> dict:
     counted), episodes, steps, frames, pushes, snapshots, topics
     ({topic: message count}), attachments ([{name, media_type, bytes}]), truncated ([{path,
     offset, reason}] for files cut by a crash). Raises RecordingError as open_recording does.
-    Reads every file once without decoding frames.
+    Decodes no message; reads every file once (a cut one twice: without a summary, its
+    attachments are found by a second scan).
     """
     rec = open_recording(paths)
     counts, first, last, duration_s = rec.count_by_segment()

@@ -8,8 +8,9 @@ Contract
   one cuts that one at the checkpoint's message counts (what it wrote after the checkpoint is
   dropped) and supersedes any segment in between (a resume that crashed before its own first
   checkpoint); `find_segments(first)` lists the segment files beside the first one.
-- Files are read with a streaming scan (replay/_scan.py), without the summary, so a file cut
-  by a crash reads up to its last complete message. With `allow_truncated=True` (default)
+- Messages are read with a streaming scan (replay/_scan.py), without the summary, so a file
+  cut by a crash reads up to its last complete message (attachments of a complete file are
+  found through its summary's attachment index, of a cut one by the scan). With `allow_truncated=True` (default)
   such a file is read quietly up to the cut (a `TruncatedRecordingWarning` names it, and
   `Recording.truncations` lists it); with False, `open_recording` raises `RecordingError`.
 - Corrupted data (bad CRC, malformed record), a foreign file (not MCAP, not microbench, or
@@ -123,7 +124,8 @@ def check_recording_path(path: Path) -> None:
 
 
 def _read_head(path: Path) -> Segment:
-    """Header and metadata of a file (read until the first chunk or message)."""
+    """Header and metadata of a file, read up to the first record that is none of header,
+    metadata and attachment (the writer puts its metadata first)."""
     metadata: dict[str, dict[str, str]] = {}
     terminal = None
     try:

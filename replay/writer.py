@@ -5,8 +5,8 @@ Contract
 - One file per segment. Segment 0 is the session's first file (`run.mcap`); a session resumed
   from a checkpoint continues in segment 1, 2, ... beside it (`segment_path(first, k)` gives
   `run.seg1.mcap`, ...), with `resume_from=` the `RecorderPosition` saved in the checkpoint.
-- Metadata (`microbench.session`, `microbench.config`, `microbench.versions`, and any extra
-  records given) is written first, before any message.
+- Metadata (`microbench.session`, `microbench.config`, `microbench.geometry` when given,
+  `microbench.versions`, and any extra records given) is written first, before any message.
 - Log times are the bench's clock in ns, passed in by the caller; they must not decrease
   within a file (ValueError, nothing written), so that file order is log-time order. Write
   what happened in the order it happened: the push, the frame taken after it, then the step.
@@ -218,8 +218,10 @@ class SessionRecorder:
     `package_versions()`); `metadata` extra MCAP metadata records {name: {key: value}}
     (names must not start with "microbench."); `resume_from` the position of the earlier
     segment that this one continues; `frame_format` "raw" (foxglove.RawImage) or "png"
-    (foxglove.CompressedImage, lossless); `compression` of chunks, "zstd", "lz4" or "none";
-    `overwrite=False` refuses to replace an existing file (FileExistsError).
+    (foxglove.CompressedImage, lossless); `session_rules` the session loop's rules (None: the
+    current `schema.SESSION_RULES`); `compression` of chunks, "zstd", "lz4" or "none";
+    `steps_per_chunk` and `fsync` as in the module docstring; `overwrite=False` refuses to
+    replace an existing file (FileExistsError).
     """
 
     def __init__(
@@ -716,7 +718,8 @@ class SessionRecorder:
         """Attach a file (e.g. "checkpoint.npz", "application/x-npz"; "calibration.toml").
 
         Logged at `log_time_ns` (default: the last log time written). Flushes first, so the
-        steps before it are on disk whatever happens to the attachment.
+        steps before it are in the OS (on the disk with `fsync=True`) whatever happens to the
+        attachment.
         """
         if self._closed:
             raise ValueError(f"{self.path}: the recorder is closed; cannot attach {name!r}")
