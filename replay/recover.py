@@ -12,11 +12,14 @@ Contract
   message except those of incomplete steps. A step is complete when its step record, its push
   (same episode and step) and its frame (sequence = next_frame_sequence) are all present.
   Pushes that belong to no step are kept with their frames when they precede the last complete
-  step: reset pushes (negative step) and lost pushes (`Push.lost`), so that a recovered
-  recording of a bench reset by pushes still replays strictly.
+  step or episode end: reset pushes (negative step) and lost pushes (`Push.lost`), so that a
+  recovered recording of a bench reset by pushes still replays strictly, and an episode that
+  ended after its last step (a lost push, or a second look, that found the part on the goal)
+  keeps what ended it, as the checkpoint at its end counted.
   Dropped: incomplete step records, step pushes of no complete step, and pushes and frames
-  logged after the last complete step (the step in flight). Episode and snapshot records are kept. The same
-  rule applies to a file that was closed properly (e.g. on Ctrl-C in the middle of a step).
+  logged after the last complete step and the last episode end (the step in flight).
+  Episode and snapshot records are kept. The same rule applies to a file that was closed
+  properly (e.g. on Ctrl-C in the middle of a step).
 - Log times, publish times and sequences are copied unchanged. `dst` is written to a
   temporary file beside it and renamed, so it never holds half a file; `dst` may not be `src`.
   Existing `dst` is replaced only with `overwrite=True` (FileExistsError otherwise).
@@ -100,6 +103,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
     frame_seqs: set[int] = set()
     ended = ("complete", None, "")
     stop = None  # the ordinal of the message that does not decode
+    last_episode_end = -1  # the ordinal of the last episode end or snapshot
     try:
         for item in _messages(src):
             if item[0] == "end":
@@ -119,6 +123,8 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
                 break
             if topic == S.TOPIC_FRAME:
                 frame_seqs.add(event[5])
+            elif topic in (S.TOPIC_EPISODE, S.TOPIC_SNAPSHOT):
+                last_episode_end = ordinal
             elif topic in (S.TOPIC_PUSH, S.TOPIC_STEP):
                 if topic == S.TOPIC_PUSH:
                     push_keys.add((rec.episode, rec.step))
@@ -135,7 +141,8 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
     }
     complete_keys = {key for ordinal, key, _ in steps if ordinal in complete}
     referenced_frames = {nxt for ordinal, _, nxt in steps if ordinal in complete}
-    last_complete = max(complete) if complete else -1
+    # What follows both the last complete step and the last episode end is the step in flight.
+    settled = max(max(complete) if complete else -1, last_episode_end)
 
     # Pass 2: copy what is kept.
     kept = {t: 0 for t in S.TOPICS}
@@ -181,7 +188,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
                 _, ordinal, topic, cls, event = item
                 if stop is not None and ordinal >= stop:
                     break  # the message that does not decode: pass 1 read no further
-                if ordinal > last_complete and topic in (S.TOPIC_FRAME, S.TOPIC_PUSH, S.TOPIC_STEP):
+                if ordinal > settled and topic in (S.TOPIC_FRAME, S.TOPIC_PUSH, S.TOPIC_STEP):
                     keep = False  # the step in flight
                 elif cls is None:
                     keep = False
@@ -190,7 +197,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
                 elif topic == S.TOPIC_PUSH:
                     keep = ordinal in stepless_pushes or _push_key(src, event, cls) in complete_keys
                 elif topic == S.TOPIC_FRAME:
-                    keep = ordinal < last_complete or event[5] in referenced_frames
+                    keep = ordinal < settled or event[5] in referenced_frames
                 else:
                     keep = True
                 if cls is not None:
