@@ -10,9 +10,12 @@ Contract
   checkpoint); `find_segments(first)` lists the segment files beside the first one.
 - Messages are read with a streaming scan (replay/_scan.py), without the summary, so a file
   cut by a crash reads up to its last complete message (attachments of a complete file are
-  found through its summary's attachment index, of a cut one by the scan). With `allow_truncated=True` (default)
-  such a file is read quietly up to the cut (a `TruncatedRecordingWarning` names it, and
-  `Recording.truncations` lists it); with False, `open_recording` raises `RecordingError`.
+  found through its summary's attachment index, of a cut one by the scan). With
+  `allow_truncated=True` (default) such a file is read quietly up to the cut (a
+  `TruncatedRecordingWarning` names it, and `Recording.truncations` lists it); with False,
+  `open_recording` raises `RecordingError`. So is a segment, cut or whole, that holds fewer
+  messages than the checkpoint a later segment resumed from counted (damage before it,
+  recovered): replay diverges there.
 - Corrupted data (bad CRC, malformed record), a foreign file (not MCAP, not microbench, or
   a schema version not in READABLE_SCHEMA_VERSIONS) and messages that do not decode raise `RecordingError` naming the
   file, the offset or topic, and what to do. Nothing else escapes from the libraries below.
@@ -45,7 +48,8 @@ from .records import EpisodeRecord, PushRecord, SnapshotRecord, StepRecord
 
 
 class TruncatedRecordingWarning(UserWarning):
-    """A recording file was cut short (a crash); its complete messages were read."""
+    """A recording file was cut short (a crash), or holds fewer messages than the checkpoint
+    a later segment resumed from counted (recovered past damage); its messages were read."""
 
 
 @dataclass(frozen=True)
@@ -475,6 +479,10 @@ class Recording:
                 if want_attachments:
                     yield event
             elif kind == "complete":
+                if cut is not None and any(counts[t] < cut.get(t, 0) for t in S.TOPICS):
+                    # Whole, but without all the checkpoint a later segment resumed from
+                    # counted: recovered past damage (recover keeps what precedes it).
+                    self._short_of_checkpoint(seg, event[1], counts)
                 return
             elif kind in ("truncated", "corrupt", "foreign") and cut is not None and all(
                     counts[t] >= cut.get(t, 0) for t in S.TOPICS):
@@ -507,6 +515,25 @@ class Recording:
                     f"corrupted: {event[2]}; {hint} (it keeps what comes before "
                     "this offset)", path=path, offset=event[1],
                 )
+
+    def _short_of_checkpoint(self, seg: Segment, offset: int, counts: dict[str, int]) -> None:
+        """Report a complete segment that holds fewer messages than the checkpoint a later
+        segment resumed from counted: RecordingError, or with allow_truncated a
+        TruncatedRecordingWarning and a Truncation."""
+        missing = ", ".join(f"{seg.cut_counts[t] - counts[t]} on {t}" for t in S.TOPICS
+                            if counts[t] < seg.cut_counts.get(t, 0))
+        reason = (f"it holds fewer messages than the checkpoint segment {seg.cut_by} resumed "
+                  f"from counted ({missing} missing)")
+        what = ("the steps it lacks are lost: strict replay diverges where they are missing, "
+                "open-loop and counterfactual replay use what is there")
+        if not self.allow_truncated:
+            raise RecordingError(f"{reason}; {what}; or open it with allow_truncated=True",
+                                 path=seg.path)
+        t = Truncation(str(seg.path), offset, reason)
+        if t not in self.truncations:
+            self.truncations.append(t)
+            warnings.warn(f"{seg.path}: {reason}; {what}", TruncatedRecordingWarning,
+                          stacklevel=5)
 
     def iter_logged(self, topics: Sequence[str] | None = None) -> Iterator[tuple[int, str, object]]:
         """(log_time_ns, topic, record) for every message on `topics` (default: all)."""

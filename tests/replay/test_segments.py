@@ -151,3 +151,29 @@ def test_the_advice_for_a_damaged_segment_gives_back_a_readable_session(tmp_path
     fixed.replace(second)
     steps = list(open_recording(find_segments(first)).steps())
     assert_same_records(steps, a.steps + b.steps[:2])
+
+
+def test_a_recovered_segment_short_of_the_checkpoint_its_resume_counted_is_reported(tmp_path):
+    # Damage in a first segment before the checkpoint the second one resumed from: following
+    # the advice (recover it, move the result in its place) gives a complete file that holds
+    # fewer steps than the checkpoint counted. It read quietly, as if whole, where the same
+    # file cut short is reported (replay diverges where the steps are missing).
+    from replay import recover
+    first = tmp_path / "run.mcap"
+    a = write_session(first, episodes=(2, 2), seed=1)
+    second = segment_path(first, 1)
+    write_session(second, episodes=(3,), seed=2, segment=1, resume_from=a.position,
+                  start=a.end)
+    data = bytearray(first.read_bytes())
+    data[a.step_end_offsets[1] + 100] ^= 0xFF  # damage within the third step's chunk
+    first.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=rf"move FIXED.mcap to {first}"):
+        list(open_recording(find_segments(first)))
+    recover(first, tmp_path / "FIXED.mcap")
+    (tmp_path / "FIXED.mcap").replace(first)
+    with pytest.warns(TruncatedRecordingWarning, match=r"run.mcap.*fewer.*segment 1 resumed"):
+        rec = open_recording(find_segments(first))
+        assert len(list(rec.steps())) == 2 + 3
+    assert [t.path for t in rec.truncations] == [str(first)]
+    with pytest.raises(RecordingError, match=r"run.mcap.*fewer.*segment 1 resumed"):
+        list(open_recording(find_segments(first), allow_truncated=False))
