@@ -221,7 +221,8 @@ class SessionRecorder:
     (foxglove.CompressedImage, lossless); `session_rules` the session loop's rules (None: the
     current `schema.SESSION_RULES`); `compression` of chunks, "zstd", "lz4" or "none";
     `steps_per_chunk` and `fsync` as in the module docstring; `overwrite=False` refuses to
-    replace an existing file (FileExistsError).
+    replace an existing file (FileExistsError). A recorder that fails to start (a full disk,
+    metadata that do not serialise) removes the file it made before the error propagates.
     """
 
     def __init__(
@@ -368,7 +369,10 @@ class SessionRecorder:
             self._step_channels = (self._channels[S.TOPIC_PUSH], self._channels[S.TOPIC_FRAME],
                                    self._channels[S.TOPIC_STEP])
         except BaseException:
+            # The file is ours (created, or emptied by overwrite) and holds no session: a
+            # stub left behind would refuse the same command run again.
             self._file.close()
+            self.path.unlink(missing_ok=True)
             raise
 
     # ------------------------------------------------------------------ context manager

@@ -308,3 +308,39 @@ def test_a_write_that_fails_part_way_leaves_no_torn_record(tmp_path, monkeypatch
         assert reader.get_summary().statistics.message_count == 6
         assert [m.log_time for _, _, m in reader.iter_messages()] == [1, 1, 2, 2, 3, 3]
     assert [fr.sequence for fr in open_recording(path).frames()] == [1, 2, 3]
+
+
+def test_a_recorder_that_fails_to_start_leaves_no_file(tmp_path, monkeypatch):
+    """A disk full while the header and metadata are written, or metadata that do not
+    serialise: the error propagates and the file the recorder created is gone, so the same
+    command can run again (the session removes the files of a session that never started,
+    but it never got this recorder to remove), and the old file `overwrite` was to replace
+    is not left half written either."""
+    import errno
+
+    from replay import writer
+    path = tmp_path / "run.mcap"
+    with pytest.raises(TypeError, match="JSON serializable"):
+        SessionRecorder(path, session_id="x", geometry={"px_per_mm": np.float32(5.0)})
+    assert not path.exists()
+
+    calls = [0]
+    real_write = SessionRecorder._write
+
+    def full_after_the_header(self, parts, total):
+        calls[0] += 1
+        if calls[0] > 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_write(self, parts, total)
+    monkeypatch.setattr(writer.SessionRecorder, "_write", full_after_the_header)
+    for overwrite in (False, True):
+        if overwrite:
+            path.write_bytes(b"an older recording")
+        calls[0] = 0
+        with pytest.raises(OSError, match="No space"):
+            SessionRecorder(path, session_id="x", overwrite=overwrite)
+        assert not path.exists()
+    monkeypatch.undo()
+    with SessionRecorder(path, session_id="x"):  # the same path, once space is freed
+        pass
+    assert open_recording(path).session_id == "x"
