@@ -100,7 +100,7 @@ class LearnOutcome:
 def _recorded_rules(first) -> int:
     """The session loop's rules a recording's first segment was made under (absent: 1)."""
     from replay import open_recording
-    return int(open_recording(first).session.get("session_rules") or 1)
+    return open_recording(first).session_rules
 
 
 def _resumed_config(restored: Checkpoint, resume: str, episodes: int | None) -> Config:

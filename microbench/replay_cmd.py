@@ -193,7 +193,7 @@ def _strict_one(recording, *, learner=None, episodes=None) -> dict:
     end = EndOfRecording(recorded_steps if partial > 0 else None, n - 1)
     # the loop's rules of the session's first segment (a recording made before they were
     # kept follows the first ones)
-    rules = int(recording.session.get("session_rules") or 1)
+    rules = recording.session_rules
     result, error, bench, task, lrn, session, wall = _run_loop(config, [comparer, end], rules)
     steps = session.progress.global_step
     final_q = q_sha256(lrn.values())

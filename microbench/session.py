@@ -158,7 +158,12 @@ class Session:
             raise ValueError("checkpoint belongs to another session")
         # a session keeps the rules it began under (a checkpoint made before they were kept in
         # it does not say: the caller asks its recording, `learn`)
-        self.session_rules = int(meta.get("session_rules", self.session_rules))
+        rules = int(meta.get("session_rules", self.session_rules))
+        if not 1 <= rules <= replay_schema.SESSION_RULES:
+            raise ValueError(f"checkpoint made under session rules {rules}; this microbench "
+                             f"follows rules 1 to {replay_schema.SESSION_RULES}: resume it with "
+                             "the version that made it")
+        self.session_rules = rules
         self.progress = Progress.from_dict(meta["progress"])
         self.rng.bit_generator.state = json.loads(meta["reset_rng"])
         self.learner.load_state_dict(checkpoint.learner_state)

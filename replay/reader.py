@@ -357,6 +357,23 @@ class Recording:
         return self.segments[0].session["session_id"]
 
     @property
+    def session_rules(self) -> int:
+        """The session loop's rules the first segment was made under (`schema.SESSION_RULES`;
+        absent: 1). `RecordingError` for a value this version does not know (a newer
+        microbench's), which strict replay and a resume cannot follow."""
+        text = self.segments[0].session.get("session_rules") or "1"
+        try:
+            rules = int(text)
+        except ValueError:
+            rules = None
+        if rules is None or not 1 <= rules <= S.SESSION_RULES:
+            raise RecordingError(
+                f"made under session rules {text!r}; this microbench follows rules 1 to "
+                f"{S.SESSION_RULES}: replay or resume it with the microbench version that made it "
+                "(`microbench info FILE` lists it)", path=self.segments[0].path)
+        return rules
+
+    @property
     def learner(self) -> str:
         return self.segments[0].session.get("learner", "")
 

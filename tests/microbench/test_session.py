@@ -727,6 +727,30 @@ def test_a_checkpoint_that_does_not_say_its_rules_resumes_under_its_recordings(t
     assert _resumed_without_rules(ckpt, path) == ["2", "2"]
 
 
+def test_rules_of_a_newer_microbench_are_refused_not_followed_as_todays(tmp_path, monkeypatch):
+    """A recording or checkpoint made under session rules this version does not know is
+    refused, naming the file: strict replay and a resume would follow other rules unseen."""
+    import replay.schema
+    from microbench.replay_cmd import run_replay
+    from replay import RecordingError
+    monkeypatch.setattr(replay.schema, "SESSION_RULES", 3)
+    path, ckpt = tmp_path / "new.mcap", tmp_path / "new.ckpt.npz"
+    learn(_tiny(seed=9, session_episodes=1), record=str(path), checkpoint=str(ckpt),
+          progress=False)
+    monkeypatch.setattr(replay.schema, "SESSION_RULES", 2)
+    with pytest.raises(RecordingError, match=r"new.mcap: made under session rules '3'; this "
+                                             r"microbench follows rules 1 to 2"):
+        run_replay([str(path)], mode="strict")
+    with pytest.raises(CheckpointError, match=r"new.ckpt.npz.*session rules 3; this microbench "
+                                              r"follows rules 1 to 2"):
+        learn(None, resume=str(ckpt), episodes=2, progress=False)
+    old = Checkpoint.load(ckpt)  # a checkpoint that does not say: its recording does
+    old.meta.pop("session_rules")
+    old.save(ckpt)
+    with pytest.raises(RecordingError, match="made under session rules '3'"):
+        learn(None, resume=str(ckpt), episodes=2, progress=False)
+
+
 def _resumed_without_rules(ckpt, first) -> list[str]:
     """Resume `ckpt` for one more episode as a checkpoint written before the loop's rules were
     kept in it; the rules each segment of the recording `first` was then made under."""
