@@ -327,6 +327,7 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
     """The paper's experiments: CSV data, a PNG plot and a section of OUT/report.md each."""
     from .experiments import EXPERIMENTS, make_executor, run_experiment
     from .experiments.executor import ExecutorError, WorkerLost
+    from .experiments.model_world import ModelTableMissing
     if name in ("efficiency", "all"):
         _check_experiment_options(ctx, name, world)
     if name in ("value-map", "all") and runs != 1 and \
@@ -375,6 +376,8 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
             except WorkerLost as exc:
                 device_fail(exc, f"{each}'s CSV, plot and report section are as they were; "
                                  f"{_kept_runs_text(exc)}")
+            except ModelTableMissing as exc:
+                _fail(f"{exc}; {each}'s CSV, plot and report section are as they were")
             except OSError as exc:
                 _fail(write_error_text(exc.filename or out, exc))
             summaries.append(summary)

@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -76,10 +77,13 @@ _SAMPLING_SOURCES = ("drivers/sim", "drivers/bench.py", "drivers/geometry.py",
 _WORLD_SECTIONS = ("geometry", "push", "locator", "sim", "task")
 
 
+@functools.cache
 def sampling_code_digest() -> str:
     """sha256 over the source of `_SAMPLING_SOURCES` (the action numbering included),
     `sample_chunk`, `build_model` and the versions of pymunk, numpy and OpenCV (physics,
-    random draws, rendering and location)."""
+    random draws, rendering and location). Read once per process: the code imported is the
+    code of that moment, and an experiment whose source files are edited while it runs still
+    finds the tables it built (their names hold the digest)."""
     import inspect
 
     import cv2

@@ -26,10 +26,18 @@ import numpy as np
 from .runs import RunResult, RunSpec
 
 
+class ModelTableMissing(RuntimeError):
+    """A learning's model table is not where its experiment built it (removed meanwhile)."""
+
+
 @functools.lru_cache(maxsize=2)
 def _load_table(path: str) -> np.ndarray:
-    with np.load(path, allow_pickle=False) as npz:
-        return np.ascontiguousarray(npz["next_states"])
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            return np.ascontiguousarray(npz["next_states"])
+    except FileNotFoundError:
+        raise ModelTableMissing(f"model table {path} is gone (removed while the experiment ran?); "
+                                "run the experiment again: it samples the table anew") from None
 
 
 def run_learning_on_model(spec: RunSpec, model_path: str) -> RunResult:

@@ -63,6 +63,42 @@ def test_experiment_writes_csv_plot_and_report(tmp_path):
     assert (tmp_path / "report.md").read_text().count("## push-length") == 1
 
 
+def test_the_sampling_code_digest_is_read_once_per_process(monkeypatch):
+    """An experiment finds the tables it built even if its source files are edited while it
+    runs: the tables' names hold the digest, read once."""
+    from microbench.experiments import efficiency
+    efficiency.sampling_code_digest.cache_clear()
+    first = efficiency.sampling_code_digest()
+    monkeypatch.setattr(Path, "read_bytes", lambda self: b"edited meanwhile")
+    assert efficiency.sampling_code_digest() == first
+    efficiency.sampling_code_digest.cache_clear()
+    assert efficiency.sampling_code_digest() != first  # what the cache stands for
+    monkeypatch.undo()
+    efficiency.sampling_code_digest.cache_clear()
+
+
+def test_a_model_table_removed_mid_experiment_is_named_not_a_write_error(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    import microbench.experiments
+    from microbench.cli import main
+    from microbench.experiments import model_world
+    from microbench.experiments.model_world import ModelTableMissing
+    gone = str(tmp_path / "model-gone.npz")
+    with pytest.raises(ModelTableMissing, match=r"model-gone.npz is gone .*run the experiment "
+                                                r"again"):
+        model_world.run_learning_on_model(RunSpec("t", "stmq", "stmq", 3, 1, TINY), gone)
+
+    def removed(name, **kwargs):  # as a worker's learning raises it, through the executor
+        raise ModelTableMissing(f"model table {gone} is gone")
+    monkeypatch.setattr(microbench.experiments, "run_experiment", removed)
+    result = CliRunner().invoke(main, ["experiment", "compare", "--runs", "1", "--out",
+                                       str(tmp_path / "out"), "--workers", "1"])
+    assert result.exit_code == 2, result.output
+    assert "is gone; compare's CSV, plot and report section are as they were" in result.output
+    assert "writable" not in result.output
+
+
 def test_unknown_experiment_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="unknown experiment 'nope'.*push-length"):
         run_experiment("nope", out=tmp_path)
