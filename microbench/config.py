@@ -299,9 +299,11 @@ def farthest_rest_mm(geometry) -> float:
 
 
 def check_real_travel(config: Config, where: str) -> None:
-    """On the real backend, each stage's soft limit on the push side leaves room for the
-    farthest contact plus a long push (else a push fails mid-session with a LimitError), the
-    retracted tips rest clear of the part, and `push.move_timeout_s` covers the slowest move.
+    """On the real backend, no stage references on the limit switch of its push side (FPL,
+    FNL when reversed: the tip would cross the barrier), each stage's soft limit on the push
+    side leaves room for the farthest contact plus a long push (else a push fails
+    mid-session with a LimitError), the retracted tips rest clear of the part, and
+    `push.move_timeout_s` covers the slowest move.
     Checked for a configuration a user gives (`load_config`, the command line), not for one a
     recording or checkpoint holds: a session that ran with it is still replayed and resumed."""
     name, _ = parse_spec(config.backend)
@@ -318,6 +320,14 @@ def check_real_travel(config: Config, where: str) -> None:
             f"{math.floor(closest * 1000) / 1000:g} or less (0 retracts to zero_mm)")
     needed = max_contact_mm(config.geometry) + config.push.long_push_mm
     for i, p in enumerate(config.real.pushers):
+        push_side, retract_side = ("FNL", "FPL") if p.reversed else ("FPL", "FNL")
+        if p.reference_mode == push_side:
+            raise ConfigError(
+                f"{where}: real.pushers[{i}].reference_mode = {push_side!r} with reversed = "
+                f"{str(p.reversed).lower()} drives the tip to the limit switch at the push end "
+                f"of its travel, across the barrier and the part; use {retract_side!r} (the "
+                "retract side's limit switch), or fix reversed if the stage is mounted the "
+                "other way")
         far = (p.zero_mm - p.low_mm) if p.reversed else (p.high_mm - p.zero_mm)
         if far < needed:
             key = "low_mm" if p.reversed else "high_mm"

@@ -243,3 +243,25 @@ def test_devices_refuses_a_timeout_that_is_not_positive(option):
     result = CliRunner().invoke(main, ["devices", "--no-scan", "--port", "/dev/null",
                                        "--cameras", "1", option, "0"])
     assert result.exit_code == 2 and option in result.output, result.output
+
+
+@pytest.mark.parametrize("old, new, mode, retract", [
+    ('reference_mode = "FNL"', 'reference_mode = "FPL"', "FPL", "FNL"),
+    ("reversed = false", "reversed = true", "FNL", "FPL"),
+])
+def test_a_reference_mode_on_the_push_side_is_refused(tmp_path, old, new, mode, retract):
+    """FPL on a stage whose positive travel pushes (FNL when `reversed`) drives the tip to the
+    limit switch at the far end of its travel, across the barrier and the part, before any
+    check of the position: refused when loaded, naming the key and the switch to use. A
+    recording's or checkpoint's configuration still loads (that session ran)."""
+    path = _example_with(tmp_path, old, new)
+    if new.startswith("reversed"):  # the soft limits of a stage mounted the other way
+        text = path.read_text().replace("zero_mm = 4.0 ", "zero_mm = 10.0", 1)
+        path.write_text(text)
+    with pytest.raises(ConfigError, match=rf"real.pushers\[0\].reference_mode = '{mode}'.*"
+                                          rf"across the barrier.*'{retract}'"):
+        load_config(path)
+    config_from_dict(tomllib.loads(path.read_text()), "a recording's configuration")
+    from microbench.cli import main
+    result = CliRunner().invoke(main, ["config", "--config", str(path)])
+    assert result.exit_code == 2 and "real.pushers[0].reference_mode" in result.stderr
