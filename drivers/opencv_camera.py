@@ -456,9 +456,9 @@ class OpenCVCamera:
                     "not a video or image OpenCV can decode (damaged or empty?); give another "
                     "file")
             what = "delivered no frame" if opening else f"ended after {reader.frames_read} frames"
-            raise DeviceConnectionError(
-                f"{self.name}: the source {what} ({self.kind}); a file or sequence has no more "
-                "frames, a device or stream was lost - check the cable or the path")
+            why = ("the camera or stream was lost - check its cable, power or URL" if self.live
+                   else "it has no more frames")
+            raise DeviceConnectionError(f"{self.name}: the source {what} ({self.kind}); {why}")
         raise DeviceTimeout(
             f"{self.name}: no frame within {timeout_s:g} s; every axis must be stopped - check the "
             "camera's cable, trigger and exposure (an exposure longer than the timeout also "

@@ -59,8 +59,10 @@ def test_end_of_source_raises_connection_error(tmp_path):
     path = write_video(tmp_path / "short.avi", POSITIONS[:2])
     with OpenCVCamera(str(path)) as cam:
         cam.grab(), cam.grab()
-        with pytest.raises(DeviceConnectionError, match="ended after 2 frames"):
+        with pytest.raises(DeviceConnectionError, match="ended after 2 frames") as ended:
             cam.grab()
+    # a file's end says so, without a lost camera's advice (a cable to check)
+    assert "has no more frames" in str(ended.value) and "cable" not in str(ended.value)
 
 
 def test_roi_cuts_every_frame(tmp_path):
