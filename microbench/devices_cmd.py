@@ -128,6 +128,9 @@ def devices(extra_ports, baud, timeout_s, addresses, no_scan, cameras, camera_ti
             ports.append({"port": port, "description": "given with --port", "hwid": ""})
             known.add(port)
     say(f"serial ports ({len(ports)}):")
+    if not ports:
+        say("  none (--no-scan: give ports with --port)" if no_scan else
+            "  none (is the controller's cable plugged in? `--port PATH` probes a port by name)")
     for p in ports:
         p.update(probe_port(p["port"], baud, timeout_s, addresses))
         what = f"PI controller: {p['idn']}" if p["idn"] else f"no PI controller: {p.get('problem')}"
@@ -142,12 +145,15 @@ def devices(extra_ports, baud, timeout_s, addresses, no_scan, cameras, camera_ti
     from drivers.opencv_camera import quiet_opencv
     quiet_opencv()
     found = [c for c in (probe_camera(i, camera_timeout_s) for i in range(cameras)) if c]
-    say(f"cameras ({len(found)} of indices 0..{max(cameras - 1, 0)}):")
+    if cameras == 0:
+        say("cameras: not probed (--cameras 0)")
+    else:
+        say(f"cameras ({len(found)} of " + (f"indices 0..{cameras - 1}):" if cameras > 1 else "index 0):"))
     for c in found:
         size = f"{c['width_px']}x{c['height_px']} px, {c['channels']} channel(s)" if c.get("width_px") else \
             c.get("error", "opens but delivers no frame")
         say(f"  {c['index']}  {c.get('backend', '')}  {size}")
-    if not found:
+    if not found and cameras:
         say("  none (a video file or URL can still be used: `microbench camera PATH`)")
     if as_json:
         click.echo(json.dumps({"serial_ports": ports, "cameras": found}))

@@ -265,3 +265,12 @@ def test_a_reference_mode_on_the_push_side_is_refused(tmp_path, old, new, mode, 
     from microbench.cli import main
     result = CliRunner().invoke(main, ["config", "--config", str(path)])
     assert result.exit_code == 2 and "real.pushers[0].reference_mode" in result.stderr
+
+
+def test_devices_says_when_it_found_no_port_and_probed_no_camera():
+    from microbench.devices_cmd import devices
+    result = CliRunner().invoke(devices, ["--no-scan", "--cameras", "0"])
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert lines[0] == "serial ports (0):" and lines[1].startswith("  none")
+    assert "cameras: not probed (--cameras 0)" in lines and "0..0" not in result.output
