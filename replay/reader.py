@@ -217,7 +217,8 @@ def _chain(segments: list[Segment]) -> tuple[list[Segment], list[Segment]]:
         m = _SEG_RE.match(Path(first.path).name)
         named = f" ({Path(first.path).with_name(m.group('stem') + '.mcap')})" if m else ""
         raise RecordingError(
-            f"segment 0 of session {first.session['session_id']!r} is missing: give the "
+            f"segment 0 of session {first.session['session_id']!r} is not among the files "
+            "given: give the "
             f"session's first file{named}; its segment files beside it are read with it",
             path=first.path,
         )

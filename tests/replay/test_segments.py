@@ -79,7 +79,8 @@ def test_segments_must_belong_to_one_session(tmp_path):
                           resume_from=a.position)
     with pytest.raises(RecordingError, match=r"other.mcap.*session id 'sess-2'"):
         open_recording([first, other.path])
-    with pytest.raises(RecordingError, match="segment 0 .* missing"):
+    # a later segment alone: its first file may well be beside it, only not given
+    with pytest.raises(RecordingError, match="segment 0 .* is not among the files given"):
         open_recording([write_session(tmp_path / "s1.mcap", episodes=(1,), segment=1).path])
     dup = write_session(tmp_path / "dup.mcap", episodes=(1,))
     with pytest.raises(RecordingError, match="segment 0 is also"):
