@@ -184,7 +184,7 @@ def _print_learn_summary(out: dict, outcome) -> None:
     if steps:
         tail = steps[-10:]
         click.echo(f"{out['learner']} on {out['backend']} ({out['n_states']} states), seed {out['seed']}: "
-                   f"{len(steps)} episodes, {out['steps']} pushes"
+                   f"{len(steps)} episode{'s' if len(steps) != 1 else ''}, {out['steps']} pushes"
                    + (f" ({out['run_steps']} in this run)" if out["run_steps"] != out["steps"]
                       else "") + f", {out['steps_per_s']} pushes/s")
         click.echo(f"  first episode {steps[0]} steps; mean of the last {len(tail)}: "

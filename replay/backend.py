@@ -74,6 +74,9 @@ def parse_argument(argument: str | None) -> tuple[list[str], dict[str, str]]:
         raise BackendError(f"'replay:{argument}': mode must be one of {', '.join(MODES)}")
     if options.get("fallback", "none") not in FALLBACKS:
         raise BackendError(f"'replay:{argument}': fallback must be one of {', '.join(FALLBACKS)}")
+    if options.get("mode") == "strict" and options.get("fallback", "none") != "none":
+        raise BackendError(f"'replay:{argument}': strict replay pushes only what was recorded and "
+                           "never falls back; drop fallback (counterfactual takes it)")
     return paths, options
 
 

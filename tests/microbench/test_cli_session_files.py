@@ -540,7 +540,7 @@ def test_a_resumed_runs_summary_says_which_pushes_were_this_runs(tmp_path):
     total = sum(first["steps_per_episode"]) + out["steps_per_episode"][2]
     assert f"3 episodes, {total} pushes ({out['steps_per_episode'][2]} in this run)," in summary
     fresh = mb("learn", "--config", TINY, "--episodes", 1, "--seed", 5).stdout.splitlines()[0]
-    assert "in this run" not in fresh
+    assert "in this run" not in fresh and ": 1 episode, " in fresh
 
 
 def test_an_interrupted_session_that_kept_no_checkpoint_says_so(tmp_path, monkeypatch):

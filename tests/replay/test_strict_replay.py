@@ -123,7 +123,7 @@ def test_backend_spec():
     assert parse_argument("a.mcap,b.mcap?mode=strict") == (["a.mcap", "b.mcap"], {"mode": "strict"})
     assert parse_argument(make_spec(["x.mcap"], fallback="sim")[len("replay:"):]) == (
         ["x.mcap"], {"fallback": "sim"})
-    for bad in (None, "", "a.mcap?mode=loose", "a.mcap?colour=red"):
+    for bad in (None, "", "a.mcap?mode=loose", "a.mcap?colour=red", "a.mcap?mode=strict&fallback=sim"):
         with pytest.raises(BackendError):
             parse_argument(bad)
     with pytest.raises(BackendError, match=r"unknown option\(s\) \.mcap.*'\?' in a file name is written %3F"):
