@@ -321,33 +321,22 @@ def test_a_camera_that_changes_resolution_is_a_frame_size_error(monkeypatch):
     from drivers import opencv_camera
     from drivers.errors import FrameSizeChanged
 
-    class Capture:  # a live camera whose driver switched mode after the first frame
-        reads = 0
+    switched = threading.Event()
 
-        def isOpened(self):
-            return True
-
+    class Capture(_LiveCapture):  # a live camera whose driver switches mode once told to
         def read(self):
-            self.reads += 1
             time.sleep(0.001)
-            return True, np.full((64, 64) if self.reads == 1 else (48, 64), 200, np.uint8)
-
-        def get(self, prop):
-            return 0.0
-
-        def set(self, prop, value):
-            return False
-
-        def release(self):
-            pass
+            return True, np.full((48, 64) if switched.is_set() else (64, 64), 200, np.uint8)
 
     monkeypatch.setattr(opencv_camera, "open_capture", lambda *a, **k: Capture())
     cam = OpenCVCamera(0, timeout_s=1.0)
     try:
         assert cam.live
         cam.grab()
+        switched.set()
         with pytest.raises(FrameSizeChanged, match="the source changed resolution - reopen"):
-            cam.grab()
+            for _ in range(100):  # a frame read before the switch may still be waiting
+                cam.grab()
     finally:
         cam.close()
 
