@@ -315,18 +315,25 @@ def test_a_short_push_moves_the_part_its_length_at_any_push_velocity(velocity):
     (0.068 mm on average). Coulomb friction would stop it within v^2 / (2 mu g), 0.004 mm.
     Measured along the push (a sticking part is dragged back, by its own drawn distance)."""
     bench = _bench(push_velocity_mm_s=velocity)
+    moved = _moved_along_the_axis(bench, long=False, pushes=40, along=(0.1, 0.6))
+    assert max(moved) < 1.2 * bench.push_config.short_push_mm, (velocity, max(moved))
+
+
+def _moved_along_the_axis(bench, *, long: bool, pushes: int, along: tuple[float, float]):
+    """How far each of `pushes` pushes (long or short, by a random pusher, the part put on its
+    axis at a random fraction `along` of the way) moved the part along the push (mm)."""
     rng = np.random.default_rng(3)
     moved = []
-    for _ in range(40):
+    for _ in range(pushes):
         pusher = int(rng.integers(3))
-        start = _on_axis_point(bench, pusher, float(rng.uniform(0.1, 0.6)))
+        start = _on_axis_point(bench, pusher, float(rng.uniform(*along)))
         bench.reset_part(*start)
-        report, _ = bench.push(Action(pusher, False))
+        report, _ = bench.push(Action(pusher, long))
         assert report.contact
         ux, uy = bench.geometry.pushers[pusher].direction
         x, y = bench.world.part_position_mm
         moved.append((x - start[0]) * ux + (y - start[1]) * uy)
-    assert max(moved) < 1.2 * bench.push_config.short_push_mm, (velocity, max(moved))
+    return moved
 
 
 def _push_past_contact(bench, pusher: int, start, past_mm: float, velocity: float) -> None:
@@ -353,17 +360,7 @@ def test_a_free_long_push_moves_the_part_its_length_at_any_push_velocity(velocit
 
     bench = open_bench("sim", BenchSettings(push=PushConfig(push_velocity_mm_s=velocity),
                                             sim=SimConfig(adhesion_probability=0.0)), seed=1)
-    rng = np.random.default_rng(3)
-    moved = []
-    for _ in range(30):
-        pusher = int(rng.integers(3))
-        start = _on_axis_point(bench, pusher, float(rng.uniform(0.05, 0.4)))  # ends clear of it
-        bench.reset_part(*start)
-        report, _ = bench.push(Action(pusher, True))
-        assert report.contact
-        ux, uy = bench.geometry.pushers[pusher].direction
-        x, y = bench.world.part_position_mm
-        moved.append((x - start[0]) * ux + (y - start[1]) * uy)
+    moved = _moved_along_the_axis(bench, long=True, pushes=30, along=(0.05, 0.4))  # ends clear
     assert min(moved) > 0.99 and max(moved) < 1.01, (velocity, min(moved), max(moved))
 
 
