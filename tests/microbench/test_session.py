@@ -310,10 +310,14 @@ def test_two_envs_of_one_seed_give_the_same_episodes():
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_stmq_learns_on_the_default_simulated_bench(seed):
+    """50 episodes of the default session end with a good policy: episodes 41-50 average at
+    most 100 steps (the README's "good policy"; the paper's band is 25-70; over 20 seeds the
+    simulator gives 35-101, these seeds 49-68), against a random walk's 2,305 on average (the
+    first episode: one heavy-tailed draw, 449 for seed 3, so not the yardstick)."""
     outcome = learn(Config().replace(seed=seed), progress=False)
     steps = outcome.result.steps_per_episode
     assert len(steps) == 50 and all(outcome.result.reached_goal)
-    assert np.mean(steps[40:50]) * 10 <= steps[0], steps
+    assert np.mean(steps[40:50]) <= 100, steps
 
 
 def _learn_cmd(rec, ckpt, seed, episodes):
