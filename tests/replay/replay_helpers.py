@@ -45,6 +45,34 @@ def make_push(rng, episode, step, t_ns) -> PushReport:
     )
 
 
+class HandSession:
+    """Writes a hand-made session's records to `rec` one at a time, on a clock that only grows:
+    random 4 x 5 frames, random pushes (`make_push`), steps between two frames."""
+
+    def __init__(self, rec: SessionRecorder, rng, t0_ns: int = 100) -> None:
+        self.rec, self.rng, self.time_ns = rec, rng, t0_ns
+
+    def frame(self, sequence: int) -> Frame:
+        self.time_ns += 10
+        f = Frame(self.rng.integers(0, 256, (4, 5), dtype=np.uint8), time_ns=self.time_ns,
+                  sequence=sequence)
+        self.rec.write_frame(f)
+        return f
+
+    def push(self, episode: int, step: int, lost: bool = False) -> PushReport:
+        report = make_push(self.rng, episode, step, self.time_ns)
+        self.time_ns = report.end_time_ns
+        self.rec.write_push(report, episode=episode, step=step, lost=lost)
+        return report
+
+    def step(self, episode: int, step: int, before: Frame, after: Frame) -> None:
+        self.rec.write_step(StepRecord(
+            episode=episode, step=step, global_step=step, state=1, action=0, reward=0.0,
+            next_state=2, terminal=False, x_px=1.0, y_px=2.0, next_x_px=3.0, next_y_px=4.0,
+            frame_sequence=before.sequence, next_frame_sequence=after.sequence,
+            time_ns=self.time_ns))
+
+
 def write_session(
     path: Path,
     *,

@@ -173,46 +173,29 @@ def test_recover_keeps_what_ends_an_episode_after_its_last_step(tmp_path, ending
     # frame (taken for the step in flight), though the episode they ended was kept: the
     # recovered episode no longer replays as recorded, and it holds fewer messages than
     # the checkpoint counted (a session resumed from it reads a short segment 0).
-    from replay import EpisodeRecord, SessionRecorder, SnapshotRecord, StepRecord
+    from replay import EpisodeRecord, SessionRecorder, SnapshotRecord
     from replay.script import iter_script
-    from drivers.types import Frame
-    from replay_helpers import make_push
+    from replay_helpers import HandSession
 
-    rng = np.random.default_rng(4)
     path = tmp_path / "run.mcap"
     rec = SessionRecorder(path, session_id="x")
-    t = [100]
-
-    def frame(seq):
-        t[0] += 10
-        f = Frame(rng.integers(0, 256, (4, 5), dtype=np.uint8), time_ns=t[0], sequence=seq)
-        rec.write_frame(f)
-        return f
-
-    def push(episode, step, lost=False):
-        report = make_push(rng, episode, step, t[0])
-        t[0] = report.end_time_ns
-        rec.write_push(report, episode=episode, step=step, lost=lost)
-
-    before = frame(0)
+    hand = HandSession(rec, np.random.default_rng(4))
+    before = hand.frame(0)
     for s in range(2):
-        push(0, s)
-        after = frame(s + 1)
-        rec.write_step(StepRecord(
-            episode=0, step=s, global_step=s, state=1, action=0, reward=0.0, next_state=2,
-            terminal=False, x_px=1.0, y_px=2.0, next_x_px=3.0, next_y_px=4.0,
-            frame_sequence=before.sequence, next_frame_sequence=after.sequence, time_ns=t[0]))
+        hand.push(0, s)
+        after = hand.frame(s + 1)
+        hand.step(0, s, before, after)
         before = after
     if ending == "lost push":
-        push(0, 2, lost=True)  # the part not found after it ...
-    frame(4)  # ... found again (or looked at again) on the goal: the episode ends
-    t[0] += 1
+        hand.push(0, 2, lost=True)  # the part not found after it ...
+    hand.frame(4)  # ... found again (or looked at again) on the goal: the episode ends
+    hand.time_ns += 1
     rec.write_episode(EpisodeRecord(index=0, steps=2, discounted_return=0.0, gamma=0.9,
-                                    start_state=1, reached_goal=True, time_ns=t[0]))
+                                    start_state=1, reached_goal=True, time_ns=hand.time_ns))
     rec.write_snapshot(SnapshotRecord(episode=0, global_step=2, q=np.zeros((3, 6)),
-                                      time_ns=t[0]))
+                                      time_ns=hand.time_ns))
     checkpoint = rec.position()  # the checkpoint at the episode's end
-    frame(5)  # the next episode's first frame, then a kill before its first step
+    hand.frame(5)  # the next episode's first frame, then a kill before its first step
     rec._file.flush()
     src = tmp_path / "cut.mcap"
     src.write_bytes(path.read_bytes())

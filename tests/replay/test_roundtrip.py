@@ -223,46 +223,27 @@ def test_checkpoint_attachment_loads_as_npz_without_pickle(tmp_path):
 
 def test_a_lost_push_and_a_second_look_round_trip_and_read_as_their_script_items(tmp_path):
     from replay.script import EpisodeEnd, LostPush, Reobserved, ResetFrame, Step, iter_script
-    from replay_helpers import make_push
+    from replay_helpers import HandSession
 
-    rng = np.random.default_rng(3)
     path = tmp_path / "lost.mcap"
     rec = SessionRecorder(path, session_id="x")
-    t = [100]
+    hand = HandSession(rec, np.random.default_rng(3))
 
-    def frame(seq):
-        t[0] += 10
-        f = Frame(rng.integers(0, 256, (4, 5), dtype=np.uint8), time_ns=t[0], sequence=seq)
-        rec.write_frame(f)
-        return f
-
-    def push(step, lost=False):
-        report = make_push(rng, 0, step, t[0])
-        t[0] = report.end_time_ns
-        rec.write_push(report, episode=0, step=step, lost=lost)
-        return report
-
-    def step(s, before, after):
-        rec.write_step(StepRecord(
-            episode=0, step=s, global_step=s, state=1, action=0, reward=0.0, next_state=2,
-            terminal=False, x_px=1.0, y_px=2.0, next_x_px=3.0, next_y_px=4.0,
-            frame_sequence=before.sequence, next_frame_sequence=after.sequence, time_ns=t[0]))
-
-    first = frame(0)  # the part placed
-    push(0, lost=True)  # the part not found after it ...
-    found = frame(2)  # ... and found again (frame 1 showed no part: not recorded)
+    first = hand.frame(0)  # the part placed
+    hand.push(0, 0, lost=True)  # the part not found after it ...
+    found = hand.frame(2)  # ... and found again (frame 1 showed no part: not recorded)
     position = rec.position()  # a checkpoint here: the file holds what it counts
     assert position.message_counts[S.TOPIC_PUSH] == 1
     with pytest.warns(UserWarning, match="cut at offset"):
         assert [p.lost for p in open_recording(path).pushes()] == [True]
-    push(0)
-    after = frame(3)
-    step(0, found, after)
-    look = frame(4)  # a resumed session looks again before its first push
-    push(1)
-    step(1, look, frame(5))
+    hand.push(0, 0)
+    after = hand.frame(3)
+    hand.step(0, 0, found, after)
+    look = hand.frame(4)  # a resumed session looks again before its first push
+    hand.push(0, 1)
+    hand.step(0, 1, look, hand.frame(5))
     rec.write_episode(EpisodeRecord(index=0, steps=2, discounted_return=0.0, gamma=0.9,
-                                    start_state=1, reached_goal=False, time_ns=t[0]))
+                                    start_state=1, reached_goal=False, time_ns=hand.time_ns))
     rec.close()
     recording = open_recording(path)
     assert [(p.step, p.lost) for p in recording.pushes()] == [(0, True), (0, False), (1, False)]
