@@ -560,7 +560,7 @@ def _plot_efficiency(results: list[dict], optimum: float, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+    fig, ax = plt.subplots(figsize=(8.5, 4.5), dpi=110)
     learners = sorted({r["learner"] for r in results})
     for learner in learners:
         curves = [r["curve"] for r in results if r["learner"] == learner and r["curve"]]
@@ -579,7 +579,7 @@ def _plot_efficiency(results: list[dict], optimum: float, path: Path) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("real pushes")
     ax.set_ylabel("greedy policy: mean pushes to the goal")
-    ax.legend()
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the curves, not over them
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)
