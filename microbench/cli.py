@@ -118,7 +118,7 @@ def _write_snapshot(path: Path, config, observation) -> None:
 
 
 @main.command()
-@click.argument("paths", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
+@click.argument("paths", nargs=-1, required=True, type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def info(paths, as_json):
     """What a recording holds: duration, episodes, steps, topics, learner, configuration."""
@@ -138,7 +138,7 @@ def info(paths, as_json):
 
 
 @main.command()
-@click.argument("src", type=click.Path(exists=True, dir_okay=False))
+@click.argument("src", type=click.Path())
 @click.option("-o", "--out", "dst", required=True, type=click.Path(dir_okay=False), help="Repaired file.")
 @click.option("-f", "--force", is_flag=True, help="Replace OUT if it exists.")
 def recover(src, dst, force):

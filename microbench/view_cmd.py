@@ -77,7 +77,7 @@ def rerun_sinks(rerun: str | None, rerun_bind: str | None = None, force: bool = 
 
 
 @click.command("view")
-@click.argument("paths", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
+@click.argument("paths", nargs=-1, required=True, type=click.Path())
 @click.option("--rrd", type=click.Path(dir_okay=False), default=None,
               help="Write this Rerun file instead of opening the viewer.")
 @click.option("-f", "--force", is_flag=True, help="Replace an existing --rrd file.")

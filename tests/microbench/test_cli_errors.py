@@ -390,3 +390,21 @@ def test_a_port_that_greets_with_other_bytes_is_no_dask_scheduler(tmp_path, monk
         server.close()
     assert_error(result, 2, f"--dask {address}", "no Dask scheduler", "drop --dask")
     assert not (tmp_path / "exp").exists()
+
+
+@pytest.mark.parametrize("command", [["info"], ["recover", "-o", "fixed.mcap"],
+                                     ["view", "--rrd", "out.rrd"]])
+def test_a_missing_recording_or_a_folder_is_named_in_the_commands_own_words(tmp_path, command):
+    """`error: <path>: ...; <what to do>` (exit 2), as `replay` says it; click's own
+    "Error: Invalid value ..." block was the answer of info, recover and view."""
+    name, *options = command
+    options = [str(tmp_path / o) if o.endswith((".mcap", ".rrd")) else o for o in options]
+    missing = mb(name, str(tmp_path / "gone.mcap"), *options)
+    assert missing.exit_code == 2
+    assert f"error: {tmp_path / 'gone.mcap'}: no such file; check the path" in missing.output
+    folder = mb(name, str(tmp_path), *options)
+    assert folder.exit_code == 2
+    assert f"error: {tmp_path}: a folder, not a recording file: give one of its .mcap files" \
+        in folder.output
+    assert "Invalid value" not in missing.output + folder.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written
