@@ -38,9 +38,14 @@ def device_fail(exc: BaseException, hint: str = "") -> None:
 
 
 def axes_stopped_text(exc: BaseException) -> str:
-    """What a device error left moving: "every axis was stopped", or the stages that could
-    not be stopped (`DeviceError.unstopped_axes`: their port failed or hung) and what to do."""
+    """What a device error left moving: "every axis was stopped", the stages that could
+    not be stopped (`DeviceError.unstopped_axes`: their port failed or hung) and what to do,
+    or, for a port that did not open (`PortOpenError`: every port is opened before any stage
+    moves), that nothing had moved."""
+    from drivers.pi.ports import PortOpenError
     unstopped = tuple(getattr(exc, "unstopped_axes", ()))
+    if not unstopped and isinstance(exc, PortOpenError):
+        return "nothing had moved: the ports are opened before any stage moves"
     if not unstopped:
         return "every axis was stopped"
     return (f"{', '.join(unstopped)} could not be stopped from here: stop "

@@ -66,8 +66,9 @@ def _real_config(tmp_path, port):
 def test_a_port_that_does_not_open_names_the_configuration_key(tmp_path):
     port = "/dev/nonexistent-microbench-port"
     result = mb("learn", "--config", _real_config(tmp_path, port), "--episodes", "1")
-    assert_error(result, 3, "PortOpenError", "real.ports[0].port", port, "no such device")
-    assert "--port" not in result.stderr
+    assert_error(result, 3, "PortOpenError", "real.ports[0].port", port, "no such device",
+                 "nothing had moved")
+    assert "--port" not in result.stderr and "every axis was stopped" not in result.stderr
 
 
 def test_a_port_another_program_holds_says_so(tmp_path):
