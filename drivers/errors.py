@@ -6,8 +6,32 @@ Every message says what happened and what to do about it. Callers catch the base
 
 from __future__ import annotations
 
+from typing import Any
 
-class DeviceError(Exception):
+
+def _rebuilt(cls: type, args: tuple, state: dict[str, Any]) -> BaseException:
+    """An exception of `cls` with `args` and the attributes `state`, made without calling its
+    `__init__` (`PicklesByState`)."""
+    error = cls.__new__(cls, *args)
+    error.args = args
+    error.__dict__.update(state)
+    return error
+
+
+class PicklesByState:
+    """Mixin for an exception whose `__init__` takes other arguments than its message.
+
+    Python pickles an exception as `cls(*args)`, its message, which such an `__init__`
+    refuses (or wraps once more): an error raised in a worker process (an experiment's run,
+    a Dask task) then reached the parent as "a worker process died". With this mixin first
+    among its bases, an exception pickles as its `args` and attributes, and unpickles as
+    itself, its message and every attribute the same."""
+
+    def __reduce__(self):
+        return (_rebuilt, (type(self), self.args, dict(self.__dict__)))
+
+
+class DeviceError(PicklesByState, Exception):
     """Base class of every error raised by a camera, a stage or a bench.
 
     `unstopped_axes`: the stages a bench could not stop after this error (their port failed

@@ -12,8 +12,10 @@ import dataclasses
 import math
 from typing import Any
 
+from .errors import PicklesByState
 
-class SettingError(ValueError):
+
+class SettingError(PicklesByState, ValueError):
     """A setting has a value outside its allowed range or of the wrong kind."""
 
     def __init__(self, key: str, value: Any, allowed: str) -> None:

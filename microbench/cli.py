@@ -277,10 +277,11 @@ def _stop_signal(interrupt: BaseException) -> int:
 
 def _kept_runs_text(stop: BaseException) -> str:
     """What the same command will reuse after an experiment stopped (Ctrl-C's
-    `ExperimentInterrupted`, a lost worker's `WorkerLost`), if anything."""
+    `ExperimentInterrupted`, a lost worker's `WorkerLost`, a failed run's `RunFailed`), if
+    anything."""
     from .experiments import ExperimentInterrupted
-    from .experiments.executor import WorkerLost
-    if isinstance(stop, (ExperimentInterrupted, WorkerLost)) and stop.journal is not None:
+    from .experiments.executor import RunsStopped
+    if isinstance(stop, (ExperimentInterrupted, RunsStopped)) and stop.journal is not None:
         return (f"{stop.finished} of its {stop.total} runs finished and are kept in "
                 f"{stop.journal}; the same command runs only the other "
                 f"{stop.total - stop.finished}")
@@ -325,8 +326,10 @@ def _check_experiment_options(ctx, name: str, world: str) -> None:
 @click.pass_context
 def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, model_samples, as_json):
     """The paper's experiments: CSV data, a PNG plot and a section of OUT/report.md each."""
+    from drivers.errors import DeviceError
+
     from .experiments import EXPERIMENTS, make_executor, run_experiment
-    from .experiments.executor import ExecutorError, WorkerLost
+    from .experiments.executor import ExecutorError, RunFailed, WorkerLost
     from .experiments.model_world import ModelTableMissing
     if name in ("efficiency", "all"):
         _check_experiment_options(ctx, name, world)
@@ -376,6 +379,15 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
             except WorkerLost as exc:
                 device_fail(exc, f"{each}'s CSV, plot and report section are as they were; "
                                  f"{_kept_runs_text(exc)}")
+            except RunFailed as exc:
+                kept = (f"{each}'s CSV, plot and report section are as they were; "
+                        f"{_kept_runs_text(exc)}")
+                if isinstance(exc.error, DeviceError):  # the simulated bench's own errors
+                    device_fail(exc.error, f"in {exc.run}; {kept}")
+                # anything else is a defect: the line says which run and what is kept, the
+                # traceback (a worker's, as its cause) follows
+                click.echo(f"error: {exc.run} raised {exc}; {kept}", err=True)
+                raise exc.error from exc.error.__cause__
             except ModelTableMissing as exc:
                 _fail(f"{exc}; {each}'s CSV, plot and report section are as they were")
             except OSError as exc:

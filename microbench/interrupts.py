@@ -20,6 +20,8 @@ import contextlib
 import signal
 import threading
 
+from drivers.errors import PicklesByState
+
 
 def stop_signals() -> tuple[int, ...]:
     """The signals that stop a command that moves stages: SIGINT (Ctrl-C), SIGTERM and, where
@@ -32,7 +34,7 @@ def stop_signals() -> tuple[int, ...]:
     return tuple(signals)
 
 
-class Interrupted(KeyboardInterrupt):
+class Interrupted(PicklesByState, KeyboardInterrupt):
     """SIGINT, SIGTERM or SIGHUP (`signum`) arrived inside `signals_interrupt()`."""
 
     def __init__(self, signum: int) -> None:

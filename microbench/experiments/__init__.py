@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from .definitions import EXPERIMENTS, write_csv
-from .executor import DaskExecutor, Executor, LocalExecutor, WorkerLost, make_executor
+from .executor import DaskExecutor, Executor, LocalExecutor, RunFailed, RunsStopped, make_executor
 from .journal import ExperimentInterrupted, RunJournal, journal_key, runs_stopped
 from .model_figures import model_figures, model_table, write_model_csv
 from .publish import REPORT, Staged
@@ -98,7 +98,9 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
                 bar.update(1)
                 bar.set_postfix_str(f"last: {_result_key(result.spec)}, "
                                     f"{result.total_pushes} pushes")
-    except (KeyboardInterrupt, WorkerLost) as exc:
+    except (KeyboardInterrupt, RunsStopped) as exc:
+        if isinstance(exc, RunFailed):
+            exc.run = _result_key(specs[pending[exc.index]])
         done = sum(r is not None and not r.spec.keep_q for r in results)
         raise runs_stopped(exc, name, journal.path, done, len(specs))
     finally:

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..events import StatelessSink
-from .executor import WorkerLost
+from .executor import RunFailed, RunsStopped
 from .journal import ExperimentInterrupted, RunJournal, journal_key, runs_stopped
 from .publish import Staged
 
@@ -164,10 +164,15 @@ def build_model(executor, *, samples: int, cache_dir: Path, overrides: dict | No
     next_states = np.empty((task.n_states, 6, samples), dtype=np.int32)
     if progress is not None:
         progress(0, len(chunks))  # the total is known before the first chunk takes its time
-    for done, (_, (chunk_ids, block)) in enumerate(executor.imap(sample_chunk, chunks), 1):
-        next_states[list(chunk_ids)] = block
-        if progress is not None:
-            progress(done, len(chunks))
+    try:
+        for done, (_, (chunk_ids, block)) in enumerate(executor.imap(sample_chunk, chunks), 1):
+            next_states[list(chunk_ids)] = block
+            if progress is not None:
+                progress(done, len(chunks))
+    except RunFailed as exc:
+        chunk = chunks[exc.index].states
+        exc.run = f"the model's sampling of states {chunk[0]}-{chunk[-1]}"
+        raise
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
     try:
@@ -480,7 +485,10 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
             journal.append(_efficiency_key(specs[pending[index]]), result)
             if bar is not None:
                 bar.update(1)
-    except (KeyboardInterrupt, WorkerLost) as exc:
+    except (KeyboardInterrupt, RunsStopped) as exc:
+        if isinstance(exc, RunFailed):
+            failed = specs[pending[exc.index]]
+            exc.run = f"{failed.learner}/seed{failed.seed}"
         done = sum(r is not None for r in results)
         raise runs_stopped(exc, "efficiency", journal.path, done, len(specs))
     finally:

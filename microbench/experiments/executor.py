@@ -3,7 +3,8 @@
 A run is a picklable top-level function applied to a picklable spec; its result depends only on
 the spec (seeds included), so the same experiment gives the same numbers on any executor.
 `map` yields (index, result) pairs as runs finish, so callers can show progress, and returns
-them all; callers sort by index. A worker that dies mid-run raises `WorkerLost`.
+them all; callers sort by index. A worker that dies mid-run raises `WorkerLost`, a run that
+raises `RunFailed` (its error the cause).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator, Sequence
 
+from drivers.errors import PicklesByState
+
 
 #: Address schemes of a Dask scheduler (`SCHEME://HOST:PORT`).
 DASK_SCHEMES = ("tcp", "tls", "ucx", "ws", "wss")
@@ -21,19 +24,34 @@ DASK_SCHEMES = ("tcp", "tls", "ucx", "ws", "wss")
 CONNECT_TIMEOUT_S = 20.0
 
 
-class ExecutorError(RuntimeError):
+class ExecutorError(PicklesByState, RuntimeError):
     """An executor that cannot start (no scheduler answers); the message says what to do."""
 
 
-class WorkerLost(ExecutorError):
-    """A worker process died in the middle of a run (killed: the out-of-memory killer, `kill
-    -9`, a Dask worker lost again and again). The experiment that ran it sets which of its
-    `total` runs are kept: `finished` of them, in `journal` (None when none), as
-    `ExperimentInterrupted` says after Ctrl-C."""
+class RunsStopped(ExecutorError):
+    """Runs stopped by something else than Ctrl-C (`WorkerLost`, `RunFailed`). The experiment
+    that ran them sets which of its `total` runs are kept: `finished` of them, in `journal`
+    (None when none), as `ExperimentInterrupted` says after Ctrl-C."""
 
     journal = None
     finished = 0
     total = 0
+
+
+class WorkerLost(RunsStopped):
+    """A worker process died in the middle of a run (killed: the out-of-memory killer, `kill
+    -9`, a Dask worker lost again and again), or a run's outcome could not be sent back from
+    it (a result or an error that does not unpickle)."""
+
+
+class RunFailed(RunsStopped):
+    """A run raised `error` (also this exception's `__cause__`); `index` is its spec's, in the
+    specs given to `imap`. The experiment names the run in `run` (a short label)."""
+
+    def __init__(self, index: int, error: BaseException) -> None:
+        super().__init__(f"{type(error).__name__}: {error}")
+        self.index, self.error = index, error
+        self.run = f"run {index}"
 
 
 class Executor(abc.ABC):
@@ -65,7 +83,11 @@ class LocalExecutor(Executor):
     def imap(self, fn, specs):
         if self.workers == 1:
             for i, spec in enumerate(specs):
-                yield i, fn(spec)
+                try:
+                    result = fn(spec)
+                except Exception as exc:
+                    raise RunFailed(i, exc) from exc
+                yield i, result
             return
         # Workers ignore SIGINT: a terminal's Ctrl-C reaches the whole process group, and only
         # this process should act on it (by ending the workers below, at once).
@@ -77,9 +99,10 @@ class LocalExecutor(Executor):
             for future in as_completed(futures):
                 try:
                     result = future.result()
-                except BrokenProcessPool:
-                    raise WorkerLost("a local worker process died in the middle of a run "
-                                     "(killed: out of memory, or kill -9)") from None
+                except BrokenProcessPool as exc:
+                    raise _pool_broken(exc) from None
+                except Exception as exc:
+                    raise RunFailed(futures[future], exc) from exc
                 yield futures[future], result
             finished = True
         finally:
@@ -89,6 +112,19 @@ class LocalExecutor(Executor):
                 for process in list((pool._processes or {}).values()):
                     process.terminate()
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _pool_broken(exc: BrokenProcessPool) -> WorkerLost:
+    """What a broken pool means: a worker that died, or (the pool's reader thread failed,
+    its traceback the cause) a run's outcome that did not unpickle here."""
+    cause = exc.__cause__
+    if cause is not None and "result_reader.recv()" in str(cause):
+        lines = [line for line in str(cause).splitlines() if line.strip(" '")]
+        return WorkerLost(f"a run's outcome could not be sent back from its worker process "
+                          f"({lines[-1].strip() if lines else 'no detail'}); run with "
+                          "--workers 1 to see it where it is raised")
+    return WorkerLost("a local worker process died in the middle of a run (killed: out of "
+                      "memory, or kill -9)")
 
 
 def _handles_hangup() -> bool:
@@ -155,6 +191,8 @@ class DaskExecutor(Executor):
                 result = future.result()
             except KilledWorker as exc:
                 raise WorkerLost(f"the Dask workers running a run died ({exc})") from None
+            except Exception as exc:
+                raise RunFailed(index[future.key], exc) from exc
             yield index[future.key], result
 
     def close(self) -> None:

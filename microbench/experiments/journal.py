@@ -27,6 +27,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from drivers.errors import PicklesByState
+
 log = logging.getLogger(__name__)
 
 #: Bump when the header or the records change meaning.
@@ -52,7 +54,7 @@ def run_code_digest() -> str:
     return digest.hexdigest()
 
 
-class ExperimentInterrupted(KeyboardInterrupt):
+class ExperimentInterrupted(PicklesByState, KeyboardInterrupt):
     """Ctrl-C during an experiment: its CSV, plot and report section are as they were, and the
     `finished` runs are kept in `journal` (None when there are none) for the same command to
     reuse. `written`: the Ctrl-C came as the outputs were moved into place, and they were
@@ -69,12 +71,12 @@ class ExperimentInterrupted(KeyboardInterrupt):
 def runs_stopped(stop: BaseException, experiment: str, journal: Path, finished: int,
                  total: int) -> BaseException:
     """What an experiment whose runs `stop` cut short raises, saying which runs `journal`
-    keeps (`finished` of `total`; no journal when none finished): for a lost worker
-    (`WorkerLost`) that same error, told them; for Ctrl-C or a stop signal an
+    keeps (`finished` of `total`; no journal when none finished): for a lost worker or a
+    run that raised (`RunsStopped`) that same error, told them; for Ctrl-C or a stop signal an
     `ExperimentInterrupted` caused by it."""
-    from .executor import WorkerLost
+    from .executor import RunsStopped
     kept = journal if finished else None
-    if isinstance(stop, WorkerLost):
+    if isinstance(stop, RunsStopped):
         stop.journal, stop.finished, stop.total = kept, finished, total
         return stop
     interrupted = ExperimentInterrupted(experiment, kept, finished, total)

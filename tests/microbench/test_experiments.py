@@ -36,6 +36,13 @@ def test_local_workers_and_a_dask_cluster_on_loopback_give_the_same_numbers():
         assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
         with DaskExecutor(client) as dask:
             assert _by_spec(dask) == expected
+            # a run's error comes back as itself, its run named
+            from drivers.errors import PartNotFound
+            from microbench.experiments.executor import RunFailed
+            with pytest.raises(RunFailed) as raised:
+                list(dask.imap(_part_lost_on_seed_2, _specs()))
+            assert isinstance(raised.value.error, PartNotFound)
+            assert _specs()[raised.value.index].seed == 2
 
 
 @pytest.mark.slow
@@ -899,3 +906,81 @@ def test_a_worker_killed_mid_run_is_an_error_line_that_says_what_is_kept(tmp_pat
         finished, total, journal, rest = kept.groups()
         assert int(total) == len(_specs()) and int(finished) + int(rest) == int(total)
         assert len(Path(journal).read_text().splitlines()) == 1 + int(finished)
+
+
+def _part_lost_on_seed_2(spec):
+    """A learning run in which the simulated bench loses the part on seed 2."""
+    from drivers.errors import PartNotFound
+    if spec.seed == 2:
+        raise PartNotFound("no blob of the part's area in the frame")
+    return run_learning(spec)
+
+
+class _ErrorWithItsOwnInit(Exception):
+    """An error that does not unpickle (its __init__ refuses its message alone)."""
+
+    def __init__(self, code: int, meaning: str) -> None:
+        super().__init__(f"{code}: {meaning}")
+
+
+def _unpicklable_error_on_seed_2(spec):
+    if spec.seed == 2:
+        raise _ErrorWithItsOwnInit(7, "what a third-party library raised")
+    return run_learning(spec)
+
+
+def _defect_on_seed_2(spec):
+    if spec.seed == 2:
+        raise ZeroDivisionError("a defect in a run")
+    return run_learning(spec)
+
+
+def _compare_of_test_specs(monkeypatch, run):
+    import dataclasses
+
+    import microbench.experiments as experiments
+    monkeypatch.setattr(experiments, "run_learning", run)
+    compare = experiments.EXPERIMENTS["compare"]
+    monkeypatch.setitem(experiments.EXPERIMENTS, "compare",
+                        dataclasses.replace(compare, make_specs=lambda runs, episodes: _specs()))
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_a_device_error_in_a_run_is_an_error_line_naming_the_run(tmp_path, monkeypatch, workers):
+    """A run's own error reaches the command as itself, from a worker process too (it was
+    "WorkerLost: a local worker process died": the error did not unpickle), named with its
+    run and what is kept; status 3 for a device error."""
+    from click.testing import CliRunner
+
+    from microbench.cli import main
+    _compare_of_test_specs(monkeypatch, _part_lost_on_seed_2)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, ["experiment", "compare", "--workers", workers, "--out",
+                                       str(out), "--json"])
+    assert result.exit_code == 3, (result.output, result.exception)
+    line = result.stderr.strip().splitlines()[-1]
+    assert line.startswith("error: PartNotFound: part not found: no blob of the part's area")
+    assert re.search(r"\(in (stmq|qlearning)/seed2; compare's CSV, plot and report section are "
+                     r"as they were; ", line), line
+    assert "died" not in result.stderr
+    assert not (out / "compare.csv").exists()
+
+
+def test_a_defect_in_a_run_names_the_run_then_shows_its_traceback(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from microbench.cli import main
+    _compare_of_test_specs(monkeypatch, _defect_on_seed_2)
+    result = CliRunner().invoke(main, ["experiment", "compare", "--workers", "2", "--out",
+                                       str(tmp_path / "out"), "--json"])
+    assert isinstance(result.exception, ZeroDivisionError)
+    assert re.search(r"error: (stmq|qlearning)/seed2 raised ZeroDivisionError: a defect in a run; "
+                     r"compare's CSV, plot and report section are as they were; ", result.stderr)
+
+
+def test_an_outcome_that_does_not_unpickle_is_not_called_a_dead_worker():
+    from microbench.experiments.executor import WorkerLost
+    with pytest.raises(WorkerLost, match=r"a run's outcome could not be sent back from its "
+                       r"worker process \(TypeError: .*\); run with --workers 1") as raised:
+        list(LocalExecutor(workers=2).imap(_unpicklable_error_on_seed_2, _specs()))
+    assert "died" not in str(raised.value)
