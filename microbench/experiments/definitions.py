@@ -109,7 +109,8 @@ def _plot_curves(groups: dict[str, np.ndarray], path: Path, title: str, legend: 
 
 
 def _plot_panels(panels: dict[str, dict[str, np.ndarray]], path: Path, legend: str) -> None:
-    """One log-scale panel of mean steps per episode for each title, side by side."""
+    """One log-scale panel of mean steps per episode for each title, side by side, each with
+    its legend below it (inside, it hid the curves that run high)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -124,21 +125,36 @@ def _plot_panels(panels: dict[str, dict[str, np.ndarray]], path: Path, legend: s
         ax.set_ylabel(f"steps (mean of {next(iter(groups.values())).shape[0]} runs)")
         ax.set_title(title)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend()
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=min(4, len(groups)),
+                  frameon=False)
     fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
 
 
+#: How many of the last episodes the tables average ("mean of episodes 41-50").
+TAIL_EPISODES = 10
+
+
+def _tail_label(n_episodes: int) -> str:
+    """What the tables' mean over the last `TAIL_EPISODES` is of, for runs of `n_episodes`:
+    "mean of episodes 41-50", "mean of episodes 1-3" for shorter runs, "episode 1" for one."""
+    first = max(1, n_episodes - TAIL_EPISODES + 1)
+    return f"mean of episodes {first}-{n_episodes}" if first < n_episodes else f"episode {first}"
+
+
 def _episode_figures(steps: np.ndarray) -> tuple[str, str, str]:
-    """First episode, 50th episode ("-" if fewer) and mean of the last 10, means over runs."""
+    """First episode, 50th episode ("-" if fewer) and mean of the last `TAIL_EPISODES`, means
+    over runs."""
     n_ep = steps.shape[1]
     fiftieth = f"{steps[:, 49].mean():.1f}" if n_ep >= 50 else "-"
-    return (f"{steps[:, 0].mean():.1f}", fiftieth, f"{steps[:, max(0, n_ep - 10):].mean():.1f}")
+    return (f"{steps[:, 0].mean():.1f}", fiftieth,
+            f"{steps[:, max(0, n_ep - TAIL_EPISODES):].mean():.1f}")
 
 
 def _episode_table(groups: dict[str, np.ndarray], label: str) -> list[str]:
-    lines = [f"| {label} | runs | first episode | 50th episode | mean of last 10 | all pushes |",
+    tail_label = _tail_label(next(iter(groups.values())).shape[1])
+    lines = [f"| {label} | runs | first episode | 50th episode | {tail_label} | all pushes |",
              "|---|---|---|---|---|---|"]
     for name, steps in groups.items():
         first, fiftieth, tail = _episode_figures(steps)
@@ -157,10 +173,11 @@ def report_epsilon(results: list[RunResult], out: Path) -> str:
 def report_memory(results: list[RunResult], out: Path) -> str:
     groups = group_steps(results)
     _plot_curves(groups, out / "memory.png", "STM-Q, steps per episode by memory size", "M_max =")
-    worst = {g: steps[:, max(0, steps.shape[1] - 10):].mean(axis=1).max() for g, steps in groups.items()}
+    worst = {g: steps[:, max(0, steps.shape[1] - TAIL_EPISODES):].mean(axis=1).max()
+             for g, steps in groups.items()}
     lines = ["## memory: STM-Q's memory size M_max (not given by the paper)", "",
              *_episode_table(groups, "M_max"), "",
-             "Worst run, mean of its last 10 episodes: "
+             f"Worst run, {_tail_label(next(iter(groups.values())).shape[1])}: "
              + ", ".join(f"M_max {g}: {w:.0f}" for g, w in worst.items()), "",
              "![memory](memory.png)", ""]
     return "\n".join(lines)
@@ -174,7 +191,8 @@ def report_push_length(results: list[RunResult], out: Path) -> str:
     header = ["L (mm)", "runs"]
     for learner in by_learner:
         paper = ["paper"] if learner == "stmq" else []  # the paper's figures are its learner's
-        header += [f"{learner}: first episode", *paper, "50th episode", *paper, "mean of last 10"]
+        tail_label = _tail_label(next(iter(by_learner[learner].values())).shape[1])
+        header += [f"{learner}: first episode", *paper, "50th episode", *paper, tail_label]
     lines = ["## push-length: first and 50th episode against the long push length (paper Fig. 7)",
              "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     runs = {name: steps.shape[0] for name, steps in next(iter(by_learner.values())).items()}
@@ -197,7 +215,8 @@ def report_compare(results: list[RunResult], out: Path) -> str:
              "consecutive episodes is "
              f"at most {GOOD_POLICY_STEPS} steps (median over runs; runs that never get there "
              "count as not reached).", "",
-             "| learner | runs | first episode | mean of last 10 | all pushes | pushes to a good policy | reached |",
+             f"| learner | runs | first episode | {_tail_label(next(iter(groups.values())).shape[1])} "
+             "| all pushes | pushes to a good policy | reached |",
              "|---|---|---|---|---|---|---|"]
     by_group: dict[str, list[RunResult]] = {}
     for r in results:
@@ -205,7 +224,7 @@ def report_compare(results: list[RunResult], out: Path) -> str:
     for name, steps in groups.items():
         good = [pushes_to_good_policy(r.steps_per_episode) for r in by_group[name]]
         reached = [g for g in good if not math.isnan(g)]
-        tail = steps[:, max(0, steps.shape[1] - 10):].mean()
+        tail = steps[:, max(0, steps.shape[1] - TAIL_EPISODES):].mean()
         if steps.shape[1] < GOOD_POLICY_WINDOW:  # too few episodes to tell, not "never"
             median, got_there = "-", "-"
         else:

@@ -6,6 +6,7 @@ import csv
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from microbench.experiments import (DaskExecutor, LocalExecutor, RunSpec, run_experiment,
@@ -984,3 +985,19 @@ def test_an_outcome_that_does_not_unpickle_is_not_called_a_dead_worker():
                        r"worker process \(TypeError: .*\); run with --workers 1") as raised:
         list(LocalExecutor(workers=2).imap(_unpicklable_error_on_seed_2, _specs()))
     assert "died" not in str(raised.value)
+
+
+@pytest.mark.parametrize("episodes, label", [(50, "mean of episodes 41-50"),
+                                             (3, "mean of episodes 1-3"), (1, "episode 1")])
+def test_the_tables_say_which_episodes_their_late_mean_is_of(tmp_path, episodes, label):
+    """The column was "mean of last 10" also for runs of fewer episodes."""
+    from microbench.experiments.definitions import report_compare, report_epsilon
+    from microbench.experiments.runs import RunResult
+    steps = list(range(100, 100 + episodes))
+    results = [RunResult(RunSpec("compare", "stmq", "stmq", 1, episodes), steps,
+                         [True] * episodes, "0" * 64, 0.0)]
+    header = next(line for line in report_compare(results, tmp_path).splitlines()
+                  if line.startswith("| learner |"))
+    assert header.split(" | ")[3] == label
+    assert f"| {np.mean(steps[-10:]):.1f} |" in report_compare(results, tmp_path)
+    assert f"| {label} |" in report_epsilon(results, tmp_path)
