@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 PAPER = {"first_0.2": 83157.0, "first_0.4": 1875.8, "episode_50_0.4": 41.95}
-MARKERS = {"adhesion fixed": ("o", "tab:blue"), "release step only": ("s", "tab:gray"),
+MARKERS = {"physics fixed": ("D", "tab:purple"), "adhesion fixed": ("o", "tab:blue"), "release step only": ("s", "tab:gray"),
            "before the fix": ("^", "tab:gray")}
 
 
@@ -42,7 +42,8 @@ def main() -> None:
         ax.scatter(rise, late, marker=marker, color=colour, s=40, label=label, zorder=3)
         ax.annotate(str(number), (rise, late), textcoords="offset points", xytext=(4, 3),
                     fontsize=8)
-        lines.append(f"{number:>2}  {row['setting']} ({row['pass']} pass)")
+        when = row["pass"] if " " in row["pass"] else f"{row['pass']} pass"
+        lines.append(f"{number:>2}  {row['setting']} ({when})")
     paper_rise = PAPER["first_0.2"] / PAPER["first_0.4"]
     ax.scatter(paper_rise, PAPER["episode_50_0.4"], marker="*", s=160, color="tab:red",
                label="paper (50th episode)", zorder=4)
