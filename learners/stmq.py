@@ -169,13 +169,21 @@ class STMQ(Learner):
 
     # -- checkpoints: the same canonical layout as the reference's -------------------------
 
+    def _rings(self) -> np.ndarray:
+        """Pool indices of every FIFO of H, each oldest first, in H's order: the `_ring` of
+        each pair, concatenated, computed in one pass (a checkpoint is written at every
+        episode end, and H holds up to n_states * n_actions pairs)."""
+        rows = self.pairs[: self.n_h].astype(np.int64)
+        lengths = rows[:, _kernels.LEN]
+        firsts = np.cumsum(lengths) - lengths  # where each FIFO's entries begin in the result
+        within = np.arange(int(lengths.sum()), dtype=np.int64) - np.repeat(firsts, lengths)
+        return ((np.repeat(rows[:, _kernels.HEAD], lengths) + within)
+                % np.repeat(rows[:, _kernels.CAP], lengths) + np.repeat(rows[:, _kernels.START], lengths))
+
     def _extra_state(self) -> dict[str, np.ndarray | int | float | str]:
         n = self.n_h
         lengths = self.pairs[:n, _kernels.LEN].astype(np.int64)
-        if n:
-            idx = np.concatenate([self._ring(k) for k in range(n)])
-        else:
-            idx = np.zeros(0, dtype=np.int64)
+        idx = self._rings()
         return {
             "history": self.history(),
             "fifo_length": lengths,
