@@ -420,12 +420,29 @@ def _server_sink_class():
     return getattr(rr, "RelayServerSink", None) or rr.GrpcServerSink
 
 
+def file_sink(path: Path, *, footer: bool):
+    """Rerun's FileSink for `path`. `footer=False` writes no RRD footer: Rerun keeps the
+    metadata of every chunk in memory until the footer is written at the end, and a live
+    session makes chunks at each flush (about 50 KB a step when every step is flushed, as on a
+    physical bench: gigabytes within a day's session). The file stays a valid RRD
+    (`rerun rrd optimize` adds the footer); a killed session leaves none either way. Rerun
+    versions before the footer have no such option and keep nothing."""
+    if footer:
+        return rr.FileSink(path)
+    try:
+        return rr.FileSink(path, write_footer=False)
+    except TypeError:  # a rerun-sdk without footers
+        return rr.FileSink(path)
+
+
 def open_stream(target: str, *, bind: str = "127.0.0.1", recording_id: str | None = None,
-                application_id: str = APPLICATION_ID) -> tuple[rr.RecordingStream, str]:
+                application_id: str = APPLICATION_ID,
+                footer: bool = True) -> tuple[rr.RecordingStream, str]:
     """A dedicated RecordingStream sending to `target` (spawn | serve[:PORT] | PATH.rrd) with
     the default blueprint; returns it and a description of where it goes (the server's URI for
     serve). Serving binds `bind` (127.0.0.1 unless told otherwise). The viewer spawned is
-    `viewer_executable()`. Rerun's own failures come out as `RerunError`."""
+    `viewer_executable()`. A file gets Rerun's footer unless `footer=False` (`file_sink`: a
+    stream of unbounded length). Rerun's own failures come out as `RerunError`."""
     kind, arg = _parse_target(target)
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     bp = blueprint()
@@ -443,7 +460,7 @@ def open_stream(target: str, *, bind: str = "127.0.0.1", recording_id: str | Non
             return rec, server.uri
         path = Path(arg)
         path.parent.mkdir(parents=True, exist_ok=True)
-        rec.set_sinks(rr.FileSink(path), default_blueprint=bp)
+        rec.set_sinks(file_sink(path, footer=footer), default_blueprint=bp)
         return rec, str(path)
     except RerunError:
         raise
@@ -492,8 +509,9 @@ class RerunSink(StatelessSink):
     def handle(self, event) -> None:
         if isinstance(event, SessionStarted):
             if self.rec is None:
+                # no footer: its per-chunk metadata would grow with the session, in memory
                 self.rec, self.where = open_stream(self.target, bind=self.bind,
-                                                   recording_id=event.session_id)
+                                                   recording_id=event.session_id, footer=False)
                 if self.target.startswith("serve"):
                     print(f"Rerun: serving {self.where} (bound to {self.bind}); connect a viewer "
                           f"with `rerun --connect {self.where}`", file=sys.stderr, flush=True)

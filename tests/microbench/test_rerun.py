@@ -616,3 +616,47 @@ def test_view_of_a_recording_corrupt_in_the_middle_leaves_no_cut_rrd(tmp_path):
         result = CliRunner().invoke(view_command, [str(corrupt), "--rrd", str(out)])
         assert result.exit_code == 2 and "corrupted" in result.output, result.output
         assert not out.exists()
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    raise AssertionError("no VmRSS")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads VmRSS (Linux)")
+def test_a_live_rrd_flushed_every_step_does_not_grow_in_memory(tmp_path):
+    """On a physical bench a step outlasts `flush_every_s`, so the live sink flushes every
+    step; Rerun's file footer would keep every chunk's metadata in memory until the end (about
+    50 KB a step: 125 MB over these 2,500 steps, gigabytes over a day's 60,000). Without it
+    the process stays within a few MB, and the file still reads back, every step in it."""
+    steps_at = {}
+
+    class Measure(StatelessSinkBase):
+        name = "measure"
+        session = None
+        steps = 0
+
+        def handle(self, event):
+            from microbench.events import StepDone
+            if isinstance(event, StepDone):
+                self.steps += 1
+                if self.steps in (500, 3000):
+                    steps_at[self.steps] = _rss_bytes()
+                if self.steps == 3000:
+                    self.session.request_stop()
+
+    measure = Measure()
+    rrd = tmp_path / "live.rrd"
+    outcome = learn(Config().replace(session_episodes=1_000_000),
+                    progress=False, handle_signals=False,
+                    extra_sinks=[measure, RerunSink(str(rrd), flush_every_steps=1)],
+                    session_hook=lambda session: setattr(measure, "session", session))
+    assert outcome.result.global_step == 3000
+    grown_mb = (steps_at[3000] - steps_at[500]) / 1e6
+    assert grown_mb < 25, f"the process grew by {grown_mb:.0f} MB over 2,500 steps"
+    from microbench.rerun_sink import STATE
+    assert len(read_rrd(rrd)[STATE]) == 3000
