@@ -8,6 +8,8 @@ prints it as the last line of ``microbench bench --what learners --json``)::
     stmq_reference_sweep_ms    median time of one reference sweep on the same model
     stmq_speedup               stmq_reference_sweep_ms / stmq_sweep_ms, measured in this run
     stmq_sweep_ms_m20          the fast sweep with M_max = 20 (same pairs, 20 outcomes each)
+    stmq_checkpoint_ms_m20     median time of `state_dict()` on that model (a session
+                               checkpoints at every episode end)
     sweep_pairs, sweep_memory  |H| and M_max of the sweep measurement
     step_ms                    {learner: mean ms of observe + plan per real step}
     act_ms                     {learner: mean ms of act}
@@ -104,6 +106,7 @@ def _sweep_figures(quick: bool) -> dict[str, Any]:
     fast20 = _build_sweep_model("stmq", 20, n_states, transitions20)
     fast20.plan()
     fast20_ms = _time_calls(fast20.plan, 20 if quick else 200)
+    checkpoint_ms = _time_calls(fast20.state_dict, 5 if quick else 20)
     fast_median = float(np.median(fast_ms))
     ref_median = float(np.median(ref_ms))
     return {
@@ -112,6 +115,7 @@ def _sweep_figures(quick: bool) -> dict[str, Any]:
         "stmq_reference_sweep_ms": round(ref_median, 2),
         "stmq_speedup": round(ref_median / fast_median, 1),
         "stmq_sweep_ms_m20": round(float(np.median(fast20_ms)), 4),
+        "stmq_checkpoint_ms_m20": round(float(np.median(checkpoint_ms)), 2),
         "sweep_pairs": int(fast.n_h),
         "sweep_memory": memory,
     }

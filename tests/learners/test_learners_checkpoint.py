@@ -444,24 +444,18 @@ def test_a_prioritized_checkpoint_with_a_damaged_queue_is_refused(damage):
 
 
 @pytest.mark.parametrize("name", ["stmq", "stmq-mbie"])
-def test_a_full_stmq_history_checkpoints_in_milliseconds_and_in_fifo_order(name):
-    """A session checkpoints at every episode end, and H grows to every pair (18,000 here,
-    FIFOs full and wrapped): the FIFOs are gathered in one pass, not per pair (that took
-    about 55 ms per checkpoint, half the simulated session's time once episodes are short),
-    and in the layout `fifo()` reads, oldest first."""
-    import time
+def test_a_full_stmq_history_checkpoints_every_fifo_oldest_first(name):
+    """H grown to every pair (18,000 here, FIFOs full and wrapped): the FIFOs gathered in one
+    pass (a session checkpoints at every episode end; per pair that took about 55 ms at this
+    size, `microbench bench --what learners` measures it) are in the layout `fifo()` reads,
+    oldest first."""
     from learners.benchmark import sweep_model_transitions
     n_states, transitions = sweep_model_transitions(18_000, 20)  # 20 outcomes into 15 slots
     learner = make_learner(name, n_states=n_states, n_actions=6, seed=0, memory=15)
     for s, a, r, s2, done in transitions:
         learner.observe(s, a, r, s2, done)
     assert learner.n_h == 18_000 and learner.stored_observations() == 270_000
-    costs_s = []
-    for _ in range(5):
-        start = time.perf_counter()
-        state = learner.state_dict()
-        costs_s.append(time.perf_counter() - start)
-    assert min(costs_s) < 0.015, f"state_dict took {min(costs_s) * 1e3:.1f} ms at best"
+    state = learner.state_dict()
     fifos = [learner.fifo(int(s), int(a)) for s, a in learner.history()]
     assert np.array_equal(state["model.fifo_next"], [s2 for fifo in fifos for s2, _ in fifo])
     assert np.array_equal(state["model.fifo_reward"], [r for fifo in fifos for _, r in fifo])

@@ -917,16 +917,21 @@ def _part_lost_on_seed_2(spec):
     return run_learning(spec)
 
 
-class _ErrorWithItsOwnInit(Exception):
-    """An error that does not unpickle (its __init__ refuses its message alone)."""
-
-    def __init__(self, code: int, meaning: str) -> None:
-        super().__init__(f"{code}: {meaning}")
+def _refuse_to_unpickle():
+    raise TypeError("this outcome does not unpickle")
 
 
-def _unpicklable_error_on_seed_2(spec):
+class _Unloadable:
+    """An outcome that pickles but does not unpickle (as a third-party error whose __init__
+    refuses its message alone)."""
+
+    def __reduce__(self):
+        return (_refuse_to_unpickle, ())
+
+
+def _unloadable_outcome_on_seed_2(spec):
     if spec.seed == 2:
-        raise _ErrorWithItsOwnInit(7, "what a third-party library raised")
+        return _Unloadable()
     return run_learning(spec)
 
 
@@ -982,8 +987,9 @@ def test_a_defect_in_a_run_names_the_run_then_shows_its_traceback(tmp_path, monk
 def test_an_outcome_that_does_not_unpickle_is_not_called_a_dead_worker():
     from microbench.experiments.executor import WorkerLost
     with pytest.raises(WorkerLost, match=r"a run's outcome could not be sent back from its "
-                       r"worker process \(TypeError: .*\); run with --workers 1") as raised:
-        list(LocalExecutor(workers=2).imap(_unpicklable_error_on_seed_2, _specs()))
+                       r"worker process \(TypeError: this outcome does not unpickle\); run with "
+                       r"--workers 1") as raised:
+        list(LocalExecutor(workers=2).imap(_unloadable_outcome_on_seed_2, _specs()))
     assert "died" not in str(raised.value)
 
 
