@@ -329,7 +329,7 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
     from drivers.errors import DeviceError
 
     from .experiments import EXPERIMENTS, make_executor, run_experiment
-    from .experiments.executor import ExecutorError, RunFailed, WorkerLost
+    from .experiments.executor import ExecutorError, RunFailed, WorkerCodeDiffers, WorkerLost
     from .experiments.model_world import ModelTableMissing
     if name in ("efficiency", "all"):
         _check_experiment_options(ctx, name, world)
@@ -379,6 +379,9 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
             except WorkerLost as exc:
                 device_fail(exc, f"{each}'s CSV, plot and report section are as they were; "
                                  f"{_kept_runs_text(exc)}")
+            except WorkerCodeDiffers as exc:
+                _fail(f"{exc}; {each}'s CSV, plot and report section are as they were; "
+                      f"{_kept_runs_text(exc)}")
             except RunFailed as exc:
                 kept = (f"{each}'s CSV, plot and report section are as they were; "
                         f"{_kept_runs_text(exc)}")

@@ -4,7 +4,9 @@ A run is a picklable top-level function applied to a picklable spec; its result 
 the spec (seeds included), so the same experiment gives the same numbers on any executor.
 `map` yields (index, result) pairs as runs finish, so callers can show progress, and returns
 them all; callers sort by index. A worker that dies mid-run raises `WorkerLost`, a run that
-raises `RunFailed` (its error the cause).
+raises `RunFailed` (its error the cause). On Dask, a worker that runs other code than this
+process raises `WorkerCodeDiffers` (its result is not used), and a scheduler that goes away
+`SchedulerLost`; whatever stops `imap`, the runs it has not yielded are cancelled.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator, Sequence
 
 from drivers.errors import PicklesByState
+
+from . import journal
 
 
 #: Address schemes of a Dask scheduler (`SCHEME://HOST:PORT`).
@@ -42,6 +46,16 @@ class WorkerLost(RunsStopped):
     """A worker process died in the middle of a run (killed: the out-of-memory killer, `kill
     -9`, a Dask worker lost again and again), or a run's outcome could not be sent back from
     it (a result or an error that does not unpickle)."""
+
+
+class SchedulerLost(WorkerLost):
+    """The Dask scheduler went away (or cancelled the runs) in the middle of the runs."""
+
+
+class WorkerCodeDiffers(RunsStopped):
+    """A Dask worker ran a run with other code than this process: its `journal.run_code_digest`
+    (the source of drivers/, learners/ and microbench/, the numpy, pymunk and OpenCV versions)
+    is not this process's, so its result would not be what this code gives; it is not used."""
 
 
 class RunFailed(RunsStopped):
@@ -180,24 +194,138 @@ class DaskExecutor(Executor):
                     "prints it) or drop --dask") from None
             self._owned = True
         self.name = f"dask ({self.client.scheduler.address})"
+        self._code = journal.run_code_digest()
+        try:
+            _check_workers_code(self.client, self._code)
+        except BaseException:
+            self.close()
+            raise
 
     def imap(self, fn, specs):
-        from distributed import as_completed as dask_completed
-        futures = self.client.map(fn, list(specs), pure=False)
-        index = {f.key: i for i, f in enumerate(futures)}
+        from concurrent.futures import CancelledError
+
         from distributed import KilledWorker
-        for future in dask_completed(futures):
-            try:
-                result = future.result()
-            except KilledWorker as exc:
-                raise WorkerLost(f"the Dask workers running a run died ({exc})") from None
-            except Exception as exc:
-                raise RunFailed(index[future.key], exc) from exc
-            yield index[future.key], result
+        from distributed import as_completed as dask_completed
+        futures = self.client.map(_WithCodeDigest(fn), list(specs), pure=False)
+        index = {f.key: i for i, f in enumerate(futures)}
+        finished = False
+        try:
+            for future in dask_completed(futures):
+                try:
+                    code, result = future.result()
+                except KilledWorker as exc:
+                    raise WorkerLost(f"the Dask workers running a run died ({exc})") from None
+                except CancelledError as exc:
+                    raise _cancelled(exc, self.client.scheduler.address) from None
+                except Exception as exc:
+                    raise RunFailed(index[future.key], exc) from exc
+                if code != self._code:
+                    raise WorkerCodeDiffers(_other_code_text(
+                        self.client.who_has(future).get(future.key) or ("a worker",),
+                        code, self._code) + ", then run the same command again (its run "
+                        "was not kept)") from None
+                yield index[future.key], result
+            finished = True
+        finally:
+            if not finished:
+                # An error, Ctrl-C or a caller that stopped early: the runs not yet yielded are
+                # dropped from the cluster (a running one ends on its worker, unused) instead
+                # of running on into nothing; a scheduler that is gone holds none.
+                _cancel(self.client, futures)
 
     def close(self) -> None:
-        if self._owned:
+        if not self._owned:
+            return
+        if self.client.status == "running":
             self.client.close()
+            return
+        # The scheduler went away: closing cancels the client's attempts to reconnect, which
+        # `distributed` logs as an error without a message (an empty `error:` line after the
+        # experiment's own)
+        import logging
+        client_log = logging.getLogger("distributed.client")
+        level = client_log.level
+        client_log.setLevel(logging.CRITICAL)
+        try:
+            self.client.close()
+        finally:
+            client_log.setLevel(level)
+
+
+class _WithCodeDigest:
+    """`fn(spec)` on a worker, returned with the digest of the code that ran it
+    (`journal.run_code_digest`, computed there, once per worker process)."""
+
+    def __init__(self, fn: Callable[[Any], Any]) -> None:
+        self.fn = fn
+
+    def __call__(self, spec: Any) -> tuple[str, Any]:
+        return _worker_code_digest(), self.fn(spec)
+
+
+def _worker_code_digest() -> str:
+    """`journal.run_code_digest` of the process this runs in (a top-level function, so that
+    a worker computes its own)."""
+    return journal.run_code_digest()
+
+
+def _other_code_text(workers, theirs: str, ours: str) -> str:
+    return (f"the Dask worker {', '.join(map(str, workers))} runs other code than this "
+            f"client (code digest {theirs[:12]} there, {ours[:12]} here: another checkout of "
+            "drivers/, learners/ or microbench/, or other numpy, pymunk or OpenCV versions); "
+            "give every worker this checkout and these packages")
+
+
+def _unpickled() -> None:
+    """Nothing: that the scheduler unpickles this function says it imports this microbench
+    (one of this module's version at least)."""
+
+
+def _check_workers_code(client, ours: str) -> None:
+    """`ExecutorError` when the scheduler cannot import microbench (it unpickles the runs: each
+    would fail with Dask's "Error during deserialization of the task graph"), or a worker
+    connected now cannot or runs other code than this process (`_worker_code_digest`);
+    workers that join later are checked by each run they return (`WorkerCodeDiffers`)."""
+    address = client.scheduler.address
+    try:
+        client.run_on_scheduler(_unpickled)
+    except (ImportError, AttributeError) as exc:  # no microbench there, or an older one
+        raise ExecutorError(
+            f"--dask {address}: the scheduler cannot import this microbench "
+            f"({type(exc).__name__}: {exc}), and it unpickles every run; start it where this "
+            "checkout is installed (its folder on the scheduler's PYTHONPATH, or "
+            "`pip install -e`)") from None
+    answers = client.run(_worker_code_digest, on_error="return")
+    for worker, answer in sorted(answers.items()):
+        if isinstance(answer, BaseException):
+            raise ExecutorError(
+                f"--dask {address}: the worker {worker} cannot run microbench's runs "
+                f"({answer}); install this checkout there (its folder on the worker's "
+                "PYTHONPATH, or `pip install -e`) and start the worker again")
+        if answer != ours:
+            raise ExecutorError(f"--dask {address}: {_other_code_text([worker], answer, ours)}")
+
+
+def _cancelled(exc: BaseException, address: str) -> WorkerLost:
+    """What a run that Dask cancelled means: the scheduler gone (the client cancels every
+    run it lost), or a cancel from elsewhere (another client, a restart)."""
+    reason = getattr(exc, "reason", None) or "no reason given"
+    if reason == "scheduler-connection-lost":
+        return SchedulerLost(f"the Dask scheduler {address} went away in the middle of the runs; "
+                             "start it again (`dask scheduler`, and its workers), then run the "
+                             "same command")
+    return WorkerLost(f"the Dask cluster cancelled a run ({reason}: a restart, or another "
+                      "client's cancel); run the same command again")
+
+
+def _cancel(client, futures) -> None:
+    """Drop `futures` from the cluster; nothing to do where the scheduler is gone."""
+    if client.status != "running":
+        return
+    try:
+        client.cancel(futures)
+    except Exception:  # noqa: BLE001 - the scheduler went away meanwhile: it holds no runs
+        pass
 
 
 #: What the client is given beyond `timeout_s` before the connection counts as hung.

@@ -1007,3 +1007,152 @@ def test_the_tables_say_which_episodes_their_late_mean_is_of(tmp_path, episodes,
     assert header.split(" | ")[3] == label
     assert f"| {np.mean(steps[-10:]):.1f} |" in report_compare(results, tmp_path)
     assert f"| {label} |" in report_epsilon(results, tmp_path)
+
+
+def _cluster():
+    from distributed import LocalCluster
+    return LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                        dashboard_address=None)
+
+
+@pytest.mark.slow
+def test_dask_workers_running_other_code_are_refused_and_their_runs_never_used(
+        tmp_path, monkeypatch):
+    """A worker of another checkout (or numpy, pymunk, OpenCV) gave other numbers, mixed
+    silently into the CSV and the journal, whose digest is this process's: it is refused at
+    connect, and a run one returns later (a worker that joined since) is not used."""
+    from click.testing import CliRunner
+    from distributed import Client
+
+    from microbench.cli import main
+    from microbench.experiments import executor, journal
+    from microbench.experiments.executor import ExecutorError, WorkerCodeDiffers
+    with _cluster() as cluster, Client(cluster) as client:
+        with DaskExecutor(client) as dask:  # the same code: accepted, its runs used
+            assert len(list(dask.imap(run_learning, _specs()[:1]))) == 1
+        monkeypatch.setattr(journal, "run_code_digest", lambda: "0" * 64)  # this side differs
+        with pytest.raises(ExecutorError, match=r"the Dask worker tcp://\S+ runs other code "
+                                                r"than this client \(code digest \w{12} there, "
+                                                r"000000000000 here"):
+            DaskExecutor(client)
+        out = tmp_path / "out"
+        result = CliRunner().invoke(main, ["experiment", "compare", "--runs", "1", "--dask",
+                                           cluster.scheduler_address, "--out", str(out)])
+        assert result.exit_code == 2, (result.output, result.exception)
+        assert re.search(r"^error: --dask tcp://127\.0\.0\.1:\d+: the Dask worker \S+ runs "
+                         r"other code than this client .*give every worker this checkout",
+                         result.stderr), result.stderr
+        assert not out.exists()
+        monkeypatch.setattr(executor, "_check_workers_code", lambda client, ours: None)
+        with DaskExecutor(client) as dask, pytest.raises(WorkerCodeDiffers, match="its run was not kept"):
+            list(dask.imap(run_learning, _specs()))
+
+
+def test_a_dask_worker_that_cannot_import_microbench_is_named_at_connect():
+    """Such a worker dies on its first run's unpickling, without a word to the client; with
+    only such workers the experiment waited for ever at 0 runs."""
+    from microbench.experiments.executor import ExecutorError, _check_workers_code
+
+    class Client:
+        class scheduler:
+            address = "tcp://10.0.0.1:8786"
+
+        def run_on_scheduler(self, function):
+            pass
+
+        def run(self, function, on_error):
+            assert on_error == "return"
+            return {"tcp://10.0.0.2:4001": Exception(
+                "ModuleNotFoundError(\"No module named 'microbench'\")")}
+    with pytest.raises(ExecutorError, match=r"^--dask tcp://10.0.0.1:8786: the worker "
+                       r"tcp://10.0.0.2:4001 cannot run microbench's runs \(ModuleNotFound.*"
+                       r"\); install this checkout there"):
+        _check_workers_code(Client(), "0" * 64)
+
+    class SchedulerWithout(Client):
+        def run_on_scheduler(self, function):
+            raise ModuleNotFoundError("No module named 'microbench'")
+    with pytest.raises(ExecutorError, match=r"^--dask tcp://10.0.0.1:8786: the scheduler cannot "
+                       r"import this microbench \(ModuleNotFoundError: No module named 'microbench'\), "
+                       r"and it unpickles "
+                       r"every run; start it where this checkout is installed"):
+        _check_workers_code(SchedulerWithout(), "0" * 64)
+
+
+def _fail_first_then_sleep_and_mark(spec):
+    """A worker run: run 0 raises at once; the others sleep `spec[1]` s, then mark."""
+    import time
+    from pathlib import Path
+    folder, seconds, index = spec
+    if index == 0:
+        raise ValueError("run 0 fails")
+    time.sleep(seconds)
+    (Path(folder) / f"run{index}").touch()
+    return index
+
+
+@pytest.mark.slow
+def test_a_failed_run_on_dask_drops_the_other_runs_from_the_cluster(tmp_path):
+    """The cluster ran every other run to the end after one failed (or after Ctrl-C), into
+    nothing: as long as the error was kept (a notebook's last traceback), so were the runs."""
+    import time
+
+    from distributed import Client
+
+    from microbench.experiments.executor import RunFailed
+    specs = [(str(tmp_path), 0.5, i) for i in range(12)]
+    with _cluster() as cluster, Client(cluster) as client, DaskExecutor(client) as dask:
+        with pytest.raises(RunFailed) as raised:
+            list(dask.imap(_fail_first_then_sleep_and_mark, specs))
+        assert raised.value.index == 0
+        time.sleep(3.0)  # time for the other 11 to finish two at a time, had they run on
+        assert len(list(tmp_path.iterdir())) <= 3  # those under way when run 0 failed
+        assert not client.run_on_scheduler(lambda dask_scheduler: list(dask_scheduler.tasks))
+
+
+@pytest.mark.slow
+def test_a_scheduler_that_goes_away_is_said_so_at_once_not_a_defect_in_a_run(tmp_path, caplog):
+    """A killed scheduler was "error: stmq/seed2 raised FutureCancelledError ..." and a
+    traceback (a defect in that run), then an empty `error:` line (the client's close); it is
+    `SchedulerLost`, a `WorkerLost`, at once, and the close says nothing."""
+    import logging
+    import os
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from microbench.experiments.executor import SchedulerLost
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    bin_dir = Path(sys.executable).parent
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    scheduler = subprocess.Popen([bin_dir / "dask", "scheduler", "--host", "127.0.0.1",
+                                  "--port", str(port), "--no-dashboard"], env=env,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = subprocess.Popen([bin_dir / "dask", "worker", address, "--nthreads", "1",
+                               "--no-dashboard", "--death-timeout", "5"], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        from distributed import Client
+        with Client(address, timeout="20s") as probe:
+            probe.wait_for_workers(1, timeout=30)
+        with DaskExecutor(address) as dask:
+            runs = dask.imap(time.sleep, [1.0] * 20)  # the scheduler imports no test module
+            next(runs)
+            scheduler.kill()
+            start = time.monotonic()
+            with pytest.raises(SchedulerLost, match=rf"the Dask scheduler {address} went away "
+                                                    r"in the middle of the runs; start it again"):
+                next(runs)
+            assert time.monotonic() - start < 5.0
+            caplog.clear()
+            caplog.set_level(logging.ERROR)
+        assert not [r for r in caplog.records if r.name.startswith("distributed")]
+    finally:
+        for process in (scheduler, worker):
+            process.kill()
+            process.wait(timeout=30)
+
