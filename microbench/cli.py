@@ -330,7 +330,7 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
 
     from .experiments import EXPERIMENTS, make_executor, run_experiment
     from .experiments.executor import ExecutorError, RunFailed, WorkerCodeDiffers, WorkerLost
-    from .experiments.model_world import ModelTableMissing
+    from .experiments.model_world import ModelTableMissing, shared_filesystem_text
     if name in ("efficiency", "all"):
         _check_experiment_options(ctx, name, world)
     if name in ("value-map", "all") and runs != 1 and \
@@ -387,6 +387,10 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
                         f"{_kept_runs_text(exc)}")
                 if isinstance(exc.error, DeviceError):  # the simulated bench's own errors
                     device_fail(exc.error, f"in {exc.run}; {kept}")
+                if isinstance(exc.error, ModelTableMissing):  # as a worker's learning raises it
+                    here = Path(exc.error.path).exists()  # then a worker that cannot see OUT
+                    _fail(f"{shared_filesystem_text(exc.error.path) if here else exc.error}; "
+                          f"{kept}")
                 # anything else is a defect: the line says which run and what is kept, the
                 # traceback (a worker's, as its cause) follows
                 click.echo(f"error: {exc.run} raised {exc}; {kept}", err=True)

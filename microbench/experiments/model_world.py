@@ -11,7 +11,8 @@ them (the part's sub-pixel position and the friction drawn per push are averaged
 samples). No frames, no recording: this world is for experiments that only count steps.
 
 The table lives in a file (the efficiency cache, `model-<hash>.npz`); each worker process
-loads it once. With `--dask`, the path must be readable by the workers.
+loads it once. With `--dask`, the path must be readable by the workers: OUT on a filesystem
+they share, at the same path (else `ModelTableMissing`, told as `shared_filesystem_text`).
 """
 
 from __future__ import annotations
@@ -23,11 +24,27 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.errors import PicklesByState
+
 from .runs import RunResult, RunSpec
 
 
-class ModelTableMissing(RuntimeError):
-    """A learning's model table is not where its experiment built it (removed meanwhile)."""
+class ModelTableMissing(PicklesByState, RuntimeError):
+    """A learning's model table is not at `path` where the learning runs: removed meanwhile,
+    or (`shared_filesystem_text`) a Dask worker that does not see the client's OUT folder."""
+
+    def __init__(self, path: str) -> None:
+        super().__init__(f"model table {path} is gone (removed while the experiment ran?); "
+                         "run the experiment again: it samples the table anew")
+        self.path = path
+
+
+def shared_filesystem_text(path: str) -> str:
+    """What a table missing on a worker but present here means: `--world model` on a Dask
+    cluster needs OUT on a filesystem the workers share."""
+    return (f"a Dask worker cannot read model table {path}, which is here: --world model "
+            "reads the table from OUT on every worker, so OUT must be on a filesystem each "
+            "worker mounts at the same path; give such an --out, or drop --dask")
 
 
 @functools.lru_cache(maxsize=2)
@@ -36,8 +53,7 @@ def _load_table(path: str) -> np.ndarray:
         with np.load(path, allow_pickle=False) as npz:
             return np.ascontiguousarray(npz["next_states"])
     except FileNotFoundError:
-        raise ModelTableMissing(f"model table {path} is gone (removed while the experiment ran?); "
-                                "run the experiment again: it samples the table anew") from None
+        raise ModelTableMissing(path) from None
 
 
 def run_learning_on_model(spec: RunSpec, model_path: str) -> RunResult:

@@ -19,6 +19,7 @@ from drivers.settings import SettingError
 from learners.errors import LearnerConfigError
 from microbench.experiments.executor import RunFailed
 from microbench.experiments.journal import ExperimentInterrupted
+from microbench.experiments.model_world import ModelTableMissing
 from microbench.interrupts import Interrupted
 from replay.errors import RecordingError, ReplayDivergence, UnrecordedTransition
 
@@ -37,6 +38,7 @@ SAMPLES = {
     UnrecordedTransition: UnrecordedTransition(17, 3, (40, 41), ["a.mcap", "b.mcap"]),
     Interrupted: Interrupted(15),
     ExperimentInterrupted: ExperimentInterrupted("compare", None, 3, 140, written=False),
+    ModelTableMissing: ModelTableMissing("out/model-0123456789abcdef.npz"),
     RunFailed: RunFailed(7, SettingError("sim_friction", -1.0, "a number >= 0")),
 }
 

@@ -98,12 +98,12 @@ def test_a_model_table_removed_mid_experiment_is_named_not_a_write_error(tmp_pat
         model_world.run_learning_on_model(RunSpec("t", "stmq", "stmq", 3, 1, TINY), gone)
 
     def removed(name, **kwargs):  # as a worker's learning raises it, through the executor
-        raise ModelTableMissing(f"model table {gone} is gone")
+        raise ModelTableMissing(gone)
     monkeypatch.setattr(microbench.experiments, "run_experiment", removed)
     result = CliRunner().invoke(main, ["experiment", "compare", "--runs", "1", "--out",
                                        str(tmp_path / "out"), "--workers", "1"])
     assert result.exit_code == 2, result.output
-    assert "is gone; compare's CSV, plot and report section are as they were" in result.output
+    assert "anew; compare's CSV, plot and report section are as they were" in result.output
     assert "writable" not in result.output
 
 
@@ -1156,3 +1156,41 @@ def test_a_scheduler_that_goes_away_is_said_so_at_once_not_a_defect_in_a_run(tmp
             process.kill()
             process.wait(timeout=30)
 
+
+def test_a_model_table_a_dask_worker_cannot_read_is_told_as_such_not_a_defect(
+        tmp_path, monkeypatch):
+    """`--world model` reads the table from OUT on each worker: a worker on another machine
+    raised ModelTableMissing, which reached the command inside RunFailed as a "defect" with a
+    traceback, and said the table was removed (it is here) and to run again (which fails the
+    same)."""
+    from click.testing import CliRunner
+
+    from microbench.cli import main
+    from microbench.experiments import efficiency, model_world
+    from microbench.experiments.model_world import ModelTableMissing
+
+    def sampled(executor, *, samples, cache_dir, overrides, progress, desc):
+        efficiency.model_path(cache_dir, samples, overrides).write_bytes(b"")  # here only
+
+    def not_on_the_worker(path):
+        raise ModelTableMissing(path)
+    monkeypatch.setattr(efficiency, "build_model_showing_progress", sampled)
+    monkeypatch.setattr(model_world, "_load_table", not_on_the_worker)
+    out = tmp_path / "out"
+    command = ["experiment", "epsilon", "--world", "model", "--runs", "1", "--episodes", "1",
+               "--workers", "1", "--out", str(out)]
+    result = CliRunner().invoke(main, command)
+    assert result.exit_code == 2, (result.output, result.exception)
+    assert "Traceback" not in result.stderr
+    assert re.fullmatch(r"error: a Dask worker cannot read model table \S+/model-\w+\.npz, "
+                        r"which is here: .*same path; give such an --out, or drop --dask; "
+                        r"epsilon's CSV, plot and report section are as they were; run it "
+                        r"again: its results depend only on the seeds",
+                        result.stderr.splitlines()[-1]), result.stderr
+    for table in out.glob("model-*.npz"):
+        table.unlink()  # gone here too: removed while the experiment ran
+    monkeypatch.setattr(efficiency, "build_model_showing_progress", lambda *a, **k: None)
+    result = CliRunner().invoke(main, command)
+    assert result.exit_code == 2, (result.output, result.exception)
+    assert re.match(r"error: model table \S+ is gone \(removed while the experiment ran\?\); "
+                    r"run the experiment again", result.stderr.splitlines()[-1]), result.stderr
