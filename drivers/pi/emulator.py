@@ -127,6 +127,64 @@ class _Axis:
         return self.motion.is_moving(now_ns) or self.pending_mm is not None
 
 
+#: How many of its last commands an emulated controller keeps in `received` (about 6 MB).
+COMMANDS_KEPT = 100_000
+
+
+class CommandLog(Sequence):
+    """The commands a controller received, in order, of which the last `kept` are held:
+    indexed as if every one were (`len` counts them all, `log[mark:]` is what came since
+    `len` was `mark`), so that a session of days (the driver polls `ONT?` and `ERR?` every
+    10 ms of a move: about 200 commands a second) does not grow the emulator without bound.
+    Asking for a command no longer held raises IndexError naming how many are. Safe to read
+    from one thread while the emulator appends from another."""
+
+    def __init__(self, kept: int = COMMANDS_KEPT) -> None:
+        if kept < 1:
+            raise ValueError(f"kept {kept!r} must be at least 1")
+        self.kept = int(kept)
+        self._items: list[str] = []
+        self._dropped = 0  # commands received before the first one held
+        self._lock = threading.Lock()
+
+    def append(self, command: str) -> None:
+        with self._lock:
+            self._items.append(command)
+            if len(self._items) >= 2 * self.kept:  # trimmed in batches: appends stay O(1)
+                excess = len(self._items) - self.kept
+                del self._items[:excess]
+                self._dropped += excess
+
+    def __len__(self) -> int:
+        with self._lock:
+            return self._dropped + len(self._items)
+
+    def __iter__(self):
+        with self._lock:
+            return iter(self._items[:])
+
+    def __getitem__(self, index):
+        with self._lock:
+            total = self._dropped + len(self._items)
+            if isinstance(index, slice):
+                start, stop, step = index.indices(total)
+                if step != 1:
+                    raise ValueError("a command log slices with step 1 only")
+                if start < self._dropped and start < stop:
+                    raise IndexError(self._lost(start))
+                return self._items[max(start - self._dropped, 0):max(stop - self._dropped, 0)]
+            position = index + total if index < 0 else index
+            if not 0 <= position < total:
+                raise IndexError(f"command {index} of {total}")
+            if position < self._dropped:
+                raise IndexError(self._lost(position))
+            return self._items[position - self._dropped]
+
+    def _lost(self, position: int) -> str:
+        return (f"command {position} is no longer held: the log keeps the last {self.kept} "
+                f"(commands {self._dropped} to {self._dropped + len(self._items) - 1})")
+
+
 class PIControllerEmulator:
     """One PI GCS 2.0 controller with `n_axes` axes named "1".."N".
 
@@ -165,8 +223,9 @@ class PIControllerEmulator:
         self._error = 0
         self._lock = threading.RLock()
         self._notify: list[tuple[str, Motion]] = []
-        #: Every command received, in order (lines as text, single bytes as "#<n>").
-        self.received: list[str] = []
+        #: The commands received, in order (lines as text, single bytes as "#<n>"): the last
+        #: `COMMANDS_KEPT` of them, indexed from the first (`CommandLog`).
+        self.received = CommandLog()
 
     # ------------------------------------------------------------------ inspection (hil, tests)
     @property

@@ -200,3 +200,29 @@ def test_a_server_refused_for_duplicate_addresses_leaves_no_pty_open():
         with pytest.raises(ValueError, match="address 1"):
             EmulatorServer([PIControllerEmulator(1, address=1), PIControllerEmulator(1, address=1)])
     assert fds() == before
+
+
+def test_the_command_log_keeps_its_last_commands_indexed_from_the_first():
+    """A controller polled for days (about 200 commands a second while a stage moves) keeps
+    a bounded log; marks taken with len() still slice what came since."""
+    from drivers.pi.emulator import CommandLog
+    log = CommandLog(kept=10)
+    for k in range(25):
+        log.append(f"POS? {k}")
+    assert len(log) == 25  # every command counted
+    assert len(list(log)) <= 20 and list(log)[-1] == "POS? 24"  # at most twice kept held
+    mark = len(log)
+    log.append("HLT")
+    log.append("#24")
+    assert log[mark:] == ["HLT", "#24"] and log[-1] == "#24" and log[-2] == "HLT"
+    assert log[mark] == "HLT" and "HLT" in log and log.count("#24") == 1
+    assert log[20:22] == ["POS? 20", "POS? 21"]
+    with pytest.raises(IndexError, match="no longer held: the log keeps the last 10"):
+        log[0]
+    with pytest.raises(IndexError, match="no longer held"):
+        log[0:]
+    with pytest.raises(IndexError):
+        log[27]
+    for k in range(1000):  # and stays bounded
+        log.append("ONT? 1")
+    assert len(log) == 1027 and len(list(log)) < 20
