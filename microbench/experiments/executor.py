@@ -33,9 +33,10 @@ class ExecutorError(PicklesByState, RuntimeError):
 
 
 class RunsStopped(ExecutorError):
-    """Runs stopped by something else than Ctrl-C (`WorkerLost`, `RunFailed`). The experiment
-    that ran them sets which of its `total` runs are kept: `finished` of them, in `journal`
-    (None when none), as `ExperimentInterrupted` says after Ctrl-C."""
+    """Runs stopped by something else than Ctrl-C (`WorkerLost`, `RunFailed`,
+    `WorkerCodeDiffers`). The experiment that ran them sets which of its `total` runs are
+    kept: `finished` of them, in `journal` (None when none), as `ExperimentInterrupted` says
+    after Ctrl-C."""
 
     journal = None
     finished = 0
