@@ -373,3 +373,32 @@ def read_attachments_indexed(f: IO[bytes]) -> list[tuple[int, Attachment]] | Non
         return out
     except (_Bad, struct.error):
         return None
+
+
+def messages_at(f: IO[bytes], offset: int) -> list[tuple]:
+    """The message events (as `scan` yields them) of the top-level record at `offset`: a
+    Chunk's messages in order (its size and CRC checked), or a Message alone. Raises
+    ValueError if no whole, well-formed Chunk or Message record starts there (the file changed
+    since the offset was read), OSError from reading the file."""
+    f.seek(0, 2)
+    size = f.tell()
+    if not 8 <= offset <= size - 9:
+        raise ValueError(f"no record at offset {offset} of a file of {size} bytes")
+    f.seek(offset)
+    opcode, length = _HDR.unpack(f.read(9))
+    if length > size - offset - 9:
+        raise ValueError(f"the record at offset {offset} runs past the end of the file")
+    try:
+        if opcode == Opcode.CHUNK:
+            body = f.read(length)
+            return [e for e in _chunk_events(_read_chunk(body), offset) if e[0] == "message"]
+        if opcode == Opcode.MESSAGE:
+            body = f.read(length)
+            if length < _MSG.size:
+                raise _Bad("message record too short")
+            channel_id, sequence, log_time, publish_time = _MSG.unpack_from(body, 0)
+            return [("message", offset, channel_id, log_time, publish_time, sequence,
+                     bytes(body[_MSG.size:]))]
+    except _Bad as exc:
+        raise ValueError(str(exc)) from None
+    raise ValueError(f"no chunk or message record at offset {offset} (opcode 0x{opcode:02x})")

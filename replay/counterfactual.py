@@ -208,6 +208,7 @@ class CounterfactualBench:
             self._sim.stop()
 
     def close(self) -> None:
+        self.model.close()
         if self._sim is not None:
             self._sim.close()
             self._sim = None

@@ -14,14 +14,19 @@ the nearest reachable one. Every
 recorded state is checked against this numbering when the model is built (a recording whose
 task numbered states otherwise raises `RecordingError`).
 
-Frames are kept in memory (about 1 kB to 16 kB each): a pool of recordings of some 10^5 steps
-fits; larger pools would need outcomes kept as file offsets (not done).
+Frames are not kept in memory: an outcome keeps where its frame lies in its file (a
+`replay.reader.FrameRef`) and reads it back when asked (`Outcome.frame`, `View.frame`, through
+the model's `FrameStore`, which keeps the files open until `close()`). A day's recording (60,000
+steps of 16 kB frames, about 1 GB) makes a model of some 110 MB (about 1.8 kB a step: the push
+report, the step's values and the frame's place), where keeping its frames took 1.1 GB. A
+frame that no longer decodes, or a file changed since the model was built, raises
+`RecordingError` when the frame is read.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,32 +35,46 @@ from drivers.pixel_grid import PixelGrid
 from drivers.types import N_ACTIONS, Frame, PushReport
 
 from .errors import RecordingError
-from .reader import Recording
+from .reader import FrameRef, FrameStore, Recording
 from .script import ResetFrame, ResetPush, Step, iter_script
 from .settings import check_same_push_lengths, recording_geometry
 
 
 @dataclass(frozen=True)
 class Outcome:
-    """One recorded outcome of a push: what the bench reported and saw after it."""
+    """One recorded outcome of a push: what the bench reported and saw after it (the frame
+    read back from its file by `frame`)."""
 
     report: PushReport
-    frame: Frame
+    frame_ref: FrameRef
     next_x_px: float
     next_y_px: float
     next_state: int
     reward: float
     terminal: bool
     source: str  # "path#episode/step"
+    store: FrameStore = field(repr=False, compare=False)
+
+    @property
+    def frame(self) -> Frame:
+        """The frame after the push, read from the recording (RecordingError if it fails)."""
+        return self.store.load(self.frame_ref)
 
 
 @dataclass(frozen=True)
 class View:
-    """A recorded frame of the part in some state (a reset may put the part there)."""
+    """A recorded frame of the part in some state (a reset may put the part there), read
+    back from its file by `frame`."""
 
-    frame: Frame
+    frame_ref: FrameRef
     x_px: float
     y_px: float
+    store: FrameStore = field(repr=False, compare=False)
+
+    @property
+    def frame(self) -> Frame:
+        """The recorded frame (RecordingError if it cannot be read)."""
+        return self.store.load(self.frame_ref)
 
 
 def visits_histogram(counts) -> dict[str, int]:
@@ -83,6 +102,7 @@ class EmpiricalModel:
         self.views: dict[int, list[View]] = defaultdict(list)
         self.paths: list[str] = []
         self.steps = 0
+        self.frames = FrameStore()
 
     @classmethod
     def from_recordings(cls, recordings: list[Recording]) -> "EmpiricalModel":
@@ -114,7 +134,7 @@ class EmpiricalModel:
         """Add the steps (and the frames of resets) of one recording."""
         path = str(recording.paths[0])
         self.paths.append(path)
-        for item in iter_script(recording):
+        for item in iter_script(recording, frame_refs=True):
             if isinstance(item, (ResetFrame, ResetPush)):
                 continue  # reset frames are not located here; step frames give the views
             if not isinstance(item, Step):
@@ -127,11 +147,18 @@ class EmpiricalModel:
                 raise RecordingError(f"{where}: action {rec.action} outside 0..{self.n_actions - 1}",
                                      path=path)
             self.outcomes[(rec.state, rec.action)].append(Outcome(
-                report=item.push.report, frame=item.frame, next_x_px=rec.next_x_px,
+                report=item.push.report, frame_ref=item.frame, next_x_px=rec.next_x_px,
                 next_y_px=rec.next_y_px, next_state=rec.next_state, reward=rec.reward,
-                terminal=rec.terminal, source=f"{path}#{rec.episode}/{rec.step}"))
-            self.views[rec.next_state].append(View(item.frame, rec.next_x_px, rec.next_y_px))
+                terminal=rec.terminal, source=f"{path}#{rec.episode}/{rec.step}",
+                store=self.frames))
+            self.views[rec.next_state].append(View(item.frame, rec.next_x_px, rec.next_y_px,
+                                                   self.frames))
             self.steps += 1
+
+    def close(self) -> None:
+        """Close the recording files the frames are read from (a later read opens them
+        again)."""
+        self.frames.close()
 
     # --- queries ----------------------------------------------------------------------
     def outcomes_of(self, state: int, action: int) -> list[Outcome]:

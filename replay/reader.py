@@ -22,7 +22,9 @@ Contract
 - Iterating a Recording yields, in log-time order (segment by segment; within a segment the
   writer guarantees file order is log-time order): `drivers.types.Frame`, `PushRecord`,
   `StepRecord`, `EpisodeRecord`, `SnapshotRecord`. Every iteration reads the files again; no
-  frame is kept in memory.
+  frame is kept in memory. With `frame_refs=True` (`iter_logged`, `iter_by_segment`) a frame
+  comes as a `FrameRef`, its place in the file, undecoded: a `FrameStore` reads it back when
+  it is needed (the empirical model keeps a day's steps so, not their 16 kB images).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import json
 import re
 import warnings
 from collections.abc import Iterator, Sequence
+from typing import IO
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,6 +77,65 @@ class Attachment:
                 f"attachment {self.name!r} is not an npz of plain arrays "
                 f"({type(exc).__name__}: {exc})", path=self.path,
             ) from None
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """Where a recorded frame lies: the top-level record (chunk or message) at `offset` of
+    `path`, the `index`-th message in it, of frame sequence `sequence`, a RawImage (else a
+    CompressedImage when `compressed`). `FrameStore.load` reads it back."""
+
+    path: str
+    offset: int
+    index: int
+    sequence: int
+    compressed: bool
+
+
+class FrameStore:
+    """Reads frames back from their `FrameRef`s, the same `Frame` as iterating the recording
+    gives. Each file is opened at its first frame and stays open until `close()` (a later load
+    opens it again); the messages of the last record read are kept, so the frames of one chunk
+    (a recovered file's hold about 60) are read and inflated once when loaded in turn.
+    `load` raises RecordingError if the file no longer holds that frame there (changed or
+    damaged since it was read)."""
+
+    def __init__(self) -> None:
+        self._files: dict[str, IO[bytes]] = {}
+        self._last: tuple[str, int, list[tuple]] | None = None
+
+    def load(self, ref: FrameRef) -> Frame:
+        last = self._last
+        if last is not None and last[0] == ref.path and last[1] == ref.offset:
+            messages = last[2]
+        else:
+            try:
+                f = self._files.get(ref.path)
+                if f is None:
+                    f = self._files[ref.path] = open(ref.path, "rb")
+                messages = _scan.messages_at(f, ref.offset)
+            except OSError as exc:
+                raise RecordingError(f"cannot read the file ({exc})", path=ref.path) from None
+            except ValueError as exc:
+                raise self._changed(ref, str(exc)) from None
+            self._last = (ref.path, ref.offset, messages)
+        if ref.index >= len(messages) or messages[ref.index][5] != ref.sequence:
+            raise self._changed(ref, f"frame {ref.sequence} is not message {ref.index} of the "
+                                "record there")
+        msg_class = CompressedImage if ref.compressed else RawImage
+        return decode_message(ref.path, ref.offset, S.TOPIC_FRAME, msg_class,
+                              messages[ref.index][6], ref.sequence)
+
+    @staticmethod
+    def _changed(ref: FrameRef, why: str) -> RecordingError:
+        return RecordingError(f"{why}: the file changed since it was read; open it again",
+                              path=ref.path, offset=ref.offset)
+
+    def close(self) -> None:
+        """Close the files (a later `load` opens its file again)."""
+        files, self._files, self._last = self._files, {}, None
+        for f in files.values():
+            f.close()
 
 
 @dataclass(frozen=True)
@@ -456,22 +518,29 @@ class Recording:
                      "together by their names)")
         return hint
 
-    def _events(self, seg: Segment, *, decode, want_attachments: bool = False) -> Iterator[tuple]:
+    def _events(self, seg: Segment, *, decode, want_attachments: bool = False,
+                frame_refs: bool = False) -> Iterator[tuple]:
         """Messages of one segment as (kind, ...) tuples, applying cut counts and schema checks.
 
         `decode`: a set of topics whose messages are decoded (others yield record None), or
-        False for none. Yields ("message", topic, log_time, record) and, if asked,
-        ("attachment", offset, mcap Attachment)."""
+        False for none; a frame is given as its `FrameRef` instead with `frame_refs`. Yields
+        ("message", topic, log_time, record) and, if asked, ("attachment", offset, mcap
+        Attachment)."""
         path = seg.path
         hint = self._recover_hint(seg)
         channels: dict[int, tuple[str, object]] = {}
         schemas: dict[int, object] = {}
         counts = {t: 0 for t in S.TOPICS}
         cut = seg.cut_counts
+        record_offset, index = -1, 0  # the top-level record of the message, its place in it
         for event in _scan.scan(path):
             kind = event[0]
             if kind == "message":
                 _, offset, channel_id, log_time, _pub, sequence, data = event
+                if offset == record_offset:
+                    index += 1
+                else:
+                    record_offset, index = offset, 0
                 entry = channels.get(channel_id)
                 if entry is None:
                     raise RecordingError(
@@ -485,7 +554,10 @@ class Recording:
                     continue  # written after the checkpoint a later segment resumed from
                 counts[topic] += 1
                 record = None
-                if decode and topic in decode:
+                if frame_refs and topic == S.TOPIC_FRAME and decode and topic in decode:
+                    record = FrameRef(str(path), offset, index, sequence,
+                                      msg_class is CompressedImage)
+                elif decode and topic in decode:
                     record = decode_message(path, offset, topic, msg_class, data, sequence,
                                             hint)
                 yield ("message", topic, log_time, record)
@@ -553,19 +625,23 @@ class Recording:
             warnings.warn(f"{seg.path}: {reason}; {what}", TruncatedRecordingWarning,
                           stacklevel=5)
 
-    def iter_logged(self, topics: Sequence[str] | None = None) -> Iterator[tuple[int, str, object]]:
-        """(log_time_ns, topic, record) for every message on `topics` (default: all)."""
-        for _, log_time, topic, record in self.iter_by_segment(topics):
+    def iter_logged(self, topics: Sequence[str] | None = None, *, frame_refs: bool = False
+                    ) -> Iterator[tuple[int, str, object]]:
+        """(log_time_ns, topic, record) for every message on `topics` (default: all); frames
+        as `FrameRef`s with `frame_refs`."""
+        for _, log_time, topic, record in self.iter_by_segment(topics, frame_refs=frame_refs):
             yield log_time, topic, record
 
-    def iter_by_segment(self, topics: Sequence[str] | None = None
+    def iter_by_segment(self, topics: Sequence[str] | None = None, *, frame_refs: bool = False
                         ) -> Iterator[tuple[int, int, str, object]]:
-        """(segment position, log_time_ns, topic, record) for every message on `topics`. Frame
-        sequences and the bench clock may start again in each segment (a bench opened anew:
-        hil, a real camera), so a frame is named by its segment position and its sequence."""
+        """(segment position, log_time_ns, topic, record) for every message on `topics`
+        (frames as `FrameRef`s with `frame_refs`). Frame sequences and the bench clock may
+        start again in each segment (a bench opened anew: hil, a real camera), so a frame is
+        named by its segment position and its sequence."""
         wanted = set(S.TOPICS if topics is None else topics)
         for position, seg in enumerate(self.segments):
-            for _, topic, log_time, record in self._events(seg, decode=wanted):
+            for _, topic, log_time, record in self._events(seg, decode=wanted,
+                                                           frame_refs=frame_refs):
                 if topic in wanted:
                     yield position, log_time, topic, record
 

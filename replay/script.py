@@ -22,7 +22,8 @@ step, and both say where the part is for what follows, so a reader that only fol
 A bare frame is a `ResetFrame` at the start of a file or after an episode's end, a `Reobserved`
 within an episode.
 
-It streams (frames are decoded one at a time, nothing is kept) and keeps the reader's
+It streams (frames are decoded one at a time, nothing is kept; with `frame_refs=True` each
+frame is given undecoded, as its `replay.reader.FrameRef`) and keeps the reader's
 promises: a truncated file ends the script at its last complete step, damage raises
 `RecordingError`. A message out of that grammar (a step without its push and frame) raises
 `RecordingError` naming the file and the step.
@@ -36,7 +37,7 @@ from dataclasses import dataclass
 from drivers.types import Frame
 
 from .errors import RecordingError
-from .reader import Recording
+from .reader import FrameRef, Recording
 from .records import EpisodeRecord, PushRecord, SnapshotRecord, StepRecord
 
 
@@ -78,14 +79,15 @@ class EpisodeEnd:
 ScriptItem = ResetFrame | ResetPush | Step | LostPush | Reobserved | EpisodeEnd
 
 
-def iter_script(recording: Recording) -> Iterator[ScriptItem]:
-    """The recording's items in order (see the module docstring)."""
+def iter_script(recording: Recording, *, frame_refs: bool = False) -> Iterator[ScriptItem]:
+    """The recording's items in order (see the module docstring); their frames as
+    `FrameRef`s with `frame_refs`."""
     where = str(recording.paths[0])
     push: PushRecord | None = None
     frame: Frame | None = None
     episode: EpisodeRecord | None = None
     in_episode = False  # between an episode's first item and its end
-    for item in recording:
+    for _, _, item in recording.iter_logged(frame_refs=frame_refs):
         if isinstance(item, SnapshotRecord):
             if episode is not None:
                 yield EpisodeEnd(episode, item)
@@ -109,7 +111,7 @@ def iter_script(recording: Recording) -> Iterator[ScriptItem]:
                 raise RecordingError(f"episode {push.episode} reset push {push.step} has no "
                                      "frame after it", path=where)
             push, frame = item, None
-        elif isinstance(item, Frame):
+        elif isinstance(item, (Frame, FrameRef)):
             in_episode_before = in_episode
             in_episode = True
             if push is None:

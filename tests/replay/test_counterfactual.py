@@ -195,3 +195,57 @@ def test_a_file_name_cut_at_a_colon_says_how_to_write_it(tmp_path):
         open_bench(f"replay:{tmp_path}/run-10:30.mcap", tiny_config().bench, seed=1)
     bench = open_bench(make_spec([tmp_path / "run-10:30.mcap"]), tiny_config().bench, seed=1)
     assert isinstance(bench, CounterfactualBench)
+
+
+def _held_bytes(build):
+    """(what `build()` returns, the bytes of Python memory it still holds once built)."""
+    import gc
+    import tracemalloc
+    gc.collect()
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        built = build()
+        gc.collect()
+        return built, tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+
+
+def test_model_keeps_no_frame_in_memory(tmp_path):
+    """The empirical model of a recording keeps where each frame lies, not its image: a day's
+    recording (60,000 steps of 16 kB frames) made a model of 1.1 GB when it kept them. Every
+    frame read back is the recorded one, from our chunks and from a recovered file's (zstd,
+    many frames a chunk)."""
+    from microbench.config import Config
+    from microbench.learn import learn
+    from replay import recover
+    from replay.script import Step, iter_script
+
+    path = tmp_path / "run.mcap"
+    learn(Config().replace(seed=4, session_episodes=3, session_max_steps_per_episode=150,
+                           learner_epsilon=1.0), record=str(path), progress=False)
+    recording = open_recording(path)
+    model, held = _held_bytes(lambda: EmpiricalModel.from_recordings([recording]))
+    assert model.steps >= 300
+    frame_bytes = model.geometry.frame_width_px * model.geometry.frame_height_px
+    assert frame_bytes == 16384  # the default camera's frame
+    assert held / model.steps < 4000, held / model.steps  # about 1.8 kB a step, not 18 kB
+    recovered = tmp_path / "fixed.mcap"
+    recover(path, recovered)
+    for source in (path, recovered):
+        streamed = [item.frame for item in iter_script(open_recording(source))
+                    if isinstance(item, Step)]
+        built = EmpiricalModel.from_recordings([open_recording(source)])
+        kept = sorted((o for v in built.outcomes.values() for o in v),
+                      key=lambda o: o.frame_ref.sequence)
+        assert len(kept) == len(streamed)
+        for outcome, frame in zip(kept, streamed):
+            read = outcome.frame
+            assert (read.sequence, read.time_ns) == (frame.sequence, frame.time_ns)
+            assert np.array_equal(read.image, frame.image)
+        by_sequence = {frame.sequence: frame for frame in streamed}
+        for view in (view for v in built.views.values() for view in v):
+            assert np.array_equal(view.frame.image, by_sequence[view.frame_ref.sequence].image)
+        built.close()
+    model.close()
