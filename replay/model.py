@@ -19,6 +19,8 @@ Frames are not kept in memory: an outcome keeps where its frame lies in its file
 the model's `FrameStore`, which keeps the files open until `close()`). A day's recording (60,000
 steps of 16 kB frames, about 1 GB) makes a model of some 110 MB (about 1.8 kB a step: the push
 report, the step's values and the frame's place), where keeping its frames took 1.1 GB. A
+read costs one chunk: about 20 us in our writer's files (a step a chunk, uncompressed), about
+0.8 ms in a recovered file's (zstd chunks of some 60 frames, inflated for each push). A
 frame that no longer decodes, or a file changed since the model was built, raises
 `RecordingError` when the frame is read.
 """
