@@ -57,6 +57,7 @@ from .exits import interrupted_status
 from .interrupts import Interrupted
 from .learn import build_learner
 from .session import Session
+from .sinks import ProgressSink
 from .task import PushTask
 
 MODES = ("strict", "open-loop", "counterfactual")
@@ -164,7 +165,7 @@ def _run_loop(config, sinks=(), session_rules: int | None = None):
         bench.close()
 
 
-def _strict_one(recording, *, learner=None, episodes=None) -> dict:
+def _strict_one(recording, *, learner=None, episodes=None, progress=False) -> dict:
     """Replay `recording` strictly: its complete episodes (those whose Q snapshot was written),
     or the first `episodes` of them, and, without `episodes`, the steps of an episode the
     session was stopped in (Ctrl-C, a crash), to the last recorded one. The Q is compared
@@ -194,7 +195,8 @@ def _strict_one(recording, *, learner=None, episodes=None) -> dict:
     # the loop's rules of the session's first segment (a recording made before they were
     # kept follows the first ones)
     rules = recording.session_rules
-    result, error, bench, task, lrn, session, wall = _run_loop(config, [comparer, end], rules)
+    result, error, bench, task, lrn, session, wall = _run_loop(
+        config, [comparer, end, ProgressSink(enabled=progress)], rules)
     steps = session.progress.global_step
     final_q = q_sha256(lrn.values())
     recorded_q = snapshots.get(n - 1)
@@ -249,8 +251,8 @@ def _attached_checkpoint_q(recording, task, steps: int) -> str | None:
     return q_sha256(learner.values())
 
 
-def _strict(paths, *, learner=None, episodes=None) -> dict:
-    runs = [_strict_one(r, learner=learner, episodes=episodes)
+def _strict(paths, *, learner=None, episodes=None, progress=False) -> dict:
+    runs = [_strict_one(r, learner=learner, episodes=episodes, progress=progress)
             for r in replay_backend.open_sessions(paths)]
     if len(runs) == 1:
         return runs[0]
@@ -274,7 +276,7 @@ def _combined_match(matches) -> bool | None:
             None if all(m is None for m in matches) else True)
 
 
-def _open_loop(paths, *, learner=None, seed=None) -> dict:
+def _open_loop(paths, *, learner=None, seed=None, progress=False) -> dict:
     from drivers.locator import PartLocator
 
     recordings = replay_backend.open_sessions(paths)
@@ -284,6 +286,7 @@ def _open_loop(paths, *, learner=None, seed=None) -> dict:
     lrn = build_learner(config, task)
     steps = agree = mismatches = located = 0
     first_mismatch = None
+    bar = _steps_bar(f"open-loop {config.learner.name}", progress)
     t0 = time.perf_counter()
     for recording in recordings:
         rconfig = recording_config(recording)
@@ -334,7 +337,9 @@ def _open_loop(paths, *, learner=None, seed=None) -> dict:
             lrn.observe(rec.state, rec.action, rec.reward, rec.next_state, rec.terminal)
             lrn.plan()
             steps += 1
+            bar.update(1)
             before_state = after_state
+    bar.close()
     wall = time.perf_counter() - t0
     return {"mode": "open-loop", "paths": [str(p) for r in recordings for p in r.paths],
             "learner": config.learner.name, "seed": config.seed, "steps": steps,
@@ -346,7 +351,8 @@ def _open_loop(paths, *, learner=None, seed=None) -> dict:
             "ok": mismatches == 0}
 
 
-def _counterfactual(paths, *, learner=None, fallback=None, seed=None, episodes=None) -> dict:
+def _counterfactual(paths, *, learner=None, fallback=None, seed=None, episodes=None,
+                    progress=False) -> dict:
     recordings = replay_backend.open_sessions(paths)
     # every segment read, not only the first ones: the bench opens the spec's files anew, and
     # segments not named after their first file (`run.seg1.mcap`) are not found beside it
@@ -354,7 +360,7 @@ def _counterfactual(paths, *, learner=None, fallback=None, seed=None, episodes=N
     spec = replay_backend.make_spec(files, fallback=fallback)
     config = recording_config(recordings[0], learner=learner, seed=seed, episodes=episodes,
                               backend=spec)
-    result, _, bench, task, lrn, session, wall = _run_loop(config)
+    result, _, bench, task, lrn, session, wall = _run_loop(config, [ProgressSink(enabled=progress)])
     steps = result.global_step
     return {"mode": "counterfactual", "paths": [str(f) for f in files],
             "learner": config.learner.name, "seed": config.seed,
@@ -370,8 +376,9 @@ def _counterfactual(paths, *, learner=None, fallback=None, seed=None, episodes=N
 
 def run_replay(paths, mode: str = "strict", learner: str | None = None,
                fallback: str | None = None, seed: int | None = None,
-               episodes: int | None = None) -> dict:
-    """Replay `paths` in `mode` (see the module docstring); the result as a JSON-able dict."""
+               episodes: int | None = None, progress: bool = False) -> dict:
+    """Replay `paths` in `mode` (see the module docstring); the result as a JSON-able dict.
+    `progress`: a bar on standard error (episodes, or open-loop's steps)."""
     paths = [str(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
         raise ValueError("replay needs at least one recording")
@@ -380,7 +387,7 @@ def run_replay(paths, mode: str = "strict", learner: str | None = None,
     if mode == "strict":
         if fallback or seed is not None:
             raise ValueError("strict replay uses the recorded seed and takes no fallback")
-        return _strict(paths, learner=learner, episodes=episodes)
+        return _strict(paths, learner=learner, episodes=episodes, progress=progress)
     if mode == "open-loop":
         unused = [opt for opt, value in (("--episodes", episodes), ("--fallback", fallback))
                   if value is not None]
@@ -389,11 +396,18 @@ def run_replay(paths, mode: str = "strict", learner: str | None = None,
                              f"nothing: {' and '.join(unused)} "
                              f"{'does' if len(unused) == 1 else 'do'} not apply; drop "
                              f"{'it' if len(unused) == 1 else 'them'} (counterfactual takes both)")
-        return _open_loop(paths, learner=learner, seed=seed)
+        return _open_loop(paths, learner=learner, seed=seed, progress=progress)
     if mode == "counterfactual":
         return _counterfactual(paths, learner=learner, fallback=fallback, seed=seed,
-                               episodes=episodes)
+                               episodes=episodes, progress=progress)
     raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+
+
+def _steps_bar(desc: str, enabled: bool):
+    """A bar of steps on standard error (a terminal's; none when not `enabled`)."""
+    from tqdm import tqdm
+    return tqdm(unit="step", desc=desc, file=sys.stderr, disable=None if enabled else True,
+                dynamic_ncols=True, leave=False, mininterval=0.5)
 
 
 def _summary(out: dict) -> list[str]:
@@ -465,7 +479,7 @@ def replay(paths, mode, learner, fallback, seed, episodes, as_json):
     2 for unusable input."""
     try:
         out = run_replay(list(paths), mode=mode, learner=learner, fallback=fallback, seed=seed,
-                         episodes=episodes)
+                         episodes=episodes, progress=not as_json)
     except (RecordingError, ReplayError, ConfigError, ValueError) as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(2)

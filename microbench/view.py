@@ -10,6 +10,7 @@ intermediate frame of a reset by pushes) is shown without the part's marker.
 from __future__ import annotations
 
 import contextlib
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,26 +34,32 @@ class ViewSummary:
     where: str = ""
 
 
-def locations_by_frame(recording) -> dict[tuple[int, int], tuple[float, float]]:
+def locations_by_frame(recording) -> tuple[dict[tuple[int, int], tuple[float, float]], int]:
     """{(segment position, frame sequence): (x_px, y_px)} from the recording's step records
-    (a resumed segment may number its frames from 0 again)."""
+    (a resumed segment may number its frames from 0 again), and how many steps it holds."""
     found: dict[tuple[int, int], tuple[float, float]] = {}
+    steps = 0
     for segment, _, _, step in recording.iter_by_segment([S.TOPIC_STEP]):
         found.setdefault((segment, step.frame_sequence), (step.x_px, step.y_px))
         found[(segment, step.next_frame_sequence)] = (step.next_x_px, step.next_y_px)
-    return found
+        steps += 1
+    return found, steps
 
 
-def log_recording(recording, rec) -> ViewSummary:
-    """Log every record of `recording` (a replay.Recording) to the RecordingStream `rec`."""
+def log_recording(recording, rec, progress: bool = False) -> ViewSummary:
+    """Log every record of `recording` (a replay.Recording) to the RecordingStream `rec`;
+    `progress`: a bar of the steps logged on standard error (a terminal's)."""
     if not recording.config_toml:
         raise ValueError(f"{recording.paths[0]}: the recording has no configuration metadata "
                          f"({S.META_CONFIG!r}); the overlays need its geometry")
     logger = SessionLogger.from_config_toml(rec, recording.config_toml,
                                             recording_geometry(recording).to_dict())
     logger.log_static()
-    where = locations_by_frame(recording)
+    where, steps = locations_by_frame(recording)
     summary = ViewSummary()
+    from tqdm import tqdm
+    bar = tqdm(total=steps, unit="step", desc="to Rerun", file=sys.stderr, leave=False,
+               disable=None if progress else True, dynamic_ncols=True, mininterval=0.5)
     for segment, _, _, record in recording.iter_by_segment():
         if isinstance(record, Frame):
             logger.frame(record, where.get((segment, record.sequence)))
@@ -64,6 +71,7 @@ def log_recording(recording, rec) -> ViewSummary:
         elif isinstance(record, StepRecord):
             logger.step(record)
             summary.steps += 1
+            bar.update(1)
         elif isinstance(record, EpisodeRecord):
             logger.episode_end(record)
             summary.episodes += 1
@@ -71,11 +79,14 @@ def log_recording(recording, rec) -> ViewSummary:
             logger.snapshot(record)
             logger.episode = record.episode + 1
             summary.snapshots += 1
+    bar.close()
     return summary
 
 
-def view(paths: str | Path | Sequence[str | Path], rrd: str | Path | None = None) -> ViewSummary:
-    """Convert a recording to Rerun: written to `rrd` if given, else shown in a spawned viewer.
+def view(paths: str | Path | Sequence[str | Path], rrd: str | Path | None = None,
+         progress: bool = False) -> ViewSummary:
+    """Convert a recording to Rerun: written to `rrd` if given, else shown in a spawned viewer
+    (`progress`: a bar of the steps on standard error, a terminal's).
 
     One path is taken with the segment files beside it (`run.seg1.mcap`, ...). A conversion
     that stops part-way (a `RecordingError` for a chunk corrupt in the middle, Ctrl-C) leaves
@@ -91,7 +102,7 @@ def view(paths: str | Path | Sequence[str | Path], rrd: str | Path | None = None
     rec = None
     try:
         rec, where = open_stream(target, recording_id=recording.session_id)
-        summary = log_recording(recording, rec)
+        summary = log_recording(recording, rec, progress)
         flush_stream(rec, 60.0)
     except BaseException:
         if rec is not None:

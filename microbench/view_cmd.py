@@ -97,7 +97,7 @@ def view(paths, rrd, force):
                 check_new_file(rrd, "--rrd", "--force")
         else:
             check_target("spawn")
-        summary = run_view(list(paths), rrd)
+        summary = run_view(list(paths), rrd, progress=True)
     except (RecordingError, RerunError, OutputPathError, ValueError) as exc:
         fail(str(exc))
     click.echo(f"{summary.frames} frames, {summary.pushes} pushes, {summary.steps} steps, "

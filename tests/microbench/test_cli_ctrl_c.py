@@ -55,8 +55,8 @@ def test_ctrl_c_in_view_removes_the_cut_rrd(tmp_path, monkeypatch):
     out = tmp_path / "v.rrd"
     log_recording = microbench.view.log_recording
 
-    def cut_short(recording, rec):  # Ctrl-C once part of the session went to the file
-        log_recording(recording, rec)
+    def cut_short(recording, rec, progress):  # Ctrl-C once part of the session went to the file
+        log_recording(recording, rec, progress)
         rec.flush()
         assert out.stat().st_size > 0
         raise KeyboardInterrupt

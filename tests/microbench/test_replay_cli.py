@@ -337,3 +337,51 @@ def test_recordings_of_other_push_lengths_or_goals_are_not_pooled_silently(tmp_p
     result, out = invoke(base, goal, "--mode", "counterfactual", "--episodes", "1",
                          "--fallback", "sim", "--json")
     assert result.exit_code == 0 and out["coverage"]["recordings"] == 2, result.output
+
+
+class _Terminal:
+    """A standard error that says it is a terminal (tqdm draws only there by default)."""
+
+    def __init__(self) -> None:
+        import io
+        self.text = io.StringIO()
+
+    def isatty(self) -> bool:
+        return True
+
+    def write(self, text: str) -> int:
+        return self.text.write(text)
+
+    def flush(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("mode", ["strict", "open-loop"])
+def test_a_replay_shows_its_progress_on_a_terminal_unless_json(monkeypatch, mode):
+    """A day's recording takes minutes to replay: a bar says how far it is (none with --json,
+    whose output a program reads)."""
+    from microbench.replay_cmd import run_replay
+    path = RECORDINGS / "sim-stmq-learning.mcap"
+    for progress in (True, False):
+        terminal = _Terminal()
+        monkeypatch.setattr("sys.stderr", terminal)
+        out = run_replay([str(path)], mode=mode, progress=progress)
+        monkeypatch.undo()
+        assert out["ok"] is True
+        drawn = terminal.text.getvalue()
+        if not progress:
+            assert drawn == ""
+        elif mode == "strict":  # the episodes, as learn shows them
+            assert "stmq on 216 states" in drawn and f"{out['steps']} pushes" in drawn
+        else:  # the steps fed to the learner
+            assert "open-loop stmq: 0step" in drawn
+
+
+def test_view_shows_its_progress_on_a_terminal(monkeypatch, tmp_path):
+    from microbench.view import view
+    terminal = _Terminal()
+    monkeypatch.setattr("sys.stderr", terminal)
+    summary = view(RECORDINGS / "sim-stmq-learning.mcap", tmp_path / "v.rrd", progress=True)
+    monkeypatch.undo()
+    assert "to Rerun" in terminal.text.getvalue()
+    assert f"0/{summary.steps} " in terminal.text.getvalue()  # the total known from the start

@@ -435,7 +435,8 @@ def test_the_part_is_drawn_where_each_frame_shows_it_in_a_resumed_hil_session():
     from replay import find_segments
     recording = open_recording(find_segments(Path(__file__).resolve().parents[2] / "recordings"
                                              / "hil-stmq-goal-resumed.mcap"))
-    where = locations_by_frame(recording)
+    where, steps = locations_by_frame(recording)
+    assert steps == recording.count_messages()[0][S.TOPIC_STEP]
     settings = bench_settings_from_toml(recording.config_toml)
     locator = PartLocator(recording_geometry(recording), settings.locator)
     frames = [(segment, frame) for segment, _, _, frame in
