@@ -36,6 +36,12 @@ class SessionComplete(LearnError):
 #: What `--resume` reads of a checkpoint's session data (`Session.make_checkpoint` writes it).
 _RESUMED_META = ("session_id", "config_toml", "progress", "reset_rng", "bench")
 
+#: The kind of each entry of the session data `--resume` reads (absent optional ones: skipped).
+_META_KINDS = {"session_id": (str, "a string"), "config_toml": (str, "a string"),
+               "progress": (dict, "an object"), "reset_rng": (str, "a string"),
+               "bench": (dict, "an object"), "sinks": (dict, "an object"),
+               "geometry": (dict, "an object")}
+
 #: Learner parameters the task supplies (`learner_params`), never the configuration.
 TASK_PARAMS = ("goal_state", "state_pixels")
 
@@ -149,6 +155,7 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
         missing = [key for key in _RESUMED_META if key not in restored.meta]
         if missing:  # a whole .npz (its CRCs hold) that is not a session's: no KeyError
             raise _damaged(resume, f"no {', '.join(missing)}")
+        _check_meta_kinds(restored.meta, resume)
         session_id = restored.meta["session_id"]
         config = _resumed_config(restored, resume, episodes)
         checkpoint = checkpoint or resume
@@ -219,6 +226,15 @@ def _close_after_failure(exc: BaseException, sinks, bench, session: Session | No
             _remove_unstarted_files(sinks, None, session.session_id)
 
 
+def _check_meta_kinds(meta: dict, resume: str) -> None:
+    """Each entry of the session data is of the kind the session wrote (an edited or foreign
+    checkpoint may hold a number where an object belongs): `CheckpointError` naming `resume`
+    and the entry, before anything reads it."""
+    for key, (kind, text) in _META_KINDS.items():
+        if key in meta and not (isinstance(meta[key], kind) and (kind is not str or meta[key])):
+            raise _damaged(resume, f"{key} is {meta[key]!r}, not {'a non-empty string' if kind is str else text}")
+
+
 def _damaged(resume, why: str | BaseException) -> CheckpointError:
     """The error for a checkpoint file `resume` whose content does not fit (a whole .npz):
     `why`, or the exception that said so."""
@@ -240,7 +256,7 @@ def _prepare(session: Session, restored, first, old_segments, sinks: list, force
     if restored is not None:
         try:
             sink_states = session.restore(restored)
-        except (LearnerError, KeyError, TypeError, ValueError) as exc:
+        except (LearnerError, AttributeError, IndexError, KeyError, TypeError, ValueError) as exc:
             raise _damaged(resume, exc) from None
     if restored is not None and "session_rules" not in restored.meta and first is not None:
         session.session_rules = _recorded_rules(first)
@@ -271,7 +287,10 @@ def _check_resumed_geometry(restored: Checkpoint, task: PushTask, config: Config
     stored = restored.meta.get("geometry")
     if stored is None:
         return
-    before = PushTask(BenchGeometry.from_dict(stored), config.task)
+    try:
+        before = PushTask(BenchGeometry.from_dict(stored), config.task)
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        raise _damaged(resume, f"geometry: {type(exc).__name__}: {exc}") from None
     if before.n_states == task.n_states and before.goal_px == task.goal_px \
             and before.grid.mask.shape == task.grid.mask.shape \
             and (before.grid.mask == task.grid.mask).all():

@@ -34,7 +34,7 @@ import logging
 import signal
 import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +76,24 @@ class Progress:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Progress":
-        return cls(**d)
+        """The counters a checkpoint kept; `ValueError` naming the first that is not of its
+        kind (a session would fail on it later, mid-episode)."""
+        progress = cls(**d)
+        for f in fields(cls):
+            value = getattr(progress, f.name)
+            if f.name in ("steps_per_episode", "reached_goal"):
+                item = bool if f.name == "reached_goal" else int
+                good = isinstance(value, list) and all(
+                    isinstance(v, item) and (item is bool or not isinstance(v, bool)) for v in value)
+            elif f.type in ("int", int):
+                good = isinstance(value, int) and not isinstance(value, bool)
+            elif f.type in ("bool", bool):
+                good = isinstance(value, bool)
+            else:  # episode_return
+                good = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if not good:
+                raise ValueError(f"progress.{f.name} is {value!r}, not {f.type}")
+        return progress
 
 
 @dataclass

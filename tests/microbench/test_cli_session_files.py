@@ -265,9 +265,20 @@ def _wrong_learner(checkpoint):
     (_wrong_learner, "qlearning"),
     (lambda c: c.learner_state.update(q=c.learner_state["q"][:5]), "shapes"),
     (lambda c: c.meta.update(config_toml="[[[ not toml"), "Invalid"),
-    (lambda c: c.meta.update(config_toml=5), "AttributeError"),
+    (lambda c: c.meta.update(config_toml=5), "config_toml is 5"),
     (lambda c: c.meta["progress"].pop("episode"), "episode"),
-    (lambda c: c.meta.update(progress="x"), "TypeError"),
+    (lambda c: c.meta.update(progress="x"), "progress is 'x'"),
+    # entries of another kind than the session wrote (found by fuzzing: tracebacks before)
+    (lambda c: c.meta.update(session_id=""), "session_id is ''"),
+    (lambda c: c.meta.update(bench=None), "bench is None"),
+    (lambda c: c.meta.update(sinks=3), "sinks is 3"),
+    (lambda c: c.meta.update(geometry=3), "geometry is 3"),
+    (lambda c: c.meta["geometry"].update(centre_px=1), "geometry: TypeError"),
+    (lambda c: c.meta["geometry"].update(part_radius_mm="x"), "geometry: ValueError"),
+    (lambda c: c.meta["progress"].update(steps_per_episode="zz"),
+     "progress.steps_per_episode is 'zz'"),
+    (lambda c: c.meta["progress"].update(global_step=1.5), "progress.global_step is 1.5"),
+    (lambda c: c.meta["bench"].update(devices=5), "damaged session data"),
 ])
 def test_a_checkpoint_whose_content_does_not_fit_is_named_with_what_to_do(tmp_path, damage,
                                                                           words):
