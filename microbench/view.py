@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from drivers.types import Frame
-from replay import open_recording
+from replay import RecordingError, open_recording
 from replay import schema as S
 from replay.records import EpisodeRecord, PushRecord, SnapshotRecord, StepRecord
 from replay.settings import recording_geometry
@@ -52,8 +52,13 @@ def log_recording(recording, rec, progress: bool = False) -> ViewSummary:
     if not recording.config_toml:
         raise ValueError(f"{recording.paths[0]}: the recording has no configuration metadata "
                          f"({S.META_CONFIG!r}); the overlays need its geometry")
-    logger = SessionLogger.from_config_toml(rec, recording.config_toml,
-                                            recording_geometry(recording).to_dict())
+    geometry = recording_geometry(recording).to_dict()
+    try:
+        logger = SessionLogger.from_config_toml(rec, recording.config_toml, geometry)
+    except ValueError as exc:  # not TOML, or a configuration (or goal) this one does not load
+        raise RecordingError(f"its configuration does not load ({exc}); the file's metadata is "
+                             "damaged, or another microbench wrote it: view it with that one",
+                             path=recording.paths[0]) from None
     logger.log_static()
     where, steps = locations_by_frame(recording)
     summary = ViewSummary()

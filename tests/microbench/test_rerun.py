@@ -619,6 +619,24 @@ def test_view_of_a_recording_corrupt_in_the_middle_leaves_no_cut_rrd(tmp_path):
         assert not out.exists()
 
 
+@pytest.mark.parametrize("text, words", [(b"px_per_mm = [5", "Unclosed array"),
+                                         (b"px_per_mm = 0.5", "geometry.px_per_mm = 0.5")])
+def test_view_of_a_recording_whose_configuration_does_not_load_names_the_file(tmp_path, text,
+                                                                             words):
+    """The configuration metadata has no CRC: damaged (or written by another microbench), it
+    is an error naming the recording, as replay's, not a bare TOML or key message."""
+    data = (Path(__file__).parents[2] / "recordings" / "sim-qlearning-capped.mcap").read_bytes()
+    at = data.index(b"px_per_mm = 5.0")
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(data[:at] + text + data[at + len(text):])
+    result = CliRunner().invoke(view_command, [str(damaged), "--rrd", str(tmp_path / "d.rrd")])
+    assert result.exit_code == 2, result.output
+    assert result.stderr.startswith(f"error: {damaged}: its configuration does not load ("), \
+        result.stderr
+    assert words in result.stderr and "Traceback" not in result.output
+    assert not (tmp_path / "d.rrd").exists()
+
+
 def _rss_bytes() -> int:
     with open("/proc/self/status") as status:
         for line in status:
