@@ -90,15 +90,24 @@ def calibrate(config_path, backend, out, seed, step_mm, steps, passes, no_prompt
     from drivers.errors import BackendError, DeviceError
 
     from .config import ConfigError, load_config
+    from drivers.backends import backend_names, parse_spec
     try:
         config = load_config(config_path)
-        check_output_file(out, "--out")
-    except (ConfigError, OutputPathError) as exc:
+    except ConfigError as exc:
         _fail(str(exc))
     backend = backend or config.backend
-    if backend.split(":", 1)[0] == "replay":
+    # the backend is checked before --out's folder is made: a refused one leaves no folder
+    name, _ = parse_spec(backend)
+    if name == "replay":
         _fail(f"calibrate: backend {backend!r} is a recording, which has no stages to probe; "
               "give --backend real, hil or sim")
+    if name not in backend_names():
+        _fail(f"calibrate: backend {backend!r} is not a known backend; give --backend real, hil "
+              "or sim")
+    try:
+        check_output_file(out, "--out")
+    except OutputPathError as exc:
+        _fail(str(exc))
     seed = config.seed if seed is None else seed
     say = (lambda m: click.echo(m, err=True)) if as_json else click.echo
 

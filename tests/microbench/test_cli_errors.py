@@ -130,6 +130,16 @@ def test_unwritable_outputs_are_refused_before_the_work(tmp_path, args, words):
     assert_error(mb(*args), 2, *words)
 
 
+@pytest.mark.parametrize("backend, words", [("garbage", ["'garbage' is not a known backend"]),
+                                            ("replay:", ["'replay:'", "no stages"])])
+def test_calibrate_refuses_a_backend_before_it_makes_the_out_folder(tmp_path, backend, words):
+    """A backend calibrate cannot use leaves nothing behind: --out's missing folder was made
+    before the backend was refused (found by fuzzing)."""
+    assert_error(mb("calibrate", "--backend", backend, "--out", tmp_path / "new dir" / "c.json"),
+                 2, *words)
+    assert not (tmp_path / "new dir").exists()
+
+
 def test_a_bad_rerun_bind_address_is_a_usage_error():
     result = mb("learn", "--episodes", "1", "--rerun", "serve", "--rerun-bind", "999.1.1.1")
     assert result.exit_code == 2 and "999.1.1.1" in result.stderr and "IP address" in result.stderr
