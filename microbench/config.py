@@ -499,6 +499,7 @@ def load_config(path: str | Path | None) -> Config:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     config = config_from_dict(data, str(path))
     check_given_config(config, str(path))
+    _check_backend_argument(config.backend, str(path))
     backend = absolute_backend(config.backend, path.parent)
     if backend != config.backend:
         config = dataclasses.replace(config, backend=backend)
@@ -512,6 +513,27 @@ def load_config(path: str | Path | None) -> Config:
         camera = dataclasses.replace(config.real.camera, source=source)
         config = dataclasses.replace(config, real=dataclasses.replace(config.real, camera=camera))
     return config
+
+
+def _check_backend_argument(spec: str, where: str) -> None:
+    """A file's `backend` has an argument its backend takes (`sim` none, `hil` none or
+    `daisy`, `replay:` recordings and known options): otherwise the bench refused it when it
+    opened, in a line that named neither the file nor the key. The recordings themselves are
+    looked for when the bench opens."""
+    name, argument = parse_spec(spec)
+    try:
+        if name == "sim" and argument:
+            raise ValueError("the sim backend takes no argument; use 'sim'")
+        if name == "hil":
+            from drivers.pi.hil import ARGUMENTS
+            if argument not in ARGUMENTS:
+                raise ValueError("the hil backend takes no argument or 'daisy'; use 'hil' or "
+                                 "'hil:daisy'")
+        if name == "replay":
+            from replay.backend import parse_argument
+            parse_argument(argument)
+    except (ValueError, LookupError) as exc:  # BackendError is a LookupError or ValueError
+        raise ConfigError(f"{where}: backend = {spec!r} is not allowed: {exc}") from None
 
 
 def absolute_backend(backend: str | None, base: str | Path | None = None) -> str | None:
