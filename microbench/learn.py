@@ -143,6 +143,7 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
     `session_hook`, if given, is called with the `Session` before it runs (experiments use it
     to give a sink access to the learner and to `request_stop`). `handle_signals=False` leaves
     SIGINT / SIGTERM / SIGHUP alone (experiments: a run is whole or raises, never cut short)."""
+    from replay import RecordingError
     restored = None
     session_id = uuid.uuid4().hex
     first = record
@@ -160,14 +161,21 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
         config = _resumed_config(restored, resume, episodes)
         checkpoint = checkpoint or resume
         recorder_state = restored.meta.get("sinks", {}).get("recorder")
-        if recorder_state is not None:  # never, --force or not, over the session's recording
-            check_checkpoint_apart_from_recording(checkpoint, recorder_state, resume)
-        check_resume_checkpoint(checkpoint, resume, session_id, force)
-        if recorder_state is not None:
-            first, old_segments = check_resumed_recording(recorder_state, resume, session_id,
-                                                          force)
-        else:
-            first = None
+        if recorder_state is not None and not isinstance(recorder_state, dict):
+            raise _damaged(resume, f"sinks.recorder is {recorder_state!r}, not an object")
+        try:
+            if recorder_state is not None:  # never, --force or not, over the session's recording
+                check_checkpoint_apart_from_recording(checkpoint, recorder_state, resume)
+            check_resume_checkpoint(checkpoint, resume, session_id, force)
+            if recorder_state is not None:
+                first, old_segments = check_resumed_recording(recorder_state, resume,
+                                                              session_id, force)
+            else:
+                first = None
+        except (SessionFileError, CheckpointError, RecordingError):
+            raise
+        except (KeyError, TypeError, ValueError) as exc:  # a malformed recorder state
+            raise _damaged(resume, f"sinks.recorder: {type(exc).__name__}: {exc}") from None
     else:
         if episodes is not None:
             config = config.replace(session_episodes=episodes)

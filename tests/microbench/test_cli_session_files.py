@@ -279,6 +279,9 @@ def _wrong_learner(checkpoint):
      "progress.steps_per_episode is 'zz'"),
     (lambda c: c.meta["progress"].update(global_step=1.5), "progress.global_step is 1.5"),
     (lambda c: c.meta["bench"].update(devices=5), "damaged session data"),
+    (lambda c: c.meta["sinks"].update(recorder=True), "sinks.recorder is True"),
+    (lambda c: c.meta["sinks"]["recorder"]["position"]["message_counts"].update(
+        {"/session/step": "x"}), "sinks.recorder: ValueError: not a recorder position"),
 ])
 def test_a_checkpoint_whose_content_does_not_fit_is_named_with_what_to_do(tmp_path, damage,
                                                                           words):
