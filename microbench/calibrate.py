@@ -85,12 +85,12 @@ def placement_prompt(pusher: int, x_px: float, y_px: float, roi=None) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def calibrate(config_path, backend, out, seed, step_mm, steps, passes, no_prompt, as_json):
     """Calibrate the bench from probe pushes and write the file the real backend loads."""
+    from drivers.backends import backend_names, parse_spec
     from drivers.calibration import calibrate as run_calibration
     from drivers.calibration import save_calibration
     from drivers.errors import BackendError, DeviceError
 
     from .config import ConfigError, load_config
-    from drivers.backends import backend_names, parse_spec
     try:
         config = load_config(config_path)
     except ConfigError as exc:

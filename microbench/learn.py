@@ -240,7 +240,8 @@ def _check_meta_kinds(meta: dict, resume: str) -> None:
     and the entry, before anything reads it."""
     for key, (kind, text) in _META_KINDS.items():
         if key in meta and not (isinstance(meta[key], kind) and (kind is not str or meta[key])):
-            raise _damaged(resume, f"{key} is {meta[key]!r}, not {'a non-empty string' if kind is str else text}")
+            wanted = "a non-empty string" if kind is str else text
+            raise _damaged(resume, f"{key} is {meta[key]!r}, not {wanted}")
 
 
 def _damaged(resume, why: str | BaseException) -> CheckpointError:

@@ -84,7 +84,8 @@ class Progress:
             if f.name in ("steps_per_episode", "reached_goal"):
                 item = bool if f.name == "reached_goal" else int
                 good = isinstance(value, list) and all(
-                    isinstance(v, item) and (item is bool or not isinstance(v, bool)) for v in value)
+                    isinstance(v, item) and (item is bool or not isinstance(v, bool))
+                    for v in value)
             elif f.type in ("int", int):
                 good = isinstance(value, int) and not isinstance(value, bool)
             elif f.type in ("bool", bool):

@@ -131,6 +131,10 @@ class SimCamera:
             raise ValueError(f"the camera state is from a simulated camera whose noise came "
                              f"from seed {int(seed)}, and this one's came from seed {self._seed}: "
                              "its frames would differ; open the bench with the session's seed")
-        self._sequence = int(state["sequence"])
+        sequence = int(state["sequence"])
+        if not 0 <= sequence < 2**32:  # a recording numbers its frames so (MCAP sequences)
+            raise ValueError(f"the camera state's frame sequence {sequence} is outside "
+                             "0..2**32-1")
+        self._sequence = sequence
         self._rng.bit_generator.state = json.loads(str(state["rng"]))
         self._randoms = np.asarray(state["randoms"], dtype=np.int64).reshape(-1, 3)

@@ -566,15 +566,28 @@ class SimWorld:
 
     @_safe_to_interrupt
     def load_state_dict(self, state: dict) -> None:
-        """Restore a `state_dict()` into a world built with the same design and physics."""
-        self.time_ns = int(state["time_ns"])
+        """Restore a `state_dict()` into a world built with the same design and physics.
+        ValueError, the world unchanged, for a state with a pusher moving or its tip away from
+        its carriage (`state_dict` is taken between pushes only: an edited or foreign state)."""
+        time_ns = int(state["time_ns"])
+        motions = [Motion(float(a), int(b), float(c), float(d)) for a, b, c, d in state["motions"]]
+        tips = [float(v) for v in state["tip_stage_mm"]]
+        if len(motions) != len(self.tips) or len(tips) != len(self.tips):
+            raise ValueError(f"the world state has {len(motions)} motions and {len(tips)} tips "
+                             f"for {len(self.tips)} pushers")
+        moving = [i for i, (m, tip) in enumerate(zip(motions, tips))
+                  if m.end_ns > time_ns or abs(tip - m.position_mm(time_ns)) >= 1e-9]
+        if moving:
+            raise ValueError(f"the world state has pusher {moving[0]} moving, or its tip away "
+                             "from its carriage: a state is taken between pushes only")
+        self.time_ns = time_ns
         self.physics_steps = int(state["physics_steps"])
         self.rng.bit_generator.state = json.loads(str(state["rng"]))
         x, y, angle = (float(v) for v in state["part"])
         self.part.angle = angle
         self._set_part(x, y)  # where the state had it, against a tip it may be resting on
-        self.motions = [Motion(float(a), int(b), float(c), float(d)) for a, b, c, d in state["motions"]]
-        self.tip_stage_mm = [float(v) for v in state["tip_stage_mm"]]
+        self.motions = motions
+        self.tip_stage_mm = tips
         for i, tip in enumerate(self.tips):
             tip.position = self._axis_point(i, self.tip_stage_mm[i])
             self.space.reindex_shapes_for_body(tip)

@@ -282,6 +282,11 @@ def _wrong_learner(checkpoint):
     (lambda c: c.meta["sinks"].update(recorder=True), "sinks.recorder is True"),
     (lambda c: c.meta["sinks"]["recorder"]["position"]["message_counts"].update(
         {"/session/step": "x"}), "sinks.recorder: ValueError: not a recorder position"),
+    # a simulated bench state that no session writes: mid-push, a frame number out of range
+    (lambda c: c.meta["bench"]["devices"]["world"]["motions"][0].__setitem__(2, 99.0),
+     "pusher 0 moving"),
+    (lambda c: c.meta["bench"]["devices"]["camera"].update(sequence=-1),
+     "frame sequence -1 is outside"),
 ])
 def test_a_checkpoint_whose_content_does_not_fit_is_named_with_what_to_do(tmp_path, damage,
                                                                           words):
@@ -298,6 +303,7 @@ def test_a_checkpoint_whose_content_does_not_fit_is_named_with_what_to_do(tmp_pa
     assert result.exit_code == 2, result.output
     assert f"error: {path}: damaged session data (" in result.stderr
     assert words in result.stderr and "last good checkpoint" in result.stderr
+    assert not (tmp_path / "run.seg1.mcap").exists()  # nothing begun that blocks a retry
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
