@@ -385,8 +385,13 @@ def run_replay(paths, mode: str = "strict", learner: str | None = None,
     if fallback == "none" and mode != "counterfactual":
         fallback = None  # what strict and open-loop do anyway: nothing falls back
     if mode == "strict":
-        if fallback or seed is not None:
-            raise ValueError("strict replay uses the recorded seed and takes no fallback")
+        given = [opt for opt, value in (("--fallback", fallback), ("--seed", seed))
+                 if value is not None]
+        if given:
+            one = len(given) == 1
+            raise ValueError(f"strict replay pushes what was recorded, with the recorded seed: "
+                             f"{' and '.join(given)} {'does' if one else 'do'} not apply; drop "
+                             f"{'it' if one else 'them'} (counterfactual replay takes both)")
         return _strict(paths, learner=learner, episodes=episodes, progress=progress)
     if mode == "open-loop":
         unused = [opt for opt, value in (("--episodes", episodes), ("--fallback", fallback))

@@ -38,7 +38,10 @@ def test_fallback_none_is_what_strict_and_open_loop_replay_do_anyway():
     assert result.exit_code == 0, result.output
     assert out["steps"] > 0
     result, _ = invoke(RESUMED, "--fallback", "sim")  # a fallback strict cannot use
-    assert result.exit_code == 2 and "takes no fallback" in result.output
+    assert result.exit_code == 2 and "--fallback does not apply; drop it" in result.output
+    result, _ = invoke(RESUMED, "--fallback", "sim", "--seed", 3)
+    assert result.exit_code == 2 and "--fallback and --seed do not apply; drop them" in \
+        result.output
 
 
 def test_strict_with_another_learner_exits_one():
