@@ -86,6 +86,17 @@ def checked(check, path, option: str):
         fail(str(exc))
 
 
+def _option_error_text(exc: ValueError, given: dict) -> str:
+    """A command-line value a setting's range refuses, named as the option that gave it
+    (`--short-push-mm 1e+30`; each override key ends in its option's name), the setting
+    beside it."""
+    from drivers.settings import SettingError
+    if isinstance(exc, SettingError) and exc.key.replace(".", "_") in given:
+        option = "--" + exc.key.rsplit(".", 1)[-1].replace("_", "-")
+        return f"{option} {exc.value!r} is not allowed ({exc.key}); expected {exc.allowed}"
+    return f"the command-line options: {exc}"
+
+
 def config_or_fail(config_path: str | None, **overrides):
     """The configuration of `config_path` (None: the defaults) with the command line's
     `overrides` (`Config.replace` keys; None values are not given), validated with the checks
@@ -99,7 +110,7 @@ def config_or_fail(config_path: str | None, **overrides):
             try:
                 config = config.replace(**given)
             except ValueError as exc:  # a range check of a section: name where the value came from
-                raise ValueError(f"the command-line options: {exc}") from None
+                raise ValueError(_option_error_text(exc, given)) from None
             where = (f"{config_path} with the command-line options" if config_path
                      else "the command-line options")
             check_config(config, where)

@@ -93,9 +93,12 @@ def test_command_line_push_lengths_are_checked_before_the_session():
     result = mb("learn", "--long-push-mm", "2", "--episodes", "1")
     assert_error(result, 2, "push.long_push_mm = 2", "command-line")
     assert "episode" not in result.stderr.split("error:")[0]
-    # a value out of a key's range (checked inside its section) names the command line too
+    # a value out of a key's range (checked inside its section) names the option that gave it
     result = mb("learn", "--epsilon", "1.5", "--episodes", "1")
-    assert_error(result, 2, "the command-line options: learner.epsilon = 1.5", "[0, 1]")
+    assert_error(result, 2, "--epsilon 1.5 is not allowed (learner.epsilon)", "[0, 1]")
+    result = mb("learn", "--short-push-mm", "1e30", "--episodes", "1")
+    assert_error(result, 2, "--short-push-mm 1e+30 is not allowed (push.short_push_mm)",
+                 "[0.001, 5]")
 
 
 @pytest.mark.parametrize("args, words", [
