@@ -435,6 +435,45 @@ def file_sink(path: Path, *, footer: bool):
         return rr.FileSink(path)
 
 
+def _set_sinks(rec: rr.RecordingStream, sink, bp: rrb.Blueprint) -> None:
+    """`rec.set_sinks(sink, default_blueprint=bp)`, without its leak: Rerun converts the
+    blueprint on a blueprint stream of its own that is never disconnected, so never freed (two
+    threads and its buffers for the life of the process, rerun-sdk 0.47). Here the blueprint
+    stream is made the same way and disconnected once its blueprint is handed over; a
+    rerun-sdk without these internals gets Rerun's own call."""
+    try:
+        from rerun import bindings
+        from rerun.recording_stream import RecordingStream
+        make = RecordingStream._from_native
+        new_blueprint, set_sinks = bindings.new_blueprint, bindings.set_sinks
+    except (ImportError, AttributeError):
+        rec.set_sinks(sink, default_blueprint=bp)
+        return
+    stream = make(new_blueprint(application_id=rec.get_application_id(), make_default=False,
+                                make_thread_default=False, default_enabled=True))
+    try:
+        stream.set_time("blueprint", sequence=0)
+        bp.to_blueprint()._log_to_stream(stream)
+        set_sinks([sink], default_blueprint=stream.memory_recording().storage,
+                  recording=rec.to_native())
+    finally:
+        stream.disconnect()
+
+
+def free_streams() -> None:
+    """Free every Rerun stream that nothing references any more. Rerun keeps each stream in a
+    registry of its own until such a sweep finds nothing else holds it (`rr.init` makes one;
+    dropping the last reference does not): without it each closed stream keeps two threads
+    and its buffers for the life of the process. Disconnect a stream and drop every reference
+    to it (a `SessionLogger`'s too) before calling this."""
+    try:
+        from rerun import bindings
+        sweep = bindings.flush_and_cleanup_orphaned_recordings
+    except (ImportError, AttributeError):  # a rerun-sdk without it
+        return
+    sweep()
+
+
 def open_stream(target: str, *, bind: str = "127.0.0.1", recording_id: str | None = None,
                 application_id: str = APPLICATION_ID,
                 footer: bool = True) -> tuple[rr.RecordingStream, str]:
@@ -456,11 +495,11 @@ def open_stream(target: str, *, bind: str = "127.0.0.1", recording_id: str | Non
             return rec, "viewer"
         if kind == "serve":
             server = _server_sink_class()(bind_ip=bind, port=int(arg))
-            rec.set_sinks(server, default_blueprint=bp)
+            _set_sinks(rec, server, bp)
             return rec, server.uri
         path = Path(arg)
         path.parent.mkdir(parents=True, exist_ok=True)
-        rec.set_sinks(file_sink(path, footer=footer), default_blueprint=bp)
+        _set_sinks(rec, file_sink(path, footer=footer), bp)
         return rec, str(path)
     except RerunError:
         raise
@@ -572,13 +611,19 @@ class RerunSink(StatelessSink):
             rec.disconnect()
         except Exception:  # noqa: BLE001 - already gone
             pass
+        del rec
+        free_streams()
 
     def close(self) -> None:
+        """Flush and disconnect the stream, and free it (`free_streams`): a closed sink
+        holds no Rerun stream, so sessions one after another in a process leave none."""
         if self.rec is not None:
             rec = self.rec
             try:
                 self.flush()  # a target gone after the start is a warning, not an error
             finally:
-                if self.rec is not None:  # else flush found the target gone and disconnected
-                    self.rec = None
+                if self.rec is not None:  # else flush found the target gone and freed it
+                    self.rec = self.logger = None
                     rec.disconnect()
+                del rec
+                free_streams()

@@ -21,7 +21,7 @@ from replay import schema as S
 from replay.records import EpisodeRecord, PushRecord, SnapshotRecord, StepRecord
 from replay.settings import recording_geometry
 
-from .rerun_sink import SessionLogger, flush_stream, open_stream
+from .rerun_sink import SessionLogger, flush_stream, free_streams, open_stream
 
 
 @dataclass
@@ -112,10 +112,14 @@ def view(paths: str | Path | Sequence[str | Path], rrd: str | Path | None = None
     except BaseException:
         if rec is not None:
             rec.disconnect()
+            rec = None
+            free_streams()
         if rrd is not None:
             with contextlib.suppress(OSError):
                 Path(rrd).unlink(missing_ok=True)
         raise
     rec.disconnect()
+    rec = None
+    free_streams()  # views one after another in a process leave no stream behind
     summary.where = where
     return summary

@@ -679,3 +679,46 @@ def test_a_live_rrd_flushed_every_step_does_not_grow_in_memory(tmp_path):
     assert grown_mb < 25, f"the process grew by {grown_mb:.0f} MB over 2,500 steps"
     from microbench.rerun_sink import STATE
     assert len(read_rrd(rrd)[STATE]) == 3000
+
+
+def _rerun_threads() -> int:
+    """The threads of this process that a Rerun stream runs (its `RecordingStream` and
+    `ChunkBatcher` threads: two for each stream alive, data or blueprint)."""
+    names = []
+    for task in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{task}/comm") as comm:
+                names.append(comm.read().strip())
+        except OSError:
+            pass  # a thread that ended meanwhile
+    return sum(1 for name in names if name.startswith(("RecordingStream", "ChunkBatcher")))
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="names threads (Linux)")
+def test_sessions_shown_in_rerun_one_after_another_leave_no_stream_behind(tmp_path):
+    """Rerun keeps each stream (and the blueprint stream it sends) in a registry of its own,
+    with two threads and its buffers, until it is disconnected and swept: a notebook that
+    learns with `--rerun PATH.rrd` again and again, or `view` run from Python, grew by four
+    threads and some 6 MB a session. Once a session's sink (or a view) is closed, none of its
+    streams are left."""
+    config = Config().replace(session_episodes=1, session_max_steps_per_episode=20)
+    learn(config, progress=False, handle_signals=False,
+          extra_sinks=[RerunSink(str(tmp_path / "warm.rrd"))])
+    before = _rerun_threads()
+    for i in range(3):
+        learn(config.replace(seed=i), progress=False, handle_signals=False,
+              extra_sinks=[RerunSink(str(tmp_path / f"s{i}.rrd"))])
+    assert _rerun_threads() == before == 0
+    from microbench.rerun_sink import STATE
+    assert len(read_rrd(tmp_path / "s2.rrd")[STATE]) == 20
+    assert len(RrdReader(tmp_path / "s2.rrd").blueprints()) == 1  # still sent with the data
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="names threads (Linux)")
+def test_views_one_after_another_leave_no_stream_behind(session, tmp_path):
+    mcap, _, _ = session
+    view(mcap, rrd=tmp_path / "warm.rrd")
+    before = _rerun_threads()
+    for i in range(3):
+        view(mcap, rrd=tmp_path / f"v{i}.rrd")
+    assert _rerun_threads() == before == 0
