@@ -444,18 +444,19 @@ def _set_sinks(rec: rr.RecordingStream, sink, bp: rrb.Blueprint) -> None:
     try:
         from rerun import bindings
         from rerun.recording_stream import RecordingStream
-        make = RecordingStream._from_native
-        new_blueprint, set_sinks = bindings.new_blueprint, bindings.set_sinks
-    except (ImportError, AttributeError):
+        stream = RecordingStream._from_native(bindings.new_blueprint(
+            application_id=rec.get_application_id(), make_default=False,
+            make_thread_default=False, default_enabled=True))
+    except (ImportError, AttributeError, TypeError):  # other internals: Rerun's own call
         rec.set_sinks(sink, default_blueprint=bp)
         return
-    stream = make(new_blueprint(application_id=rec.get_application_id(), make_default=False,
-                                make_thread_default=False, default_enabled=True))
     try:
         stream.set_time("blueprint", sequence=0)
         bp.to_blueprint()._log_to_stream(stream)
-        set_sinks([sink], default_blueprint=stream.memory_recording().storage,
-                  recording=rec.to_native())
+        memory = stream.memory_recording()
+        bindings.set_sinks([sink], default_blueprint=memory.storage, recording=rec.to_native())
+    except (AttributeError, TypeError):  # other internals: Rerun's own call
+        rec.set_sinks(sink, default_blueprint=bp)
     finally:
         stream.disconnect()
 

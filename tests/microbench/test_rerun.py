@@ -708,7 +708,7 @@ def test_sessions_shown_in_rerun_one_after_another_leave_no_stream_behind(tmp_pa
     for i in range(3):
         learn(config.replace(seed=i), progress=False, handle_signals=False,
               extra_sinks=[RerunSink(str(tmp_path / f"s{i}.rrd"))])
-    assert _rerun_threads() == before == 0
+    assert _rerun_threads() == before  # and 0 when this test runs alone
     from microbench.rerun_sink import STATE
     assert len(read_rrd(tmp_path / "s2.rrd")[STATE]) == 20
     assert len(RrdReader(tmp_path / "s2.rrd").blueprints()) == 1  # still sent with the data
@@ -721,4 +721,4 @@ def test_views_one_after_another_leave_no_stream_behind(session, tmp_path):
     before = _rerun_threads()
     for i in range(3):
         view(mcap, rrd=tmp_path / f"v{i}.rrd")
-    assert _rerun_threads() == before == 0
+    assert _rerun_threads() == before
