@@ -34,6 +34,8 @@ class BenchSettings:
 
 
 BackendFactory = Callable[[BenchSettings, int, "str | None"], GenericBench]
+#: Raises BackendError for an argument its backend does not take, without opening anything.
+ArgumentCheck = Callable[["str | None"], object]
 
 _BUILTIN: dict[str, tuple[str, str]] = {
     "sim": ("drivers.sim.backend:build_sim_bench", "pymunk simulation with a rendered camera"),
@@ -44,12 +46,21 @@ _BUILTIN: dict[str, tuple[str, str]] = {
              "PI stages on serial ports and an OpenCV camera, from the [real] table "
              "(real:FILE to use another calibration file)"),
 }
+#: The built-in backends' argument checks (`check_spec`), as "module:function".
+_BUILTIN_CHECKS = {"sim": "drivers.sim.backend:check_sim_argument",
+                   "hil": "drivers.pi.hil:check_hil_argument"}
 _REGISTERED: dict[str, tuple[BackendFactory, str]] = {}
+_REGISTERED_CHECKS: dict[str, ArgumentCheck] = {}
 
 
-def register_backend(name: str, factory: BackendFactory, description: str) -> None:
-    """Make `name` available to `open_bench`; a later registration replaces an earlier one."""
+def register_backend(name: str, factory: BackendFactory, description: str,
+                     check_argument: ArgumentCheck | None = None) -> None:
+    """Make `name` available to `open_bench`; a later registration replaces an earlier one.
+    `check_argument`, if given, is what `check_spec` asks of the spec's argument."""
     _REGISTERED[name] = (factory, description)
+    _REGISTERED_CHECKS.pop(name, None)
+    if check_argument is not None:
+        _REGISTERED_CHECKS[name] = check_argument
 
 
 def backend_names() -> dict[str, str]:
@@ -72,6 +83,22 @@ def _factory(name: str) -> BackendFactory:
         return getattr(importlib.import_module(module), attr)
     known = ", ".join(sorted(backend_names()))
     raise BackendError(f"unknown backend {name!r}; known backends: {known}")
+
+
+def check_spec(spec: str) -> None:
+    """BackendError for an unknown backend or an argument its backend does not take, checked
+    without opening anything (the files a spec names are looked for when the bench opens)."""
+    name, argument = parse_spec(spec)
+    _factory(name)  # an unknown name
+    if name in _REGISTERED:
+        check = _REGISTERED_CHECKS.get(name)
+    elif name in _BUILTIN_CHECKS:
+        module, _, attr = _BUILTIN_CHECKS[name].partition(":")
+        check = getattr(importlib.import_module(module), attr)
+    else:
+        check = None
+    if check is not None:
+        check(argument)
 
 
 def open_bench(spec: str, settings: BenchSettings | None = None, seed: int = 0) -> GenericBench:

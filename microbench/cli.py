@@ -26,13 +26,8 @@ from .interrupts import signals_interrupt
 from .learn_cmd import learn
 from .outputs import check_image_file, check_output_dir, check_output_file, write_error_text
 from .replay_cmd import replay
+from .sinks import terminal_bar
 from .view_cmd import view
-
-
-def _progress_bar(total: int, unit: str, quiet: bool):
-    from tqdm import tqdm
-    return tqdm(total=total, unit=unit, file=sys.stderr, disable=quiet or None,
-                dynamic_ncols=True, leave=False)
 
 
 class _Group(click.Group):
@@ -70,7 +65,7 @@ def sim(config_path, pushes, seed, snapshot, as_json):
         config = config.replace(backend="sim")
     if snapshot:
         _checked(check_image_file, snapshot, "--snapshot")
-    bar = _progress_bar(pushes, "push", quiet=as_json)
+    bar = terminal_bar(total=pushes, unit="push", enabled=not as_json)
     done = [0]
 
     def progress(n: int) -> None:

@@ -207,14 +207,22 @@ def check_config(config: Config, where: str) -> None:
 
 
 def _check_backend(config: Config, where: str) -> None:
-    import replay.backend  # noqa: F401 - registers the replay backend
-    from drivers.backends import backend_names
+    """backend is a known one, with an argument it takes (`drivers.backends.check_spec`;
+    the recordings of a `replay:` spec are looked for when the bench opens): otherwise the
+    bench refused it when it opened, in a line that named neither the file nor the key."""
+    import replay.backend  # noqa: F401 - registers the replay backend and its check
+    from drivers.backends import backend_names, check_spec
+    from drivers.errors import BackendError
     name, _ = parse_spec(config.backend)
     known = backend_names()
     if name not in known:
         raise ConfigError(f"{where}: backend = {config.backend!r} is not a known backend; "
                           f"expected one of {', '.join(sorted(known))} (hil:daisy for one "
                           "daisy-chained emulator port, replay:PATH.mcap)")
+    try:
+        check_spec(config.backend)
+    except BackendError as exc:
+        raise ConfigError(f"{where}: backend = {config.backend!r} is not allowed: {exc}") from None
 
 
 def _check_learner(config: Config, where: str) -> None:
@@ -499,7 +507,6 @@ def load_config(path: str | Path | None) -> Config:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     config = config_from_dict(data, str(path))
     check_given_config(config, str(path))
-    _check_backend_argument(config.backend, str(path))
     backend = absolute_backend(config.backend, path.parent)
     if backend != config.backend:
         config = dataclasses.replace(config, backend=backend)
@@ -513,27 +520,6 @@ def load_config(path: str | Path | None) -> Config:
         camera = dataclasses.replace(config.real.camera, source=source)
         config = dataclasses.replace(config, real=dataclasses.replace(config.real, camera=camera))
     return config
-
-
-def _check_backend_argument(spec: str, where: str) -> None:
-    """A file's `backend` has an argument its backend takes (`sim` none, `hil` none or
-    `daisy`, `replay:` recordings and known options): otherwise the bench refused it when it
-    opened, in a line that named neither the file nor the key. The recordings themselves are
-    looked for when the bench opens."""
-    name, argument = parse_spec(spec)
-    try:
-        if name == "sim" and argument:
-            raise ValueError("the sim backend takes no argument; use 'sim'")
-        if name == "hil":
-            from drivers.pi.hil import ARGUMENTS
-            if argument not in ARGUMENTS:
-                raise ValueError("the hil backend takes no argument or 'daisy'; use 'hil' or "
-                                 "'hil:daisy'")
-        if name == "replay":
-            from replay.backend import parse_argument
-            parse_argument(argument)
-    except (ValueError, LookupError) as exc:  # BackendError is a LookupError or ValueError
-        raise ConfigError(f"{where}: backend = {spec!r} is not allowed: {exc}") from None
 
 
 def absolute_backend(backend: str | None, base: str | Path | None = None) -> str | None:

@@ -57,7 +57,7 @@ from .exits import interrupted_status
 from .interrupts import Interrupted
 from .learn import build_learner
 from .session import Session
-from .sinks import ProgressSink
+from .sinks import ProgressSink, terminal_bar
 from .task import PushTask
 
 MODES = ("strict", "open-loop", "counterfactual")
@@ -286,7 +286,7 @@ def _open_loop(paths, *, learner=None, seed=None, progress=False) -> dict:
     lrn = build_learner(config, task)
     steps = agree = mismatches = located = 0
     first_mismatch = None
-    bar = _steps_bar(f"open-loop {config.learner.name}", progress)
+    bar = terminal_bar(unit="step", desc=f"open-loop {config.learner.name}", enabled=progress)
     t0 = time.perf_counter()
     for recording in recordings:
         rconfig = recording_config(recording)
@@ -406,13 +406,6 @@ def run_replay(paths, mode: str = "strict", learner: str | None = None,
         return _counterfactual(paths, learner=learner, fallback=fallback, seed=seed,
                                episodes=episodes, progress=progress)
     raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-
-
-def _steps_bar(desc: str, enabled: bool):
-    """A bar of steps on standard error (a terminal's; none when not `enabled`)."""
-    from tqdm import tqdm
-    return tqdm(unit="step", desc=desc, file=sys.stderr, disable=None if enabled else True,
-                dynamic_ncols=True, leave=False, mininterval=0.5)
 
 
 def _summary(out: dict) -> list[str]:

@@ -130,6 +130,16 @@ class RecorderSink:
             self.recorder.close()
 
 
+def terminal_bar(*, unit: str, total: int | None = None, desc: str | None = None,
+                 enabled: bool = True):
+    """A tqdm bar on standard error, drawn on a terminal only (never when not `enabled`: a
+    `--json` run), cleared when closed."""
+    from tqdm import tqdm
+    return tqdm(total=total, unit=unit, desc=desc, file=sys.stderr,
+                disable=None if enabled else True, dynamic_ncols=True, leave=False,
+                mininterval=0.5)
+
+
 class ProgressSink(StatelessSink):
     """A progress bar on standard error: episodes done, the current episode's steps, pushes/s.
 

@@ -10,7 +10,6 @@ intermediate frame of a reset by pushes) is shown without the part's marker.
 from __future__ import annotations
 
 import contextlib
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ from replay.records import EpisodeRecord, PushRecord, SnapshotRecord, StepRecord
 from replay.settings import recording_geometry
 
 from .rerun_sink import SessionLogger, flush_stream, free_streams, open_stream
+from .sinks import terminal_bar
 
 
 @dataclass
@@ -62,9 +62,7 @@ def log_recording(recording, rec, progress: bool = False) -> ViewSummary:
     logger.log_static()
     where, steps = locations_by_frame(recording)
     summary = ViewSummary()
-    from tqdm import tqdm
-    bar = tqdm(total=steps, unit="step", desc="to Rerun", file=sys.stderr, leave=False,
-               disable=None if progress else True, dynamic_ncols=True, mininterval=0.5)
+    bar = terminal_bar(total=steps, unit="step", desc="to Rerun", enabled=progress)
     for segment, _, _, record in recording.iter_by_segment():
         if isinstance(record, Frame):
             logger.frame(record, where.get((segment, record.sequence)))

@@ -161,4 +161,5 @@ def _geometry_diff(recorded, configured) -> str:
 
 register_backend("replay", build_replay_bench,
                  "recorded sessions: replay:PATH[,PATH...][?mode=strict][&fallback=sim] "
-                 "(counterfactual by default: pushes sample recorded outcomes)")
+                 "(counterfactual by default: pushes sample recorded outcomes)",
+                 check_argument=parse_argument)

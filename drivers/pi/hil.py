@@ -235,6 +235,14 @@ def _wall_push_config(push, scale: float):
     return stretched
 
 
+def check_hil_argument(argument: str | None) -> None:
+    """BackendError for an argument the hil backend does not take (`ARGUMENTS`)."""
+    if argument not in ARGUMENTS:
+        choices = ", ".join("'hil'" if a is None else f"'hil:{a}'" for a in ARGUMENTS)
+        raise BackendError(f"the hil backend takes no argument or 'daisy' (got 'hil:{argument}'); "
+                           f"use one of {choices}")
+
+
 def build_hil_bench(settings, seed: int, argument: str | None = None, *,
                     time_scale: float | None = None) -> GenericBench:
     """A hardware-in-the-loop bench: PI driver -> ptys -> emulator -> SimWorld -> camera.
@@ -245,10 +253,7 @@ def build_hil_bench(settings, seed: int, argument: str | None = None, *,
     has `world`, `emulator` and `hil` (the `HilCoupling`) attributes for tests. Closing it
     stops every axis, closes the ports and stops the emulator's threads.
     """
-    if argument not in ARGUMENTS:
-        choices = ", ".join("'hil'" if a is None else f"'hil:{a}'" for a in ARGUMENTS)
-        raise BackendError(f"the hil backend takes no argument or 'daisy' (got 'hil:{argument}'); "
-                           f"use one of {choices}")
+    check_hil_argument(argument)
     daisy = argument == "daisy"
     configured = getattr(getattr(settings, "hil", None), "time_scale", DEFAULT_TIME_SCALE)
     scale = (time_scale_from_env(configured) if time_scale is None

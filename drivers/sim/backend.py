@@ -12,10 +12,15 @@ from .stage import SimStage
 from .world import SimWorld
 
 
+def check_sim_argument(argument: str | None) -> None:
+    """BackendError for any argument: the sim backend takes none."""
+    if argument:
+        raise BackendError(f"the sim backend takes no argument (got 'sim:{argument}'); use 'sim'")
+
+
 def build_sim_bench(settings, seed: int, argument: str | None = None) -> GenericBench:
     """A simulated bench; `seed` fixes the world (friction, adhesion) and the camera noise."""
-    if argument:
-        raise BackendError(f"the sim backend takes no argument (got 'sim:{argument}')")
+    check_sim_argument(argument)
     world_seed, camera_seed = np.random.SeedSequence(seed).generate_state(2)
     world = SimWorld(settings.geometry, settings.sim, int(world_seed))
     stages = [SimStage(world, i, settings.geometry.travel_mm, settings.push.fast_velocity_mm_s)
