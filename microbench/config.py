@@ -493,6 +493,9 @@ def load_config(path: str | Path | None) -> Config:
     checkpoint keeps names the same file wherever the session is resumed from."""
     if path is None:
         return Config()
+    if not str(path).strip():
+        raise ConfigError(f"configuration file {str(path)!r}: an empty name; give a TOML file "
+                          "(`microbench config > bench.toml` writes one with every default)")
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")  # a byte-order mark is not TOML

@@ -92,6 +92,15 @@ def test_unreadable_and_invalid_toml_files(tmp_path):
         load_config(path)
 
 
+@pytest.mark.parametrize("empty", ["", "  "])
+def test_an_empty_configuration_name_is_refused_not_read_as_the_current_folder(empty):
+    # Path("") is ".", which used to be reported as ".: cannot read the configuration (Is a
+    # directory)": a name the user never gave.
+    with pytest.raises(ConfigError, match="an empty name; give a TOML file") as info:
+        load_config(empty)
+    assert ". :" not in str(info.value) and not str(info.value).startswith(".:")
+
+
 @pytest.fixture(scope="module")
 def task():
     return PushTask(BenchGeometry.from_design(Config().geometry))
