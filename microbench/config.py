@@ -354,9 +354,10 @@ def check_sim_design(config: Config, where: str) -> None:
     """On the simulated backends (sim, hil), the design is one the simulated bench can run:
     the frame holds the whole barrier, the locator can find the part the camera renders, every
     state has a push that touches the part, the retracted tips leave the part's disc free, and
-    (sim) `push.move_timeout_s` covers the slowest move. Otherwise observations or pushes fail
-    (all of them, or those where the part lies near the barrier or a tip) with an error that
-    names a stage or a frame, not the key, or an episode starts where it can never end.
+    `push.move_timeout_s` covers the slowest move (on hil, at its time scale). Otherwise
+    observations or pushes fail (all of them, or those where the part lies near the barrier or
+    a tip) with an error that names a stage or a frame, not the key, or an episode starts where
+    it can never end.
     Checked for a configuration a user gives, as `check_real_travel`."""
     from drivers.geometry import BenchGeometry
     from drivers.pixel_grid import PixelGrid
@@ -423,26 +424,45 @@ def check_sim_design(config: Config, where: str) -> None:
             f"be (a tip reaches the part's disc from stage {closest:.3f} mm on): a reset could "
             f"not place the part there; retract the tips to "
             f"{math.floor(closest * 1000) / 1000:g} mm or less")
-    if name != "sim":
-        return  # hil's timeouts are wall seconds, its moves emulated ones (hil.time_scale)
-    _check_move_timeout(push, design.travel_mm, where)
+    if name == "sim":
+        _check_move_timeout(push, design.travel_mm, where)
+        return
+    # hil: its moves take emulated time, its timeouts wall time (drivers.pi.hil, "Time scale")
+    from drivers.errors import BackendError
+    from drivers.pi.hil import time_scale_from_env
+    try:
+        scale = time_scale_from_env(config.hil.time_scale)
+    except BackendError:
+        return  # a bad MICROBENCH_HIL_TIME_SCALE: the bench says so when it opens
+    _check_move_timeout(push, design.travel_mm, where, time_scale=scale)
 
 
-def _check_move_timeout(push, far_mm: float, where: str) -> None:
+def _check_move_timeout(push, far_mm: float, where: str, time_scale: float | None = None) -> None:
     """`push.move_timeout_s` covers the slowest move of a push: the approach and push at
     `push_velocity_mm_s`, and the run from the retract position to `far_mm` (where a push
     that misses the part goes) and back at `fast_velocity_mm_s`. Otherwise every such move
-    times out mid-session, as a blocked carriage."""
+    times out mid-session, as a blocked carriage. With `time_scale` (hil: emulated seconds
+    per wall second) a move lasts its emulated time over the scale in wall time, and the
+    timeout, in wall seconds, is stretched by 1 / time_scale below 1."""
     legs = {"push.push_velocity_mm_s": (push.approach_gap_mm + push.long_push_mm)
             / push.push_velocity_mm_s,
             "push.fast_velocity_mm_s": (far_mm - push.home_mm) / push.fast_velocity_mm_s}
     key, slowest_s = max(legs.items(), key=lambda item: item[1])
-    if slowest_s > push.move_timeout_s:
-        value = getattr(push, key.split(".")[1])
+    value = getattr(push, key.split(".")[1])
+    if time_scale is None:
+        if slowest_s > push.move_timeout_s:
+            raise ConfigError(
+                f"{where}: a move at {key} = {value:g} takes up to {slowest_s:.1f} s, longer "
+                f"than push.move_timeout_s = {push.move_timeout_s:g}: every such move would "
+                "time out; raise the velocity or the timeout")
+        return
+    wall_s, allowed_s = slowest_s / time_scale, push.move_timeout_s / min(time_scale, 1.0)
+    if wall_s > allowed_s:
         raise ConfigError(
-            f"{where}: a move at {key} = {value:g} takes up to {slowest_s:.1f} s, longer than "
-            f"push.move_timeout_s = {push.move_timeout_s:g}: every such move would time out; "
-            "raise the velocity or the timeout")
+            f"{where}: a move at {key} = {value:g} takes up to {slowest_s:.1f} s of emulated "
+            f"time, {wall_s:.1f} s of wall time at hil.time_scale = {time_scale:g}, longer than "
+            f"the {allowed_s:g} s that push.move_timeout_s = {push.move_timeout_s:g} allows: "
+            "every such move would time out; raise the velocity, the timeout or hil.time_scale")
 
 
 def check_given_config(config: Config, where: str) -> None:

@@ -92,6 +92,40 @@ def test_a_simulated_design_every_session_would_fail_on_is_refused_naming_the_ke
     assert_error(mb("learn", "--config", path, "--episodes", "1"), 2, *words)
 
 
+@pytest.mark.parametrize("scale, env, velocity, refused", [
+    # 55 s of emulated time at 0.02 mm/s: 2.75 s of wall time at the default scale of 20
+    (None, None, 0.02, None),
+    (None, None, 0.001, ["push.push_velocity_mm_s = 0.001 takes up to 1100.0 s of emulated time",
+                         "55.0 s of wall time at hil.time_scale = 20", "than the 30 s"]),
+    (1.0, None, 0.5, None),
+    (1.0, None, 0.02, ["55.0 s of wall time at hil.time_scale = 1"]),
+    # below 1 the timeout is stretched as the move is: the emulated seconds are compared
+    (0.5, None, 0.05, None),
+    (0.5, None, 0.02, ["110.0 s of wall time at hil.time_scale = 0.5", "than the 60 s"]),
+    # MICROBENCH_HIL_TIME_SCALE overrides the key, as when the bench opens
+    (1.0, "20", 0.02, None),
+    (None, "1", 0.02, ["at hil.time_scale = 1,"]),
+])
+def test_a_hil_move_that_would_time_out_is_refused_at_the_emulated_time_scale(
+        tmp_path, monkeypatch, scale, env, velocity, refused):
+    """hil's moves take emulated time and its driver waits in wall time: a push too slow for
+    `push.move_timeout_s` at the time scale timed out at the first push, as a blocked carriage
+    (DeviceTimeout), instead of being refused with the keys; one that fits it must pass."""
+    if env is None:
+        monkeypatch.delenv("MICROBENCH_HIL_TIME_SCALE", raising=False)
+    else:
+        monkeypatch.setenv("MICROBENCH_HIL_TIME_SCALE", env)
+    path = tmp_path / "h.toml"
+    path.write_text(f'backend = "hil"\n[push]\npush_velocity_mm_s = {velocity}\n'
+                    + ("" if scale is None else f"[hil]\ntime_scale = {scale}\n"))
+    result = mb("config", "--config", path)
+    if refused is None:
+        assert result.exit_code == 0, result.output
+    else:
+        assert_error(result, 2, f"{path}: ", *refused, "raise the velocity, the timeout or "
+                     "hil.time_scale")
+
+
 def test_the_simulated_design_checks_leave_other_backends_and_recorded_configs_alone(tmp_path):
     """They are about the simulated bench, and about what a user gives: a session recorded with
     a design they refuse (made from Python, or before they existed) still replays and resumes."""
