@@ -54,6 +54,28 @@ def test_recording_has_one_step_per_step_and_a_frame_per_observation(tmp_path):
     assert recording.metadata  # configuration, seed, versions
 
 
+def test_episode_records_agree_with_the_steps_they_sum_up(tmp_path):
+    """Each /session/episode record: its steps, start state, whether it reached the goal and
+    its discounted return sum_t gamma**t * r_t (t from 0), as the episode's step records say."""
+    path = tmp_path / "run.mcap"
+    outcome = learn(_small(episodes=3, seed=3), record=str(path), progress=False)
+    assert any(outcome.result.reached_goal)  # a return other than 0 to check
+    recording = open_recording(path)
+    steps = list(recording.steps())
+    episodes = list(recording.episodes())
+    assert [e.index for e in episodes] == [0, 1, 2]
+    assert [e.steps for e in episodes] == outcome.result.steps_per_episode
+    assert [e.reached_goal for e in episodes] == outcome.result.reached_goal
+    for e in episodes:
+        mine = [s for s in steps if s.episode == e.index]
+        assert [s.step for s in mine] == list(range(e.steps))
+        assert e.start_state == mine[0].state
+        assert e.reached_goal == mine[-1].terminal
+        expected = sum(e.gamma ** s.step * s.reward for s in mine)
+        assert e.discounted_return == pytest.approx(expected, rel=1e-12, abs=0.0)
+        assert e.discounted_return == (e.gamma ** (e.steps - 1) if e.reached_goal else 0.0)
+
+
 def test_same_seed_same_q_other_seed_other_q():
     # optimistic initial values, so that short episodes already change Q everywhere they go
     a = learn(_small(episodes=2, seed=7, learner_q0=0.5), progress=False)
