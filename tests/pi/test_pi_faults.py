@@ -28,6 +28,13 @@ def moving(server, conn):
     return stages
 
 
+def stop_sent_since(server, mark: int) -> bool:
+    """The controller received the driver's stop (#24) since its log held `mark` commands.
+    (The moves of `moving` would end by themselves within `wait_until`'s time: that no axis
+    moves afterwards does not show that the driver stopped them.)"""
+    return wait_until(lambda: "#24" in server.controller().received[mark:])
+
+
 def timed(fn, exc_type):
     t0 = time.monotonic()
     with pytest.raises(exc_type) as info:
@@ -37,9 +44,11 @@ def timed(fn, exc_type):
 
 def test_dropped_answer(server, conn, moving):
     server.drop_answers(1)
+    mark = len(server.controller().received)
     elapsed_s, err = timed(lambda: moving[1].position_mm, DeviceTimeout)
     assert elapsed_s < LINE_TIMEOUT_S + MARGIN_S
     assert "stop" in str(err)
+    assert stop_sent_since(server, mark)
     assert wait_until(lambda: not server.any_moving())
     # the line works again, and the error 10 of the fault stop does not leak
     moving[0].move_to(10.0)
@@ -49,23 +58,29 @@ def test_dropped_answer(server, conn, moving):
 def test_dropped_error_check(server, conn, moving):
     moving[0].stop()
     server.drop_answers(1)  # the ERR? after MOV goes unanswered
+    mark = len(server.controller().received)
     elapsed_s, _ = timed(lambda: moving[0].move_to(9.0), DeviceTimeout)
     assert elapsed_s < LINE_TIMEOUT_S + MARGIN_S
+    assert stop_sent_since(server, mark)
     assert wait_until(lambda: not server.any_moving())
 
 
 def test_garbage_bytes(server, conn, moving):
     server.send_garbage(1)
+    mark = len(server.controller().received)
     elapsed_s, err = timed(lambda: moving[2].on_target, GCSProtocolError)
     assert elapsed_s < LINE_TIMEOUT_S + MARGIN_S
     assert "garbage" in str(err) and "baud" in str(err)
+    assert stop_sent_since(server, mark)
     assert wait_until(lambda: not server.any_moving())
     assert moving[2].on_target  # resynchronised
 
 
 def test_garbage_without_line_end(server, conn, moving):
     server.send_garbage(1, data=b"\x13\x11")
+    mark = len(server.controller().received)
     _, err = timed(lambda: moving[0].position_mm, GCSProtocolError)
+    assert stop_sent_since(server, mark)
     assert wait_until(lambda: not server.any_moving())
 
 
