@@ -143,3 +143,34 @@ def test_an_axis_that_cannot_be_stopped_does_not_keep_the_others_moving(bench, c
     interrupt = KeyboardInterrupt()  # Ctrl-C while the stages reference: the same is said
     stop_after_error(bench, interrupt)
     assert axes_stopped_text(interrupt).startswith(f"{name} could not be stopped")
+
+
+def test_a_push_that_would_end_beyond_the_travel_limit_moves_no_axis(backend_name):
+    """The bench computes every target of a push before its first move: a part too far along
+    the axis for the push length is refused as a LimitError naming the travel limit, and no
+    axis is commanded at all (not an approach first, then a refused push leaving the tip out)."""
+    from drivers.backends import BenchSettings, open_bench
+    from drivers.bench import PushConfig
+    bench = open_bench(backend_name, BenchSettings(push=PushConfig(long_push_mm=5.0)), seed=1)
+    try:
+        bench.reset_part(0.0, 0.0)  # contact about 2.2 mm along each axis: 7.2 mm > 6 mm
+        stage = bench.stages[0]
+        contact = bench.geometry.contact_stage_mm(0, *bench.geometry.px_to_mm(
+            bench.last_observation.location.x_px, bench.last_observation.location.y_px))
+        assert contact is not None and contact + 5.0 > stage.limits_mm[1] > contact
+        commanded = []
+        for i, s in enumerate(bench.stages):
+            original = s.move_to
+            s.move_to = (lambda target, *a, i=i, original=original, **k:
+                         (commanded.append((i, target)), original(target, *a, **k))[1])
+        positions = [s.position_mm for s in bench.stages]
+        with pytest.raises(LimitError) as refused:
+            bench.push(Action(0, True))
+        assert commanded == []
+        assert "beyond the travel limit" in str(refused.value)
+        bench.camera.grab()  # let time pass
+        assert [s.position_mm for s in bench.stages] == pytest.approx(positions, abs=1e-6)
+        report, _ = bench.push(Action(0, False))  # a short one fits, and is carried out
+        assert report.contact and commanded
+    finally:
+        bench.close()
