@@ -91,18 +91,28 @@ def test_reset_where_the_recording_pushed_is_a_divergence():
         bench.reset_part(0.0, 0.0)
 
 
-def test_a_vision_change_is_caught(monkeypatch):
+@pytest.mark.parametrize("shift_px", [0.7, 0.3])
+def test_a_vision_change_is_caught(monkeypatch, shift_px):
+    """A biased centroid: the states the loop computes differ from the recorded ones, and the
+    replay says where first and by how much the centroids moved. (A shift of 0.3 px changes a
+    few states without changing any choice: only the state comparison catches it.)"""
     original = PartLocator.locate
 
     def shifted(self, frame):
         loc = original(self, frame)
-        return dataclasses.replace(loc, x_px=loc.x_px + 0.7)  # a biased centroid
+        return dataclasses.replace(loc, x_px=loc.x_px + shift_px)  # a biased centroid
 
     monkeypatch.setattr(PartLocator, "locate", shifted)
     out = run_replay([QLEARNING])
     assert not out["ok"]
-    assert not out["states_match"] or out["divergences"] == 1
-    assert out["max_location_error_px"] > 0.5 or out["divergences"] == 1
+    assert not out["states_match"] and out["state_mismatches"] >= 1
+    first = out["first_state_mismatch"]
+    recorded = list(open_recording(QLEARNING).steps())[first["global_step"]]
+    assert (first["episode"], first["step"]) == (recorded.episode, recorded.step)
+    assert first["fields"] and set(first["fields"]) <= {"state", "next_state"}
+    for name, values in first["fields"].items():
+        assert values["recorded"] == getattr(recorded, name) != values["replayed"]
+    assert out["max_location_error_px"] == pytest.approx(shift_px, abs=1e-6)
 
 
 def test_checkpoint_state_round_trips():
