@@ -240,6 +240,11 @@ def test_checkpoint_is_plain_npz_and_bad_files_are_clear_errors(tmp_path):
         return out.getvalue()
     for name, value, words in [("format_version", np.array([1, 2]), "format version"),
                                ("format_version", np.str_("1"), "format version"),
+                               # another format, newer or older, is refused, naming both
+                               ("format_version", np.array(2), "checkpoint format 2, this "
+                                "microbench reads 1; resume it with the version that wrote it"),
+                               ("format_version", np.array(0), "checkpoint format 0, this "
+                                "microbench reads 1"),
                                ("meta", np.str_("[1, 2]"), "a JSON list, not an object")]:
         with pytest.raises(CheckpointError, match=words):  # not a TypeError or AttributeError
             Checkpoint.from_bytes(replaced(name, value), "crafted.npz")
