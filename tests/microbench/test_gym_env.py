@@ -32,3 +32,35 @@ def test_render_before_reset_says_reset_first():
         assert env.render().ndim == 3
     finally:
         env.close()
+
+
+def test_step_rewards_and_terminates_on_the_goal_and_truncates_at_the_step_limit():
+    """Reward 1 and `terminated` exactly when the part reaches the goal pixel (then not
+    `truncated`, even on the last allowed step); otherwise reward 0, and `truncated` from the
+    `max_episode_steps`-th step on, not before."""
+    from drivers.types import Location
+    from microbench.task import PushTask, TaskConfig
+
+    env = PushEnv(seed=7, max_episode_steps=3)
+    try:
+        env.reset()
+        outcomes = [env.step(action) for action in (3, 0, 5)]
+        for k, (state, reward, terminated, truncated, info) in enumerate(outcomes, 1):
+            here = env.task.state_of(Location(info["x_px"], info["y_px"], 0.0, 0.0, 1.0))
+            assert state == here != env.task.goal_state
+            assert (reward, terminated, truncated) == (0.0, False, k == 3)
+        first_state, _, _, _, first_info = outcomes[0]
+    finally:
+        env.close()
+    # the same episode (same seed), with the goal where the first push leaves the part
+    env = PushEnv(seed=7, max_episode_steps=1)
+    try:
+        env.reset()
+        goal_px = tuple(int(v) for v in env.task.state_pixels[first_state])
+        env.task = PushTask(env.bench.geometry, TaskConfig(goal_px=goal_px))
+        state, reward, terminated, truncated, info = env.step(3)
+        assert (info["x_px"], info["y_px"]) == (first_info["x_px"], first_info["y_px"])
+        assert state == env.task.goal_state
+        assert (reward, terminated, truncated) == (1.0, True, False)
+    finally:
+        env.close()
