@@ -143,6 +143,37 @@ def test_random_starts_are_uniform_and_never_the_goal(task):
         assert task.state_of(Location(x_px, y_px, x_mm, y_mm, 1.0)) == s
 
 
+class _Corner:
+    """A generator whose uniform draws are always one end of their range: every start try
+    of `start_position_mm` goes to the same corner of the pixel's cell."""
+
+    def __init__(self, high_x: bool, high_y: bool) -> None:
+        self._ends, self._calls = (high_x, high_y), 0
+
+    def uniform(self, low, high):
+        end = self._ends[self._calls % 2]
+        self._calls += 1
+        return high if end else low
+
+
+def test_every_start_position_is_reachable_and_in_its_state_even_on_the_rim(task):
+    """A start point lies where the part's centre can be and in the cell of its state, also
+    for a rim pixel whose cell barely enters the reachable disc (when every random try in the
+    cell falls outside the disc, the point is taken on the disc's edge)."""
+    import math
+    limit = task.geometry.centroid_radius_mm
+    on_rim = 0
+    for s in range(task.n_states):
+        for corner in ((False, False), (False, True), (True, False), (True, True)):
+            x_mm, y_mm = task.start_position_mm(s, _Corner(*corner))
+            r = math.hypot(x_mm, y_mm)
+            assert r <= limit * (1 + 1e-12), (s, corner, r, limit)
+            on_rim += r >= limit * (1 - 1e-12)
+            x_px, y_px = task.geometry.mm_to_px(x_mm, y_mm)
+            assert task.state_of(Location(x_px, y_px, x_mm, y_mm, 1.0)) == s, (s, corner)
+    assert on_rim > 0  # the cells whose tries all failed were met
+
+
 def test_the_default_goal_is_by_the_barrier_at_any_camera_scale():
     from pathlib import Path
 
