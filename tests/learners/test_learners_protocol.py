@@ -111,17 +111,20 @@ def test_act_breaks_ties_at_random_and_greedy_deterministically(name):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_epsilon_greedy_follows_the_best_action(name):
+@pytest.mark.parametrize("best", [0, 2])
+def test_epsilon_greedy_follows_the_best_action(name, best):
     learner = _make(name, epsilon=0.1, seed=2)
     for _ in range(3):
-        learner.observe(0, 2, 1.0, 5, True)
+        learner.observe(0, best, 1.0, 5, True)
         learner.plan()
     acts = [learner.act(0) for _ in range(2000)]
-    share = acts.count(2) / len(acts)
+    share = acts.count(best) / len(acts)
     if name == "stmq-mbie":  # untried pairs keep the optimistic q0 = 1: they may win
         assert share > 0.0
     else:
         assert 0.9 < share < 0.96  # 1 - epsilon + epsilon / 3
+        # the exploring tenth draws among all three actions: the last one too, when not the best
+        assert set(acts) == {0, 1, 2}
 
 
 @pytest.mark.parametrize("name", NAMES)
