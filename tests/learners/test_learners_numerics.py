@@ -97,3 +97,23 @@ def test_prioritized_floors_values_of_a_long_chain():
     assert np.array_equal(v != 0.0, expected_nonzero)
     assert not np.any((v != 0) & (np.abs(v) < SMALLEST_NORMAL))
     np.testing.assert_allclose(v[expected_nonzero], 0.9 ** k[expected_nonzero], rtol=1e-9)
+
+
+def test_a_q_learning_step_is_the_papers_equation_exactly():
+    """Q(x,u) <- Q(x,u) + alpha [r + gamma max_v Q(x',v) - Q(x,u)] for one observed step, on
+    a pair and values chosen so that swapping alpha and 1 - alpha, or the max for another
+    action's value, would give another number."""
+    from learners import make_learner
+    q = make_learner("qlearning", n_states=4, n_actions=3, seed=0, alpha=0.3, gamma=0.9, q0=0.0)
+    q.q[1] = [0.2, 0.7, 0.4]
+    q.q[0, 2] = 0.5
+    q.observe(0, 2, 0.25, 1, False)
+    assert q.q[0, 2] == pytest.approx(0.5 + 0.3 * (0.25 + 0.9 * 0.7 - 0.5), rel=1e-12)
+    assert q.q[0, 2] == pytest.approx(0.7 * 0.5 + 0.3 * (0.25 + 0.63), rel=1e-12)
+    assert q.values()[0].tolist()[:2] == [0.0, 0.0]  # only the pair observed moves
+    # into a terminal state the target is the reward alone: its row of Q is 0 from then on
+    q.q[2] = [0.9, 0.9, 0.9]
+    q.q[3, 1] = 0.4
+    q.observe(3, 1, 1.0, 2, True)
+    assert q.q[3, 1] == pytest.approx(0.7 * 0.4 + 0.3 * 1.0, rel=1e-12)
+    assert q.q[2].tolist() == [0.0, 0.0, 0.0]
