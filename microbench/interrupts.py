@@ -11,7 +11,8 @@ command exits 128 + the signal's number.
 
 A signal that arrives while pymunk runs a Python callback from its C code (the simulator's
 contact forces, many times a push) raises there like anywhere else: the simulator raises it
-again once pymunk has returned (`drivers.sim.c_callbacks`), where cffi would have dropped it.
+again once pymunk has returned (`drivers.sim.c_callbacks`), where cffi would have dropped it;
+one that comes in a finalizer of a world being freed is signalled again, to be raised after.
 """
 
 from __future__ import annotations

@@ -11,11 +11,19 @@ lost: about one in thirty during simulated pushes.
 Inside `raising_what_c_drops()` such exceptions in the calling thread are kept instead, and the
 first is raised on the way out: every stop (an exception that is not an `Exception`: Ctrl-C,
 `sys.exit`), wherever it was dropped, and whatever a cffi callback raised (a bug in it).
+Outside it (once it has been entered), a Ctrl-C or stop signal that a finalizer dropped in the
+main thread is signalled again, from a new thread (`_thread.interrupt_main` with its signal),
+so that its handler raises it in the main thread once the finalizer has returned: a simulated
+world freed when its bench is dropped runs pymunk's finalizers wherever that happens, and a
+Ctrl-C there was printed and lost. (Signalled from the hook itself, the handler would run
+before the hook returned, and its exception be dropped again.)
 Other unraisable exceptions, and those of other threads, go to the hook there was.
 """
 
 from __future__ import annotations
 
+import _thread
+import signal
 import sys
 import threading
 
@@ -62,6 +70,18 @@ def _keep_dropped(unraisable) -> None:
             not isinstance(exception, Exception) or "cffi callback" in (unraisable.err_msg or "")):
         dropped.append(exception)
         return
+    if (dropped is None and isinstance(exception, KeyboardInterrupt)
+            and threading.current_thread() is threading.main_thread()):
+        # Ctrl-C (KeyboardInterrupt) or `Interrupted(signum)`, raised by a signal handler
+        # inside a finalizer: the same handler runs again in the main thread once another
+        # thread has the GIL, after this hook and the finalizer have returned. A low-level
+        # thread: `threading`'s start takes locks the interrupted code may hold.
+        try:
+            _thread.start_new_thread(_thread.interrupt_main,
+                                     (int(getattr(exception, "signum", signal.SIGINT)),))
+            return
+        except RuntimeError:  # no new thread (the interpreter shutting down): reported below
+            pass
     if getattr(_kept, "passing_on", False):
         # The hook passed to has passed back (it wrapped this one): print it, Python's way.
         sys.__unraisablehook__(unraisable)

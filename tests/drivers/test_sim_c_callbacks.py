@@ -178,11 +178,61 @@ def _install_the_keeper() -> None:
         return
 
 
-def test_what_is_dropped_outside_still_reaches_the_hook(monkeypatch):
+def _spin() -> None:
+    """Run bytecode (where Python handles a pending signal) for up to 5 s: the signal comes
+    from another thread once it has the GIL, within a switch interval (5 ms) when idle."""
+    import time
+    end = time.monotonic() + 5.0
+    while time.monotonic() < end:
+        pass
+
+
+def _spin_until_interrupted() -> bool:
+    """`_spin`; True if a KeyboardInterrupt cut it short."""
+    try:
+        _spin()
+    except KeyboardInterrupt:
+        return True
+    return False
+
+
+def test_a_ctrl_c_a_finalizer_drops_outside_is_signalled_again(monkeypatch):
+    """A simulated world dropped with its bench frees its pymunk space wherever that happens,
+    outside every guard: a Ctrl-C that came inside that finalizer was printed ("Exception
+    ignored from callback for ffi.gc") and lost, and a benchmark or script went on."""
     reported = _unraisable_reported(monkeypatch)
     _install_the_keeper()
-    _Doomed(lambda: signal.raise_signal(signal.SIGINT))
-    assert [type(u.exc_value) for u in reported] == [KeyboardInterrupt]
+    caught = False
+    try:
+        _Doomed(lambda: signal.raise_signal(signal.SIGINT))
+        after = True  # the finalizer's own KeyboardInterrupt does not come here
+        caught = _spin_until_interrupted()
+    except KeyboardInterrupt:
+        caught = True
+    assert after and caught
+    assert reported == []
+
+
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM"])
+def test_a_stop_signal_a_finalizer_drops_outside_comes_back_as_interrupted(how, monkeypatch):
+    """Inside `signals_interrupt()` the signal comes again as itself: `Interrupted` with its
+    number, so that `learn` exits 130 or 143 as it would have."""
+    reported = _unraisable_reported(monkeypatch)
+    _install_the_keeper()
+    signum = getattr(signal, how)
+    with pytest.raises(Interrupted) as caught:
+        with signals_interrupt():
+            _Doomed(lambda: signal.raise_signal(signum))
+            _spin()
+    assert caught.value.signum == signum
+    assert reported == []
+
+
+def test_an_error_a_finalizer_drops_outside_still_reaches_the_hook(monkeypatch):
+    reported = _unraisable_reported(monkeypatch)
+    _install_the_keeper()
+    _Doomed(_fail("outside"))
+    assert [str(u.exc_value) for u in reported] == ["outside"]
 
 
 def test_what_another_thread_drops_is_not_raised_in_this_one(monkeypatch):
