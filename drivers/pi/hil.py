@@ -127,10 +127,12 @@ class HilCoupling:
 
     def on_motion(self, address: int, axis_id: str, motion: Motion) -> None:
         pusher = self.pushers.get((address, axis_id))
-        if pusher is None or self.closed:
+        if pusher is None:
             return
         try:
             with self.lock:
+                if self.closed:  # checked under the lock: the bench closes the world under it
+                    return
                 world = self.world
                 if motion.start_ns > world.time_ns:
                     world.advance_to(motion.start_ns)
@@ -295,7 +297,11 @@ def build_hil_bench(settings, seed: int, argument: str | None = None, *,
 
     def on_close() -> None:
         # GenericBench.close has stopped and closed the stages (giving back the port) first.
-        _shut_down(stages, server, coupling)
+        try:
+            _shut_down(stages, server, coupling)
+        finally:
+            with coupling.lock:  # the emulator's thread may still be applying a motion
+                world.close()
 
     label = "hil bench (daisy chain)" if daisy else "hil bench"
     bench = GenericBench(camera, stages, world.geometry, push,

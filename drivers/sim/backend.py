@@ -30,7 +30,8 @@ def build_sim_bench(settings, seed: int, argument: str | None = None) -> Generic
     camera = SimCamera(world, int(camera_seed))
     bench = GenericBench(camera, stages, world.geometry, settings.push,
                          PartLocator(world.geometry, settings.locator),
-                         clock_ns=lambda: world.time_ns, placer=world.place_part, name="sim bench",
+                         clock_ns=lambda: world.time_ns, placer=world.place_part,
+                         on_close=world.close, name="sim bench",
                          virtual_time=True, device_state=(
                              lambda: {"world": world.state_dict(), "camera": camera.state_dict()},
                              lambda state: (world.load_state_dict(state["world"]),

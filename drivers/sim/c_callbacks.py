@@ -18,11 +18,18 @@ world freed when its bench is dropped runs pymunk's finalizers wherever that hap
 Ctrl-C there was printed and lost. (Signalled from the hook itself, the handler would run
 before the hook returned, and its exception be dropped again.)
 Other unraisable exceptions, and those of other threads, go to the hook there was.
+
+A finalizer cut short leaves pymunk's C state half freed, and a later collection can crash
+the process (a segmentation fault in `freebody`). So where the simulator itself frees a
+space (`SimWorld.close`, and its rebuild after an exception), it does so inside
+`stop_signals_deferred()`: the stop signals' handlers are held there, and the first signal
+that came is handed to its handler on the way out.
 """
 
 from __future__ import annotations
 
 import _thread
+import contextlib
 import signal
 import sys
 import threading
@@ -94,3 +101,40 @@ def _keep_dropped(unraisable) -> None:
 
 
 _keep_dropped.passes_to = sys.__unraisablehook__
+
+
+def _handled_stop_signals() -> list[int]:
+    """SIGINT, SIGTERM and SIGHUP, where each has a Python handler (not the default action,
+    which kills the process at once, nor ignored)."""
+    found = []
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+        signum = getattr(signal, name, None)
+        if signum is not None and callable(signal.getsignal(signum)):
+            found.append(signum)
+    return found
+
+
+@contextlib.contextmanager
+def stop_signals_deferred():
+    """Inside, a stop signal (SIGINT, SIGTERM, SIGHUP) with a Python handler is held; on the
+    way out the handlers are put back and the first signal held is handed to its own handler
+    (which raises KeyboardInterrupt, `Interrupted`, or sets a session's flag, as it would
+    have). Off the main thread, where no handler runs, a no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[tuple[int, object]] = []
+
+    def hold(signum, frame):
+        held.append((signum, frame))
+
+    previous = {signum: signal.signal(signum, hold) for signum in _handled_stop_signals()}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if held:
+            signum, frame = held[0]
+            previous[signum](signum, frame)
+

@@ -27,6 +27,7 @@ A Ctrl-C (or any exception) during a push stops it and leaves a world that pushe
 from __future__ import annotations
 
 import functools
+import gc
 import json
 import math
 
@@ -35,7 +36,7 @@ import pymunk
 
 from ..geometry import BenchGeometry, GeometryConfig
 from ..motion import NS_PER_S, Motion
-from .c_callbacks import raising_what_c_drops
+from .c_callbacks import raising_what_c_drops, stop_signals_deferred
 from .config import NEAR_MARGIN_MM, SimConfig
 
 GRAVITY_MM_S2 = 9810.0
@@ -57,6 +58,8 @@ def _safe_to_interrupt(method):
     (pymunk's included) leaves a world that goes on working (`SimWorld._make_whole`)."""
     @functools.wraps(method)
     def guarded(self, *args, **kwargs):
+        if self.space is None:
+            raise RuntimeError(f"SimWorld.{method.__name__}: the simulated world is closed")
         with raising_what_c_drops():
             try:
                 return method(self, *args, **kwargs)
@@ -381,7 +384,9 @@ class SimWorld:
         position, angle = self.part.position, self.part.angle
         velocity, spin = self.part.velocity, self.part.angular_velocity
         tip_friction = self.tip_shapes[0].friction
-        self._build_space()
+        with stop_signals_deferred():  # the old space's finalizers run here, whole (`close`)
+            self._build_space()
+            gc.collect()
         self.part.position, self.part.angle = position, angle
         self.part.velocity, self.part.angular_velocity = velocity, spin
         self.space.reindex_shapes_for_body(self.part)
@@ -545,6 +550,23 @@ class SimWorld:
             if (px - tx) ** 2 + (py - ty) ** 2 < width * width:
                 return True
         return False
+
+    def close(self) -> None:
+        """Free the pymunk space and everything in it, now and whole: with the stop signals
+        held (`stop_signals_deferred`), and what its finalizers drop raised after. Every pymunk
+        body, shape and joint is in a reference cycle (its own cffi handle), so only the
+        garbage collector frees them; left to it, their finalizers ran wherever a collection
+        came, and a Ctrl-C there cut one short (a later collection could then crash the
+        process). Here one collection runs inside the held section. The world can do nothing
+        more after (its physics methods raise RuntimeError). Idempotent."""
+        if self.space is None:
+            return
+        with stop_signals_deferred(), raising_what_c_drops():
+            self.part.position_func = pymunk.Body.update_position
+            self.space = self.part = self.part_shape = self._slide = self._spin = None
+            self.barrier_shapes, self.tips, self.tip_shapes = [], [], []
+            self._adhesion = []
+            gc.collect()
 
     # --- checkpoints ----------------------------------------------------------------
     def state_dict(self) -> dict:

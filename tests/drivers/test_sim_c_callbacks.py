@@ -267,3 +267,50 @@ def test_a_hook_that_passes_back_to_the_keeper_does_not_loop(monkeypatch, capsys
     _Doomed(_fail("passed round"))
     assert seen == ["passed round"]
     assert "passed round" in capsys.readouterr().err  # printed once, Python's way
+
+
+@pytest.mark.parametrize("backend", ["sim", "hil"])
+def test_closing_a_bench_frees_its_world_now_and_whole(backend):
+    """`bench.close()` frees the simulated world's pymunk space at once (not when a garbage
+    collection comes, which ran pymunk's finalizers wherever it happened); the world refuses
+    any more physics, by name; closing again is nothing."""
+    import gc
+    import weakref
+    bench = open_bench(backend, BenchSettings(push=PushConfig()), seed=1)
+    bench.push(Action(0, True))
+    world = bench.world
+    world.part.position_func = world._integrate_part  # the cycle a collection had to break
+    space, part = weakref.ref(world.space), weakref.ref(world.part)
+    gc.disable()
+    try:
+        bench.close()
+        assert space() is None and part() is None  # freed by close, no collection needed
+    finally:
+        gc.enable()
+    with pytest.raises(RuntimeError, match="SimWorld.advance_to: the simulated world is closed"):
+        world.advance_to(world.time_ns + 1_000_000)
+    world.close()
+    bench.close()
+
+
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM"])
+def test_a_stop_signal_while_a_world_is_freed_waits_until_it_is_freed(how, monkeypatch):
+    """A Ctrl-C (or, in `learn`, SIGTERM) that comes while `close` frees the space is held
+    until every finalizer has run whole, then raised as its handler raises it: a finalizer
+    cut short left pymunk's C state half freed, and a later collection could crash in
+    `freebody` (a segmentation fault)."""
+    reported = _unraisable_reported(monkeypatch)
+    bench = open_bench("sim", BenchSettings(push=PushConfig()), seed=1)
+    world = bench.world
+    signum = getattr(signal, how)
+    freed_after_the_signal = []
+    world.space.doomed = _Doomed(lambda: signal.raise_signal(signum))  # freed with the space
+    world.space.last = _Doomed(lambda: freed_after_the_signal.append(True))
+    with pytest.raises(Interrupted if how == "SIGTERM" else KeyboardInterrupt) as caught:
+        with signals_interrupt(enabled=how == "SIGTERM"):
+            bench.close()
+    assert freed_after_the_signal == [True]  # the rest of the freeing was not cut short
+    assert world.space is None
+    if how == "SIGTERM":
+        assert caught.value.signum == signum
+    assert reported == []

@@ -26,7 +26,8 @@ def _c_callbacks_state_put_back():
     in it instead of reaching `sys.unraisablehook`. No signal handler can raise there (they
     run at eval-breaker checks, which that NOP is not), so this is the test's doing: put the
     state back, or the tests run after this file see it (tests/drivers/test_sim_c_callbacks.py
-    ::test_what_is_dropped_outside_still_reaches_the_hook failed when run after it)."""
+    ::test_what_is_dropped_outside_still_reaches_the_hook, since renamed, failed when run after
+    it)."""
     from drivers.sim import c_callbacks
     before = getattr(c_callbacks._kept, "dropped", None)
     yield
