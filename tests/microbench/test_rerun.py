@@ -27,7 +27,7 @@ from rerun.chunk import RrdReader
 
 from drivers.geometry import BenchGeometry
 from drivers.types import Frame
-from microbench.config import Config
+from microbench.config import Config, config_to_toml
 from microbench.events import StatelessSink as StatelessSinkBase
 from microbench.learn import learn
 from microbench.rerun_sink import (EPISODE_STEPS, FRAME, PART, PUSH_OUTCOME, TIMELINE_EPISODE,
@@ -134,6 +134,32 @@ def check_rrd_against_recording(rrd: Path, mcap: Path) -> None:
     # every step on the step timeline
     assert sorted(r[TIMELINE_STEP].as_py() for r in rows["session/state"]) == \
         [s.global_step for s in steps]
+    # each step's own state, reward and action, at its step
+    for entity, field in (("session/state", "next_state"), ("session/reward", "reward"),
+                          ("session/action", "action")):
+        assert [(r[TIMELINE_STEP].as_py(), scalar(r)) for r in by(rows[entity], TIMELINE_STEP)] \
+            == [(s.global_step, float(getattr(s, field))) for s in steps], entity
+    # each episode's discounted return and whether it reached the goal
+    episodes = list(recording.episodes())
+    for entity, field in (("episodes/discounted_return", "discounted_return"),
+                          ("episodes/reached_goal", "reached_goal")):
+        assert [scalar(r) for r in by(rows[entity], TIMELINE_EPISODE)] == \
+            [float(getattr(e, field)) for e in episodes], entity
+    # every push: its outcome, and what each stage was commanded and reached, per stage
+
+    def values(row) -> tuple[float, ...]:
+        return tuple(float(v) for v in row["Scalars:scalars"].values.to_pylist())
+    pushes = list(recording.pushes())
+    assert sorted(values(r) for r in rows[PUSH_OUTCOME]) == sorted(
+        (float(p.report.action.stage), float(p.report.action.long), float(p.report.contact),
+         float(p.report.moved_px)) for p in pushes)
+    from microbench.rerun_sink import stage_entity
+    for stage in sorted({p.report.action.stage for p in pushes}):
+        mine = [p.report for p in pushes if p.report.action.stage == stage]
+        for which in ("commanded", "reached"):
+            assert sorted(values(r) for r in rows[stage_entity(stage, which)]) == sorted(
+                tuple(float(getattr(p, f"{which}_{phase}_mm"))
+                      for phase in ("approach", "push", "retract")) for p in mine), (stage, which)
     # the value map of the last episode: max over actions of the recorded Q
     maps = by(rows[VALUE_MAP], TIMELINE_EPISODE)
     assert len(maps) == len(list(recording.episodes()))
@@ -175,6 +201,34 @@ def test_live_sink_rrd_shows_the_same(session, converted):
     assert {k: len(v) for k, v in online.items()} == {k: len(v) for k, v in offline.items()}
     assert outcome.result.steps_per_episode == [
         scalar(r) for r in by(online[EPISODE_STEPS], TIMELINE_EPISODE)]
+
+
+def test_each_episode_end_is_its_own_return_and_goal_on_the_episode_timeline(tmp_path):
+    """The learning curve's return and goal series are the episode's own figures (the session
+    fixture's episodes never reach the goal: return 0, goal 0, which cannot tell them apart)."""
+    from microbench.rerun_sink import EPISODE_REACHED, EPISODE_RETURN, flush_stream, free_streams
+    from replay.records import EpisodeRecord
+    rec, _ = open_stream(str(tmp_path / "e.rrd"))
+    logger = SessionLogger.from_config_toml(rec, config_to_toml(CONFIG))
+    logger.log_static()
+    episodes = [EpisodeRecord(index=0, steps=7, discounted_return=0.9 ** 6, gamma=0.9,
+                              start_state=3, reached_goal=True, time_ns=10),
+                EpisodeRecord(index=1, steps=300, discounted_return=0.0, gamma=0.9,
+                              start_state=4, reached_goal=False, time_ns=20),
+                EpisodeRecord(index=2, steps=2, discounted_return=0.9, gamma=0.9,
+                              start_state=5, reached_goal=True, time_ns=30)]
+    for e in episodes:
+        logger.episode_end(e)
+    flush_stream(rec, 60.0)
+    rec.disconnect()
+    free_streams()
+    rows = read_rrd(tmp_path / "e.rrd")
+    for entity, expected in ((EPISODE_STEPS, [7.0, 300.0, 2.0]),
+                             (EPISODE_RETURN, [0.9 ** 6, 0.0, 0.9]),
+                             (EPISODE_REACHED, [1.0, 0.0, 1.0])):
+        got = by(rows[entity], TIMELINE_EPISODE)
+        assert [r[TIMELINE_EPISODE].as_py() for r in got] == [0, 1, 2], entity
+        assert [scalar(r) for r in got] == pytest.approx(expected), entity
 
 
 def test_value_map_over_the_pushers_and_goal(session):
@@ -305,7 +359,7 @@ def test_serve_listens_on_localhost_only():
 KILL_FLUSH_EVERY_STEPS = 25
 KILL_SCRIPT = textwrap.dedent(f"""
     import sys
-    from microbench.config import Config
+    from microbench.config import Config, config_to_toml
     from microbench.learn import learn
     from microbench.rerun_sink import RerunSink
     config = Config().replace(session_episodes=1000, seed=2, session_max_steps_per_episode=100000)
