@@ -249,3 +249,32 @@ def test_model_keeps_no_frame_in_memory(tmp_path):
             assert np.array_equal(view.frame.image, by_sequence[view.frame_ref.sequence].image)
         built.close()
     model.close()
+
+
+def test_a_reset_off_the_records_starts_from_the_nearest_recorded_state_and_a_push_lasts_its_recorded_time(pool):
+    """A start state no recorded frame shows is replaced by the nearest (in pixels) state with
+    recorded frames and pushes; a push lasts what the recorded one lasted on the bench's own
+    clock, and the frames handed out are numbered 0, 1, 2, ..."""
+    import math
+    bench = CounterfactualBench.from_recordings(pool, seed=2)
+    model = bench.model
+    px = model.index.state_pixels
+    viewed = [s for s in model.views if any((s, a) in model.outcomes for a in range(6))]
+    unviewed = [s for s in range(model.n_states) if s not in model.views]
+    assert unviewed and viewed
+    for k, start in enumerate(unviewed[:: max(1, len(unviewed) // 5)][:5]):
+        first = bench.reset_part(*model.geometry.px_to_mm(*px[start]))
+        assert bench.resets_substituted == k + 1
+        landed = model.index.state_of(first.location.x_px, first.location.y_px)
+        assert landed in viewed
+        nearest = min(math.dist(px[s], px[start]) for s in viewed)
+        assert math.dist(px[landed], px[start]) == pytest.approx(nearest), (start, landed)
+    action = next(a for a in range(6) if (landed, a) in model.outcomes)
+    report, after = bench.push(action)
+    recorded = {o.report.end_time_ns - o.report.start_time_ns
+                for o in model.outcomes[(landed, action)]}
+    duration = report.end_time_ns - report.start_time_ns
+    assert duration > 0 and duration in recorded
+    assert report.start_time_ns >= first.frame.time_ns
+    assert after.frame.time_ns > report.end_time_ns == bench.clock_ns() - 1_000_000
+    assert (first.frame.sequence, after.frame.sequence) == (k, k + 1)
