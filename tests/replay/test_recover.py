@@ -209,3 +209,33 @@ def test_recover_keeps_what_ends_an_episode_after_its_last_step(tmp_path, ending
     assert counts == checkpoint.message_counts  # all the checkpoint counted, no more
     assert [type(i).__name__ for i in iter_script(fixed)] == read  # as the cut file reads
     assert report.steps_kept == 2
+
+
+def test_a_recovery_that_fails_midway_leaves_the_previous_destination_whole(tmp_path, session,
+                                                                            monkeypatch):
+    """`dst` is written under another name and renamed: a recovery cut by an error (or
+    Ctrl-C) while it writes leaves the file that was there, and no temporary file."""
+    from mcap.writer import Writer
+    out = tmp_path / "out"
+    out.mkdir()
+    dst = out / "fixed.mcap"
+    recover(session.path, dst)
+    before = dst.read_bytes()
+    cut = out / "cut.mcap"
+    cut.write_bytes(session.path.read_bytes()[: session.step_end_offsets[3] + 3])
+    written = []
+    add_message = Writer.add_message
+
+    def failing(self, *args, **kwargs):
+        written.append(1)
+        if len(written) == 5:
+            raise KeyboardInterrupt
+        return add_message(self, *args, **kwargs)
+    monkeypatch.setattr(Writer, "add_message", failing)
+    with pytest.raises(KeyboardInterrupt):
+        recover(cut, dst, overwrite=True)
+    assert dst.read_bytes() == before
+    assert sorted(p.name for p in out.iterdir()) == ["cut.mcap", "fixed.mcap"]
+    monkeypatch.setattr(Writer, "add_message", add_message)
+    assert recover(cut, dst, overwrite=True).steps_kept == 4  # and then replaced
+    assert dst.read_bytes() != before
