@@ -1194,3 +1194,19 @@ def test_a_model_table_a_dask_worker_cannot_read_is_told_as_such_not_a_defect(
     assert result.exit_code == 2, (result.output, result.exception)
     assert re.match(r"error: model table \S+ is gone \(removed while the experiment ran\?\); "
                     r"run the experiment again", result.stderr.splitlines()[-1]), result.stderr
+
+
+def test_pushes_to_a_good_policy_count_every_push_until_the_moving_mean_first_gets_there():
+    """The compare table's figure: every real push until the mean of 5 consecutive episodes is
+    at most 100 steps, the episodes of that window included; a window that ends on the last
+    episode counts; NaN when none gets there."""
+    import math
+
+    from microbench.experiments.definitions import pushes_to_good_policy
+    steps = [500, 300, 100, 90, 80, 70, 60]  # windows: 214, 128, 80 -> the third one
+    assert pushes_to_good_policy(steps) == sum(steps[:7])
+    assert pushes_to_good_policy([500, 300, 100, 90, 80, 30, 20, 10]) == 500 + 300 + 100 + 90 + 80 + 30 + 20
+    assert pushes_to_good_policy([100] * 5) == 500  # at most the threshold: there, at once
+    assert pushes_to_good_policy([200, 100, 100, 100, 100, 100]) == 700  # the last window
+    assert math.isnan(pushes_to_good_policy([101] * 20))
+    assert math.isnan(pushes_to_good_policy([1, 1, 1, 1]))  # fewer episodes than the window
