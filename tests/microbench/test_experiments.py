@@ -1210,3 +1210,18 @@ def test_pushes_to_a_good_policy_count_every_push_until_the_moving_mean_first_ge
     assert pushes_to_good_policy([200, 100, 100, 100, 100, 100]) == 700  # the last window
     assert math.isnan(pushes_to_good_policy([101] * 20))
     assert math.isnan(pushes_to_good_policy([1, 1, 1, 1]))  # fewer episodes than the window
+
+
+def test_the_csv_has_a_row_per_run_and_episode_numbered_from_1(tmp_path):
+    from microbench.experiments.definitions import write_csv
+    from microbench.experiments.runs import RunResult
+    results = [RunResult(RunSpec("compare", "dynaq", "dynaq", 2, 2), [40, 7], [False, True],
+                         "0" * 64, 0.0),
+               RunResult(RunSpec("compare", "dynaq", "dynaq", 1, 2), [300, 12], [False, True],
+                         "0" * 64, 0.0)]
+    write_csv(results, tmp_path / "compare.csv")
+    rows = [tuple(r.values()) for r in csv.DictReader((tmp_path / "compare.csv").open())]
+    assert rows == [("compare", "dynaq", "dynaq", "1", "1", "300", "0"),
+                    ("compare", "dynaq", "dynaq", "1", "2", "12", "1"),
+                    ("compare", "dynaq", "dynaq", "2", "1", "40", "0"),
+                    ("compare", "dynaq", "dynaq", "2", "2", "7", "1")]
