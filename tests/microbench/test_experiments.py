@@ -1225,3 +1225,13 @@ def test_the_csv_has_a_row_per_run_and_episode_numbered_from_1(tmp_path):
                     ("compare", "dynaq", "dynaq", "1", "2", "12", "1"),
                     ("compare", "dynaq", "dynaq", "2", "1", "40", "0"),
                     ("compare", "dynaq", "dynaq", "2", "2", "7", "1")]
+
+
+def test_the_model_cache_tells_apart_tables_of_other_sample_counts_and_chunkings(tmp_path):
+    """The chunking sets the sampling seeds, the sample count the table's size: a table of
+    either another is another file."""
+    from microbench.experiments.efficiency import model_path
+    here = model_path(tmp_path, 2, TINY)
+    assert model_path(tmp_path, 2, TINY, chunk_states=128) == here
+    assert model_path(tmp_path, 3, TINY) != here
+    assert model_path(tmp_path, 2, TINY, chunk_states=64) != here
