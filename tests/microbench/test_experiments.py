@@ -1235,3 +1235,34 @@ def test_the_model_cache_tells_apart_tables_of_other_sample_counts_and_chunkings
     assert model_path(tmp_path, 2, TINY, chunk_states=128) == here
     assert model_path(tmp_path, 3, TINY) != here
     assert model_path(tmp_path, 2, TINY, chunk_states=64) != here
+
+
+def test_learning_on_a_model_table_draws_each_push_among_its_samples_and_ends_at_the_goal(
+        tmp_path):
+    import numpy as np
+
+    from drivers.geometry import BenchGeometry
+    from microbench.config import Config
+    from microbench.experiments.model_world import run_learning_on_model
+    from microbench.task import PushTask
+    config = Config().replace(**TINY)
+    task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
+    # every push stays put on its first sample and reaches the goal on its second: episodes
+    # are geometric (mean 2 pushes), none cut at the cap, as long as the samples are drawn
+    table = np.empty((task.n_states, 6, 2), dtype=np.int32)
+    table[:, :, 0] = np.arange(task.n_states)[:, None]
+    table[:, :, 1] = task.goal_state
+    np.savez(tmp_path / "half.npz", next_states=table)
+    overrides = {**TINY, "session_max_steps_per_episode": 60, "learner_q0": 0.5}
+    result = run_learning_on_model(RunSpec("t", "qlearning", "qlearning", 3, 200, overrides,
+                                           keep_q=True), str(tmp_path / "half.npz"))
+    assert all(result.reached_goal) and max(result.steps_per_episode) < 60
+    assert 1.6 < np.mean(result.steps_per_episode) < 2.4
+    # reaching the goal ends the episode for the learner too: on a table where every push
+    # reaches it, each value moves from q0 = 0.5 towards the reward 1 and never past it (a
+    # goal not terminal would add gamma * Q(goal) = 0.9 * 0.5 to every target)
+    np.savez(tmp_path / "to-goal.npz", next_states=np.full_like(table, task.goal_state))
+    result = run_learning_on_model(RunSpec("t", "qlearning", "qlearning", 3, 8000, overrides,
+                                           keep_q=True), str(tmp_path / "to-goal.npz"))
+    assert result.steps_per_episode == [1] * 8000
+    assert 0.9 < result.q.max() <= 1.0
