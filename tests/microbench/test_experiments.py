@@ -1266,3 +1266,32 @@ def test_learning_on_a_model_table_draws_each_push_among_its_samples_and_ends_at
                                            keep_q=True), str(tmp_path / "to-goal.npz"))
     assert result.steps_per_episode == [1] * 8000
     assert 0.9 < result.q.max() <= 1.0
+
+
+def test_the_model_figures_of_each_world_are_those_of_its_own_table(tmp_path):
+    """An experiment varying the world gets a row per world, each of the table built for it."""
+    import numpy as np
+
+    from drivers.geometry import BenchGeometry
+    from microbench.config import Config
+    from microbench.experiments.model_figures import model_figures
+    from microbench.task import PushTask
+    config = Config().replace(**TINY)
+    task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
+    at_once = np.full((task.n_states, 6, 2), task.goal_state, dtype=np.int32)
+    half = at_once.copy()
+    half[:, :, 0] = np.arange(task.n_states)[:, None]  # half the pushes stay put: 2 expected
+    np.savez(tmp_path / "at-once.npz", next_states=at_once)
+    np.savez(tmp_path / "half.npz", next_states=half)
+
+    def key_of(overrides):
+        return {"push_long_push_mm": overrides["push_long_push_mm"]}
+    specs = [RunSpec("push-length", f"{length:g}", "stmq", seed, 1,
+                     {**TINY, "push_long_push_mm": length})
+             for length in (0.4, 0.2) for seed in (1, 2)]
+    paths = {(("push_long_push_mm", 0.2),): str(tmp_path / "half.npz"),
+             (("push_long_push_mm", 0.4),): str(tmp_path / "at-once.npz")}
+    rows = model_figures(specs, paths, key_of)
+    assert [r.group for r in rows] == ["0.4", "0.2"]
+    assert [r.optimum_steps for r in rows] == pytest.approx([1.0, 2.0])
+    assert [r.random_walk_first_episode for r in rows] == pytest.approx([1.0, 2.0])
