@@ -1295,3 +1295,14 @@ def test_the_model_figures_of_each_world_are_those_of_its_own_table(tmp_path):
     assert [r.group for r in rows] == ["0.4", "0.2"]
     assert [r.optimum_steps for r in rows] == pytest.approx([1.0, 2.0])
     assert [r.random_walk_first_episode for r in rows] == pytest.approx([1.0, 2.0])
+
+
+def test_a_report_section_replaces_its_own_and_keeps_the_others(tmp_path):
+    from microbench.experiments.publish import updated_report
+    report = tmp_path / "report.md"
+    report.write_text(updated_report(report, "compare", "## compare\nold\n"))
+    report.write_text(updated_report(report, "epsilon", "## epsilon\neps\n"))
+    text = updated_report(report, "compare", "## compare\nnew\n")
+    assert text.count("## compare") == 1 and "new" in text and "old" not in text
+    assert "## epsilon\neps\n" in text and text.index("## compare") < text.index("## epsilon")
+    assert text.startswith("# microbench experiments\n")
