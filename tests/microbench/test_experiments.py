@@ -1306,3 +1306,29 @@ def test_a_report_section_replaces_its_own_and_keeps_the_others(tmp_path):
     assert text.count("## compare") == 1 and "new" in text and "old" not in text
     assert "## epsilon\neps\n" in text and text.index("## compare") < text.index("## epsilon")
     assert text.startswith("# microbench experiments\n")
+
+
+def test_a_journal_cut_before_its_header_is_started_afresh_and_each_run_is_synced(tmp_path,
+                                                                                monkeypatch):
+    """A journal a crash left empty holds no run: the next runs start a journal with its header,
+    which the command after reuses (were they appended to the empty file, headerless, the
+    next load would set them all aside). Each run is on disk, fsynced, when `append` returns."""
+    import os
+
+    from microbench.experiments.journal import RunJournal, journal_key
+    path = tmp_path / "x.runs.jsonl"
+    path.write_bytes(b"")
+    journal = RunJournal(path, {"experiment": "x"})
+    assert journal.load() == {}
+    synced = []
+    fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), fsync(fd)))
+    journal.append({"seed": 1}, {"steps": [3, 2]})
+    assert synced and path.read_text().splitlines()[-1].startswith('{"key"')
+    before = len(synced)
+    journal.append({"seed": 2}, {"steps": [5]})
+    assert len(synced) > before
+    journal.close()
+    assert RunJournal(path, {"experiment": "x"}).load() == {
+        journal_key({"seed": 1}): {"steps": [3, 2]}, journal_key({"seed": 2}): {"steps": [5]}}
+    assert not list(tmp_path.glob("*.stale.jsonl"))
