@@ -1007,6 +1007,10 @@ def test_the_tables_say_which_episodes_their_late_mean_is_of(tmp_path, episodes,
     assert header.split(" | ")[3] == label
     assert f"| {np.mean(steps[-10:]):.1f} |" in report_compare(results, tmp_path)
     assert f"| {label} |" in report_epsilon(results, tmp_path)
+    # the epsilon table's row: first episode, the 50th ("-" for shorter runs), the late mean
+    fiftieth = f"{steps[49]:.1f}" if episodes >= 50 else "-"
+    assert (f"| stmq | 1 | {steps[0]:.1f} | {fiftieth} | {np.mean(steps[-10:]):.1f} | "
+            f"{sum(steps)} |") in report_epsilon(results, tmp_path).splitlines()
 
 
 def _cluster():
@@ -1332,3 +1336,4 @@ def test_a_journal_cut_before_its_header_is_started_afresh_and_each_run_is_synce
     assert RunJournal(path, {"experiment": "x"}).load() == {
         journal_key({"seed": 1}): {"steps": [3, 2]}, journal_key({"seed": 2}): {"steps": [5]}}
     assert not list(tmp_path.glob("*.stale.jsonl"))
+
