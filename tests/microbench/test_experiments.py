@@ -1337,3 +1337,46 @@ def test_a_journal_cut_before_its_header_is_started_afresh_and_each_run_is_synce
         journal_key({"seed": 1}): {"steps": [3, 2]}, journal_key({"seed": 2}): {"steps": [5]}}
     assert not list(tmp_path.glob("*.stale.jsonl"))
 
+
+def test_the_efficiency_monitor_stops_once_the_greedy_policy_is_within_tolerance():
+    """Every `eval_every` pushes the greedy policy is evaluated on the model; the run stops at
+    the first evaluation within 10 % of the optimum, which is where it got there."""
+    from types import SimpleNamespace
+
+    from microbench.events import StepDone
+    from microbench.experiments.efficiency import EfficiencySpec, _PolicyMonitor
+    nxt = _line_chain(5)  # action 0 moves right, action 1 stays: optimum (4+3+2+1)/4 = 2.5
+    q = {"values": np.zeros((5, 2))}  # ties: a random push, 2 pushes per cell, mean 5
+    stops = []
+    session = SimpleNamespace(learner=SimpleNamespace(values=lambda: q["values"]),
+                              request_stop=lambda: stops.append(True))
+    spec = EfficiencySpec("stmq", 1, nxt, optimum_mean=2.5, eval_every=10, max_pushes=1000)
+    monitor = _PolicyMonitor(spec, goal=4)
+    monitor.session = session
+
+    def push(global_step):
+        monitor.handle(StepDone(SimpleNamespace(global_step=global_step), None, None, None))
+    for step in range(25):
+        push(step)
+    assert [p for p, _ in monitor.curve] == [10, 20]
+    assert [m for _, m in monitor.curve] == pytest.approx([5.0, 5.0])
+    assert monitor.reached_at is None and not stops
+    # a policy 8 % above the optimum: within tolerance at the next evaluation
+    q["values"] = np.tile([1.0, 0.0], (5, 1))
+    spec_near = EfficiencySpec("stmq", 1, nxt, optimum_mean=2.5 / 1.08, eval_every=10,
+                               max_pushes=1000)
+    monitor.spec = spec_near
+    for step in range(25, 40):
+        push(step)
+    assert monitor.reached_at == 30 and stops == [True]
+    assert monitor.curve[-1] == (30, pytest.approx(2.5))
+    push(40)  # nothing evaluated once it got there
+    assert len(monitor.curve) == 3
+    # 12 % above it is not within 10 %: evaluated, not reached, until the budget stops it
+    far = _PolicyMonitor(EfficiencySpec("stmq", 1, nxt, optimum_mean=2.5 / 1.12, eval_every=10,
+                                        max_pushes=25), goal=4)
+    far.session, stops[:] = session, []
+    for step in range(25):
+        far.handle(StepDone(SimpleNamespace(global_step=step), None, None, None))
+    assert [p for p, _ in far.curve] == [10, 20, 25] and far.reached_at is None
+    assert stops == [True]
