@@ -278,3 +278,27 @@ def test_a_reset_off_the_records_starts_from_the_nearest_recorded_state_and_a_pu
     assert report.start_time_ns >= first.frame.time_ns
     assert after.frame.time_ns > report.end_time_ns == bench.clock_ns() - 1_000_000
     assert (first.frame.sequence, after.frame.sequence) == (k, k + 1)
+
+
+def test_a_recorded_frame_that_locates_elsewhere_than_its_recorded_state_is_counted(pool):
+    """`state_mismatches` counts the pushes whose frame, located again, is not in the recorded
+    next state (the vision changed since the recording); the located state is what the push
+    returns."""
+    from dataclasses import replace
+    bench = CounterfactualBench.from_recordings(pool, seed=4)
+    model = bench.model
+    (state, action), outcomes = next((k, v) for k, v in model.outcomes.items()
+                                     if k[0] in model.views)
+    view = model.views[state][0]
+    x_mm, y_mm = model.geometry.px_to_mm(view.x_px, view.y_px)
+    bench.reset_part(x_mm, y_mm)
+    _, after = bench.push(action)
+    assert bench.state_mismatches == 0 and bench.model_pushes == 1
+    located = model.index.state_of(after.location.x_px, after.location.y_px)
+    assert located in {o.next_state for o in outcomes}
+    # as if the recording had numbered that frame's state otherwise
+    model.outcomes[(state, action)] = [replace(o, next_state=(o.next_state + 1) % model.n_states)
+                                       for o in outcomes]
+    bench.reset_part(x_mm, y_mm)
+    _, after = bench.push(action)
+    assert bench.state_mismatches == 1 and bench.model_pushes == 2
