@@ -134,6 +134,13 @@ def check_rrd_against_recording(rrd: Path, mcap: Path) -> None:
     # every step on the step timeline
     assert sorted(r[TIMELINE_STEP].as_py() for r in rows["session/state"]) == \
         [s.global_step for s in steps]
+    # each frame on the episode it belongs to: a step's frames (the reset frame that starts
+    # an episode included) on the step's episode
+    episode_of_frame = {r[TIMELINE_FRAME].as_py(): r[TIMELINE_EPISODE].as_py() for r in images}
+    for s in steps:
+        assert episode_of_frame[s.frame_sequence] == s.episode, s
+        assert episode_of_frame[s.next_frame_sequence] == s.episode, s
+    assert len({s.episode for s in steps}) > 1
     # each step's own state, reward and action, at its step
     for entity, field in (("session/state", "next_state"), ("session/reward", "reward"),
                           ("session/action", "action")):
