@@ -1380,3 +1380,41 @@ def test_the_efficiency_monitor_stops_once_the_greedy_policy_is_within_tolerance
         far.handle(StepDone(SimpleNamespace(global_step=step), None, None, None))
     assert [p for p, _ in far.curve] == [10, 20, 25] and far.reached_at is None
     assert stops == [True]
+
+
+def test_the_epsilon_greedy_optimum_is_the_best_of_every_policy_on_small_random_models():
+    """The least expected pushes of a policy run epsilon-greedily, checked against all
+    deterministic choices of push on small random models: with epsilon > 0 the simulator's
+    fewest-pushes policy can be beaten (a random push near a trap costs), so the improvement
+    steps after the value iteration count."""
+    import itertools
+
+    from microbench.experiments.efficiency import (epsilon_greedy_optimal_steps, epsilon_soft,
+                                                   policy_steps)
+    n, n_actions, goal = 6, 2, 5
+    differs = 0
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        nxt = rng.integers(0, n, size=(n, n_actions, 4)).astype(np.int32)
+        nxt[:, :, 0] = np.minimum(np.arange(n) + 1, goal)[:, None]  # the goal is reachable
+        for epsilon in (0.0, 0.4, 0.8):
+            best = np.full(n, np.inf)
+            for chosen in itertools.product(range(n_actions), repeat=n):
+                steps = policy_steps(nxt, epsilon_soft(np.array(chosen), n_actions, epsilon), goal)
+                best = np.minimum(best, steps)
+            got = epsilon_greedy_optimal_steps(nxt, goal, epsilon)
+            np.testing.assert_allclose(got, best, rtol=1e-9, err_msg=f"{seed} {epsilon}")
+            differs += epsilon > 0 and not np.allclose(
+                best, policy_steps(nxt, epsilon_soft(_greedy(nxt, goal), n_actions, epsilon),
+                                   goal))
+    assert differs  # some models where the epsilon = 0 policy is not the epsilon-greedy best
+
+
+def _greedy(nxt, goal):
+    """The fewest-pushes policy's pushes (epsilon 0), by value iteration written out here."""
+    t = np.zeros(nxt.shape[0])
+    for _ in range(5000):
+        q = 1.0 + t[nxt].mean(axis=2)
+        q[goal] = 0.0
+        t = q.min(axis=1)
+    return q.argmin(axis=1)
