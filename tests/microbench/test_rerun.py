@@ -366,7 +366,7 @@ def test_serve_listens_on_localhost_only():
 KILL_FLUSH_EVERY_STEPS = 25
 KILL_SCRIPT = textwrap.dedent(f"""
     import sys
-    from microbench.config import Config, config_to_toml
+    from microbench.config import Config
     from microbench.learn import learn
     from microbench.rerun_sink import RerunSink
     config = Config().replace(session_episodes=1000, seed=2, session_max_steps_per_episode=100000)
