@@ -19,17 +19,25 @@ Ctrl-C there was printed and lost. (Signalled from the hook itself, the handler 
 before the hook returned, and its exception be dropped again.)
 Other unraisable exceptions, and those of other threads, go to the hook there was.
 
-A finalizer cut short leaves pymunk's C state half freed, and a later collection can crash
-the process (a segmentation fault in `freebody`). So where the simulator itself frees a
-space (`SimWorld.close`, and its rebuild after an exception), it does so inside
-`stop_signals_deferred()`: the stop signals' handlers are held there, and the first signal
-that came is handed to its handler on the way out.
+A finalizer cut short is worse than a lost Ctrl-C: it leaves pymunk's C state half freed
+(a space freed with a shape still pointing at it), and a later collection can crash the
+process (a Chipmunk abort or a segmentation fault in `freebody`). Every pymunk body, shape
+and joint sits in a reference cycle (its own cffi handle), and the simulator puts each space
+in one too (`drivers.sim.world`), so the garbage collector runs their finalizers, wherever a
+collection comes. From this module's import on, each collection in the main thread holds the
+stop signals (SIGINT, SIGTERM, SIGHUP, where Python handles them; `gc.callbacks`) and
+signals the first held again when it ends, from a new thread as above: a finalizer is never
+cut short by one (in `microbench learn`, a collection every 7 pushes, 30 µs more each).
+Where the simulator frees a space itself (`SimWorld.close`), or builds one after an
+exception, it does so inside `stop_signals_deferred()`, which hands the first signal held to
+its handler on the way out.
 """
 
 from __future__ import annotations
 
 import _thread
 import contextlib
+import gc
 import signal
 import sys
 import threading
@@ -83,12 +91,8 @@ def _keep_dropped(unraisable) -> None:
         # inside a finalizer: the same handler runs again in the main thread once another
         # thread has the GIL, after this hook and the finalizer have returned. A low-level
         # thread: `threading`'s start takes locks the interrupted code may hold.
-        try:
-            _thread.start_new_thread(_thread.interrupt_main,
-                                     (int(getattr(exception, "signum", signal.SIGINT)),))
+        if _signal_again(int(getattr(exception, "signum", signal.SIGINT))):
             return
-        except RuntimeError:  # no new thread (the interpreter shutting down): reported below
-            pass
     if getattr(_kept, "passing_on", False):
         # The hook passed to has passed back (it wrapped this one): print it, Python's way.
         sys.__unraisablehook__(unraisable)
@@ -103,6 +107,18 @@ def _keep_dropped(unraisable) -> None:
 _keep_dropped.passes_to = sys.__unraisablehook__
 
 
+def _signal_again(signum: int) -> bool:
+    """Deliver `signum` to the main thread once more, from a new low-level thread (`threading`'s
+    start takes locks the interrupted code may hold): its handler runs there once that thread
+    has the GIL, after the caller has returned. False if no thread can be started (the
+    interpreter shutting down)."""
+    try:
+        _thread.start_new_thread(_thread.interrupt_main, (signum,))
+    except RuntimeError:
+        return False
+    return True
+
+
 def _handled_stop_signals() -> list[int]:
     """SIGINT, SIGTERM and SIGHUP, where each has a Python handler (not the default action,
     which kills the process at once, nor ignored)."""
@@ -112,6 +128,42 @@ def _handled_stop_signals() -> list[int]:
         if signum is not None and callable(signal.getsignal(signum)):
             found.append(signum)
     return found
+
+
+def _hold_signal(signum, _frame) -> None:
+    _collection.held.append(signum)
+
+
+_collection = threading.local()
+
+
+def _hold_stop_signals_while_collecting(phase: str, _info: dict) -> None:
+    """`gc.callbacks` entry: in the main thread, the stop signals' handlers are replaced by
+    `_hold_signal` while a collection runs, and put back after it, the first signal held
+    signalled again (`_signal_again`). Never raises: an exception here would be printed and
+    the collection go on."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    try:
+        if phase == "start":
+            _collection.held = []
+            _collection.previous = {signum: signal.signal(signum, _hold_signal)
+                                    for signum in _handled_stop_signals()}
+            return
+        previous = getattr(_collection, "previous", None)
+        if previous is None:
+            return
+        _collection.previous = None
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if _collection.held:
+            _signal_again(_collection.held[0])
+    except Exception:  # noqa: BLE001 - see the docstring; the signals are then Python's again
+        pass
+
+
+if _hold_stop_signals_while_collecting not in gc.callbacks:
+    gc.callbacks.append(_hold_stop_signals_while_collecting)
 
 
 @contextlib.contextmanager

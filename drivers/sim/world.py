@@ -27,7 +27,6 @@ A Ctrl-C (or any exception) during a push stops it and leaves a world that pushe
 from __future__ import annotations
 
 import functools
-import gc
 import json
 import math
 
@@ -69,6 +68,26 @@ def _safe_to_interrupt(method):
     return guarded
 
 
+def _space_only_the_collector_frees() -> pymunk.Space:
+    """A new pymunk space in a reference cycle of its own, as pymunk's bodies, shapes and
+    joints are (each through its cffi handle): only the garbage collector, which holds the
+    stop signals while it runs (`drivers.sim.c_callbacks`), frees it, or its last reference
+    going after `_let_go_of`. Its finalizer runs Python from C (pymunk lists the space's shapes
+    through a callback); a Ctrl-C there skipped a shape, the space was freed with that shape
+    still pointing at it, and a later collection aborted in Chipmunk (`!space->locked`) or
+    crashed. Left to reference counting, the finalizer ran wherever the last reference went:
+    a world whose construction a Ctrl-C cut short, an unclosed world's traceback let go."""
+    space = pymunk.Space()
+    space._microbench_self = space
+    return space
+
+
+def _let_go_of(space: pymunk.Space) -> None:
+    """Break `space`'s own cycle: it is freed when its last reference goes. Call it with the
+    stop signals held (`stop_signals_deferred`), where those references are dropped."""
+    space._microbench_self = None
+
+
 class SimWorld:
     """The physics of the bench. Stages drive carriages through `set_motion`; the camera
     reads `part_position_mm`; `advance_to` moves virtual time forward."""
@@ -94,7 +113,7 @@ class SimWorld:
         friction yet), the barrier and the tips (where `tip_stage_mm` puts them, with no
         friction yet); no glue."""
         design, physics = self.design, self.physics
-        space = pymunk.Space()
+        space = _space_only_the_collector_frees()
         space.iterations = 20
         space.collision_slop = 1e-4
         space.collision_bias = 0.0  # resolve any overlap within one step: quasi-static contact
@@ -384,9 +403,10 @@ class SimWorld:
         position, angle = self.part.position, self.part.angle
         velocity, spin = self.part.velocity, self.part.angular_velocity
         tip_friction = self.tip_shapes[0].friction
-        with stop_signals_deferred():  # the old space's finalizers run here, whole (`close`)
+        # Built whole, with the stop signals held. The old space is left to the collector: the
+        # traceback may still hold it (in pymunk's frames).
+        with stop_signals_deferred():
             self._build_space()
-            gc.collect()
         self.part.position, self.part.angle = position, angle
         self.part.velocity, self.part.angular_velocity = velocity, spin
         self.space.reindex_shapes_for_body(self.part)
@@ -552,21 +572,20 @@ class SimWorld:
         return False
 
     def close(self) -> None:
-        """Free the pymunk space and everything in it, now and whole: with the stop signals
-        held (`stop_signals_deferred`), and what its finalizers drop raised after. Every pymunk
-        body, shape and joint is in a reference cycle (its own cffi handle), so only the
-        garbage collector frees them; left to it, their finalizers ran wherever a collection
-        came, and a Ctrl-C there cut one short (a later collection could then crash the
-        process). Here one collection runs inside the held section. The world can do nothing
-        more after (its physics methods raise RuntimeError). Idempotent."""
+        """Let go of the pymunk space and everything in it: the space is freed now, whole
+        (its own cycle broken, `_let_go_of`), with the stop signals held
+        (`stop_signals_deferred`) and what its finalizer drops raised after; the bodies,
+        shapes and joints, each in a reference cycle, at the next garbage collection, which
+        holds the stop signals too (`drivers.sim.c_callbacks`). The world can do nothing more
+        after (its physics methods raise RuntimeError). Idempotent."""
         if self.space is None:
             return
         with stop_signals_deferred(), raising_what_c_drops():
-            self.part.position_func = pymunk.Body.update_position
+            _let_go_of(self.space)
+            self.part.position_func = pymunk.Body.update_position  # no cycle through the world
             self.space = self.part = self.part_shape = self._slide = self._spin = None
             self.barrier_shapes, self.tips, self.tip_shapes = [], [], []
             self._adhesion = []
-            gc.collect()
 
     # --- checkpoints ----------------------------------------------------------------
     def state_dict(self) -> dict:

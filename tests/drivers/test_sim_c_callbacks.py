@@ -271,26 +271,48 @@ def test_a_hook_that_passes_back_to_the_keeper_does_not_loop(monkeypatch, capsys
 
 @pytest.mark.parametrize("backend", ["sim", "hil"])
 def test_closing_a_bench_frees_its_world_now_and_whole(backend):
-    """`bench.close()` frees the simulated world's pymunk space at once (not when a garbage
-    collection comes, which ran pymunk's finalizers wherever it happened); the world refuses
-    any more physics, by name; closing again is nothing."""
+    """`bench.close()` frees the simulated world's pymunk space at once, and leaves its
+    bodies to the next collection without a cycle through the world; the world refuses any
+    more physics, by name; closing again is nothing."""
     import gc
     import weakref
     bench = open_bench(backend, BenchSettings(push=PushConfig()), seed=1)
     bench.push(Action(0, True))
     world = bench.world
-    world.part.position_func = world._integrate_part  # the cycle a collection had to break
+    world.part.position_func = world._integrate_part  # a cycle through the world
     space, part = weakref.ref(world.space), weakref.ref(world.part)
     gc.disable()
     try:
         bench.close()
-        assert space() is None and part() is None  # freed by close, no collection needed
+        assert space() is None  # freed by close, with the stop signals held
+        gc.collect()
+        assert part() is None and world.space is None  # the world itself is still here
     finally:
         gc.enable()
     with pytest.raises(RuntimeError, match="SimWorld.advance_to: the simulated world is closed"):
         world.advance_to(world.time_ns + 1_000_000)
     world.close()
     bench.close()
+
+
+def test_a_world_dropped_unclosed_is_freed_only_by_a_collection():
+    """A world let go without `close` (its construction cut short, a traceback cleared) keeps
+    its pymunk space until a garbage collection, where the stop signals are held: the space's
+    finalizer runs Python from C, and a Ctrl-C there freed the space with shapes still pointing
+    at it (a later collection aborted in Chipmunk)."""
+    import gc
+    import weakref
+    bench = open_bench("sim", BenchSettings(push=PushConfig()), seed=1)
+    bench.push(Action(1, False))
+    space = weakref.ref(bench.world.space)
+    gc.disable()
+    try:
+        del bench
+        assert space() is not None  # not freed where the last reference went
+        gc.collect()
+        assert space() is None
+    finally:
+        gc.enable()
 
 
 @pytest.mark.parametrize("how", ["SIGINT", "SIGTERM"])
@@ -314,3 +336,39 @@ def test_a_stop_signal_while_a_world_is_freed_waits_until_it_is_freed(how, monke
     if how == "SIGTERM":
         assert caught.value.signum == signum
     assert reported == []
+
+
+class _DoomedInACycle(_Doomed):
+    """A `_Doomed` that only the garbage collector frees, as pymunk's objects (each holds its
+    own cffi handle)."""
+
+    def __init__(self, then):
+        super().__init__(then)
+        self.me = self
+
+
+def test_a_ctrl_c_during_a_collection_waits_until_the_finalizers_have_run(monkeypatch):
+    """The collector runs pymunk's finalizers wherever a collection comes; a Ctrl-C that came
+    inside one cut it short (pymunk's C state then half freed: a later collection crashed in
+    `freebody`). While a collection runs the stop signals are held, and the first is
+    signalled again after it."""
+    import gc
+    reported = _unraisable_reported(monkeypatch)
+    finished = []
+
+    def signal_then_finish():
+        signal.raise_signal(signal.SIGINT)
+        finished.append(True)  # not reached if the handler raised inside the finalizer
+
+    _DoomedInACycle(signal_then_finish)
+    interrupted = False
+    try:
+        gc.collect()
+        interrupted = _spin_until_interrupted()
+    except KeyboardInterrupt:
+        interrupted = True
+    assert finished == [True]
+    assert interrupted
+    assert reported == []
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+
