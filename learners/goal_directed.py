@@ -29,6 +29,7 @@ differs, and it is required: the application computes it with
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Any
 
@@ -58,6 +59,10 @@ def distance_initial_values(
     the learner tries every pair; smaller ones make it greedier and more pessimistic far from
     the goal). Returns a new float64 array ``(n_states, n_actions)``,
     every action of a state starting from the same value.
+
+    The same bits on every machine with the same C library: the powers are the C library's
+    (``math.pow``), not ``np.power``, whose SIMD loop on CPUs with AVX-512 rounds otherwise in
+    the last bit (a recording made there, replayed strictly elsewhere, then ended on another Q).
     """
     d = np.asarray(distances_px, dtype=np.float64)
     if d.ndim != 1 or d.size == 0:
@@ -73,7 +78,9 @@ def distance_initial_values(
     if not np.isfinite(reward):
         raise ValueError(f"reward must be finite, got {reward!r}")
     exponent = np.maximum(0.0, d / float(step_px) - 1.0)
-    v = float(reward) * np.power(float(gamma), exponent)
+    distinct, where = np.unique(exponent, return_inverse=True)  # states share distances
+    powers = np.array([math.pow(float(gamma), float(e)) for e in distinct], dtype=np.float64)
+    v = float(reward) * powers[where.reshape(-1)]
     v[d == 0.0] = 0.0
     return np.repeat(v[:, None], int(n_actions), axis=1)
 

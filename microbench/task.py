@@ -106,6 +106,8 @@ class PushTask:
         return x_mm * scale, y_mm * scale
 
     def distances_to_goal_px(self) -> np.ndarray:
-        """Euclidean distance of every state's pixel to the goal pixel (float64, n_states)."""
-        d = self.state_pixels - np.asarray(self.goal_px, dtype=np.int32)
-        return np.hypot(d[:, 0], d[:, 1]).astype(np.float64)
+        """Euclidean distance of every state's pixel to the goal pixel (float64, n_states):
+        the correctly rounded square root of an exact sum of squares, the same bits on every
+        machine."""
+        d = (self.state_pixels - np.asarray(self.goal_px, dtype=np.int64)).astype(np.float64)
+        return np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])

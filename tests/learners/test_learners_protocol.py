@@ -184,6 +184,17 @@ def test_distance_initial_values():
     np.testing.assert_array_equal(learner.values(), q0)
 
 
+def test_distance_initial_values_are_the_c_librarys_powers_bit_for_bit():
+    """A recording replays strictly to the same Q only if Q0 has the same bits where it is
+    replayed: each value is `math.pow`'s, whatever SIMD loop numpy would pick on this CPU."""
+    import math
+    d = np.random.default_rng(3).uniform(0.0, 60.0, 2000)
+    d[:5] = [0.0, 1.0, 2.0, 7.280109889280518, 4.123105625617661]
+    q0 = distance_initial_values(d, 6, 0.9, 2.0)
+    expected = [0.0 if x == 0 else math.pow(0.9, max(0.0, x / 2.0 - 1.0)) for x in d]
+    assert q0[:, 0].tolist() == expected and q0[:, 5].tolist() == expected
+
+
 @pytest.mark.parametrize("name", ["stmq", "stmq-local"])
 def test_model_introspection_refuses_a_pair_out_of_range(name):
     """fifo(state, action) indexes a flat pair table: fifo(0, n_actions + 1) answered with

@@ -193,3 +193,14 @@ def test_custom_goal(tmp_path):
     assert task.goal_px == (70, 60)
     assert tuple(task.state_pixels[task.goal_state]) == (70, 60)
     assert task.distances_to_goal_px()[task.goal_state] == 0.0
+
+
+def test_distances_to_the_goal_are_correctly_rounded():
+    """stmq-goal's Q0 is computed from them, and a recording replays to the same Q only with the
+    same bits: each is the correctly rounded root of the exact sum of squares (np.hypot, the C
+    library's, missed it by a bit for 4 of the default bench's 3112 states)."""
+    import math
+    task = PushTask(BenchGeometry.from_design(Config().geometry), Config().task)
+    gx, gy = task.goal_px
+    expected = [math.sqrt(float((x - gx) ** 2 + (y - gy) ** 2)) for x, y in task.state_pixels]
+    assert task.distances_to_goal_px().tolist() == expected
