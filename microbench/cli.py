@@ -158,9 +158,13 @@ def recover(src, dst, force):
 def _recovery_text(report) -> str:
     """'kept 81 steps (84 frames, 2 episodes), dropped 0; cut at offset 149538: <why>'."""
     from replay import schema as S
+
+    from .wording import counted
     kept = report.kept
-    text = (f"{report.dst}: kept {report.steps_kept} steps ({kept.get(S.TOPIC_FRAME, 0)} frames, "
-            f"{kept.get(S.TOPIC_EPISODE, 0)} episodes), dropped {report.steps_dropped}")
+    text = (f"{report.dst}: kept {counted(report.steps_kept, 'step')} "
+            f"({counted(kept.get(S.TOPIC_FRAME, 0), 'frame')}, "
+            f"{counted(kept.get(S.TOPIC_EPISODE, 0), 'episode')}), "
+            f"dropped {report.steps_dropped}")
     if report.ended == "complete":
         return text + f"; {report.src} ended properly"
     text += f"; {report.src} {report.ended} at offset {report.offset}: {report.reason}"

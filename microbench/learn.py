@@ -22,6 +22,7 @@ from .session_files import (SessionFileError, check_checkpoint_apart_from_record
                             remove_segments)
 from .sinks import ProgressSink, RecorderSink
 from .task import PushTask
+from .wording import counted
 
 
 class LearnError(ValueError):
@@ -120,7 +121,8 @@ def _resumed_config(restored: Checkpoint, resume: str, episodes: int | None) -> 
     config = config_from_dict(data, f"{resume} (configuration)")
     if episodes is not None:
         if episodes <= done:
-            raise LearnError(f"--episodes {episodes}: {resume} has done {done} episodes already; "
+            raise LearnError(f"--episodes {episodes}: {resume} has done "
+                             f"{counted(done, 'episode')} already; "
                              f"give at least {done + 1} to go on")
         config = config.replace(session_episodes=episodes)
     total = config.session.episodes

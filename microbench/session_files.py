@@ -25,6 +25,7 @@ from pathlib import Path
 
 from .checkpoint import Checkpoint, CheckpointError
 from .outputs import check_output_file
+from .wording import counted
 
 #: `first_path_base` of a recorder's checkpoint state: the first file is relative to the
 #: checkpoint's folder. (States without the key are older: as typed, against the working folder.)
@@ -57,7 +58,7 @@ def checkpoint_session(path: Path) -> tuple[str | None, str]:
         return None, "not a readable checkpoint"
     sid = str(meta.get("session_id", ""))
     done = meta.get("progress", {}).get("episode", "?")
-    return sid, f"session {_short(sid)}, {done} episodes done"
+    return sid, f"session {_short(sid)}, {counted(done, 'episode')} done"
 
 
 def _same(a: str | Path, b: str | Path) -> bool:

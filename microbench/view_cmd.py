@@ -14,6 +14,7 @@ import click
 
 from .exits import fail
 from .outputs import OutputPathError, RerunError, check_new_file, check_output_file
+from .wording import counted
 
 __all__ = ["RerunError", "rerun_options", "rerun_sinks", "view"]
 
@@ -100,5 +101,6 @@ def view(paths, rrd, force):
         summary = run_view(list(paths), rrd, progress=True)
     except (RecordingError, RerunError, OutputPathError, ValueError) as exc:
         fail(str(exc))
-    click.echo(f"{summary.frames} frames, {summary.pushes} pushes, {summary.steps} steps, "
-               f"{summary.episodes} episodes -> {summary.where}")
+    click.echo(f"{counted(summary.frames, 'frame')}, {counted(summary.pushes, 'push', 'pushes')}, "
+               f"{counted(summary.steps, 'step')}, {counted(summary.episodes, 'episode')} "
+               f"-> {summary.where}")
