@@ -503,7 +503,7 @@ def run_replay_benchmark(path: str | Path | None = None, rounds: int = 3) -> dic
     the frames, locate the part, task, learner act/observe/plan, session loop), the median of
     `rounds` runs; and, apart, the decode-only and locate-only rates of the same file.
 
-    `path` defaults to recordings/sim-stmq-learning.mcap (STM-Q, 1237 steps, 32x32 frames);
+    `path` defaults to recordings/sim-stmq-learning.mcap (STM-Q, 1785 steps, 32x32 frames);
     without it (an installed package), a session is recorded in a temporary folder first.
     Measured on the development machine (2 shared cores): about 3,700 strict steps/s."""
     import statistics
