@@ -64,8 +64,8 @@ def _check_learner_options(ctx, config, given: dict) -> None:
 @click.command("learn")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), help="TOML configuration file.")
 @click.option("--backend", help="sim (default), hil, hil:daisy, real[:CALIBRATION.json], or "
-                                 "replay:RUN.mcap[,MORE.mcap][?fallback=sim] (the README's "
-                                 "Backends table).")
+                                 "replay:RUN.mcap[,MORE.mcap] with ?mode=strict or "
+                                 "?fallback=sim (the README's Backends table).")
 @click.option("--learner", help="Learner name (see `microbench learners`).")
 @click.option("--episodes", type=click.IntRange(1),
               help="Episodes to learn (default 50); with --resume, extends the session to N.")
