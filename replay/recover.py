@@ -21,7 +21,8 @@ Contract
   Episode and snapshot records are kept. The same rule applies to a file that was closed
   properly (e.g. on Ctrl-C in the middle of a step).
 - Log times, publish times and sequences are copied unchanged. `dst` is written to a
-  temporary file beside it and renamed, so it never holds half a file; `dst` may not be `src`.
+  temporary file beside it, synced, and renamed (the folder synced after), so it never holds
+  half a file and survives a power cut once `recover` returns; `dst` may not be `src`.
   Existing `dst` is replaced only with `overwrite=True` (FileExistsError otherwise).
 - Memory stays small: two passes over `src`, keeping only step keys and frame sequences.
 """
@@ -215,11 +216,26 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
             tmp.unlink(missing_ok=True)
             raise
     os.replace(tmp, dst)
+    _sync_folder(Path(dst).parent)
     return RecoveryReport(
         src=str(src), dst=str(dst), ended=ended[0], offset=ended[1], reason=ended[2],
         steps_kept=len(complete), steps_dropped=len(steps) - len(complete),
         kept=kept, dropped=dropped, attachments_kept=attachments,
     )
+
+
+def _sync_folder(folder: Path) -> None:
+    """Put the rename of the recovered file on the disk too (a power cut right after the
+    recovery would otherwise find the old `dst`, or none); where the file system does not
+    allow it, the file itself is synced already."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError:
+        pass
 
 
 def _push_key(path, event, cls):

@@ -239,3 +239,20 @@ def test_a_recovery_that_fails_midway_leaves_the_previous_destination_whole(tmp_
     monkeypatch.setattr(Writer, "add_message", add_message)
     assert recover(cut, dst, overwrite=True).steps_kept == 4  # and then replaced
     assert dst.read_bytes() != before
+
+
+def test_a_recovered_file_and_its_rename_are_on_the_disk_when_recover_returns(tmp_path,
+                                                                              session,
+                                                                              monkeypatch):
+    """The file is synced before the rename and its folder after: a power cut right after
+    the recovery finds the recovered file, not the old one or none."""
+    import os
+    import stat
+    synced = []
+    fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(stat.S_ISDIR(os.fstat(fd).st_mode)),
+                                                 fsync(fd)))
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(session.path.read_bytes()[: session.step_end_offsets[2] + 3])
+    recover(cut, tmp_path / "fixed.mcap")
+    assert synced == [False, True]  # the file, then the folder that holds its new name
