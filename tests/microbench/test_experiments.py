@@ -1418,3 +1418,86 @@ def _greedy(nxt, goal):
         q[goal] = 0.0
         t = q.min(axis=1)
     return q.argmin(axis=1)
+
+
+class _ReversedExecutor:
+    """An executor that runs `fn` in this process through `instead` (a fake worker), records
+    every spec it was given and yields the results in the reverse of the specs' order, as a
+    pool may finish them."""
+
+    name = "fake (reversed)"
+
+    def __init__(self, fn, instead) -> None:
+        self.fn = fn
+        self.instead = instead
+        self.asked: list = []
+
+    def imap(self, fn, specs):
+        assert fn is self.fn
+        specs = list(specs)
+        self.asked.extend(specs)
+        for index in reversed(range(len(specs))):
+            yield index, self.instead(specs[index])
+
+
+def _one_in_three_to_goal(n_states: int, goal: int) -> np.ndarray:
+    """A model table where push 0 reaches the goal with 1 of its 3 samples and every other
+    try stays put: 3 expected pushes from any start."""
+    table = np.repeat(np.arange(n_states, dtype=np.int32)[:, None, None], 6, axis=1).repeat(3, axis=2)
+    table[:, 0, 0] = goal
+    return table
+
+
+def test_the_efficiency_csvs_hold_each_runs_own_figures_in_the_order_of_the_runs(tmp_path,
+                                                                                 monkeypatch):
+    """efficiency.csv has a row per evaluation of each run (learner, seed, pushes so far, the
+    greedy policy's mean pushes to the goal to 3 decimals, the optimum); efficiency-runs.csv a
+    row per run (learner, seed, first episode, pushes, pushes to within 10 % of the optimum,
+    empty for a run that never got there, as for a first episode that never ended). Rows follow
+    the learners and seeds asked for, whatever order the runs finished in."""
+    from drivers.geometry import BenchGeometry
+    from microbench.config import Config
+    from microbench.experiments import efficiency
+    from microbench.task import PushTask
+    config = Config().replace(**TINY)
+    task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
+    table = _one_in_three_to_goal(task.n_states, task.goal_state)
+    monkeypatch.setattr(efficiency, "build_model_showing_progress", lambda *a, **k: table)
+    fake = {("stmq", 1): {"pushes_to_near_optimal": 1000, "first_episode": 412, "pushes": 1000,
+                          "curve": [[500, 41.23456], [1000, 3.2999]]},
+            ("stmq", 2): {"pushes_to_near_optimal": None, "first_episode": None, "pushes": 1500,
+                          "curve": [[500, 900.0], [1000, 77.7777], [1500, 12.0]]},
+            ("qlearning", 1): {"pushes_to_near_optimal": 500, "first_episode": 37, "pushes": 500,
+                               "curve": [[500, 3.1]]},
+            ("qlearning", 2): {"pushes_to_near_optimal": None, "first_episode": 88, "pushes": 1500,
+                               "curve": [[500, 20.0], [1000, 10.5], [1500, 4.25]]}}
+
+    def run(spec):
+        return {"learner": spec.learner, "seed": spec.seed, **fake[spec.learner, spec.seed]}
+    executor = _ReversedExecutor(efficiency.run_efficiency, run)
+    summary = efficiency.run_efficiency_experiment(
+        runs=2, out=tmp_path, executor=executor, overrides=TINY, samples=3, eval_every=500,
+        max_pushes=1500, learners=("stmq", "qlearning"))
+    assert summary["optimum"] == pytest.approx(3.0)
+    assert [(s.learner, s.seed, s.optimum_mean, s.eval_every, s.max_pushes) for s in executor.asked] == [
+        (learner, seed, pytest.approx(3.0), 500, 1500)
+        for learner in ("stmq", "qlearning") for seed in (1, 2)]
+    with (tmp_path / "efficiency.csv").open(newline="") as f:
+        curve = list(csv.reader(f))
+    assert curve == [["learner", "seed", "pushes", "mean_steps_to_goal", "optimum"],
+                     ["stmq", "1", "500", "41.235", "3.0"],
+                     ["stmq", "1", "1000", "3.3", "3.0"],
+                     ["stmq", "2", "500", "900.0", "3.0"],
+                     ["stmq", "2", "1000", "77.778", "3.0"],
+                     ["stmq", "2", "1500", "12.0", "3.0"],
+                     ["qlearning", "1", "500", "3.1", "3.0"],
+                     ["qlearning", "2", "500", "20.0", "3.0"],
+                     ["qlearning", "2", "1000", "10.5", "3.0"],
+                     ["qlearning", "2", "1500", "4.25", "3.0"]]
+    with (tmp_path / "efficiency-runs.csv").open(newline="") as f:
+        runs = list(csv.reader(f))
+    assert runs == [["learner", "seed", "first_episode", "pushes", "pushes_to_near_optimal"],
+                    ["stmq", "1", "412", "1000", "1000"],
+                    ["stmq", "2", "", "1500", ""],
+                    ["qlearning", "1", "37", "500", "500"],
+                    ["qlearning", "2", "88", "1500", ""]]
