@@ -1501,3 +1501,46 @@ def test_the_efficiency_csvs_hold_each_runs_own_figures_in_the_order_of_the_runs
                     ["stmq", "2", "", "1500", ""],
                     ["qlearning", "1", "37", "500", "500"],
                     ["qlearning", "2", "88", "1500", ""]]
+
+
+def _fake_sampling(chunk):
+    """A worker's answer that tells every state, action and sample apart."""
+    states = np.asarray(chunk.states, dtype=np.int32)[:, None, None]
+    block = 1 + states * 100 + np.arange(6, dtype=np.int32)[None, :, None] * 10 + np.arange(
+        chunk.samples, dtype=np.int32)[None, None, :]
+    return chunk.states, block.astype(np.int32)
+
+
+@pytest.mark.parametrize("size", [100, 203])  # TINY's 812 states: a shorter last chunk, or none
+def test_the_model_table_is_sampled_in_chunks_that_cover_every_state_once_and_land_on_their_rows(
+        tmp_path, size):
+    """build_model splits the states into consecutive chunks of `chunk_states` (the last one
+    maybe shorter), each with its own seed, and puts each chunk's block on the rows of its own
+    states whatever order the workers finish in: the table is the one a single chunk of all
+    states gives."""
+    from drivers.geometry import BenchGeometry
+    from microbench.config import Config
+    from microbench.experiments import efficiency
+    from microbench.task import PushTask
+    config = Config().replace(**TINY)
+    n = PushTask(BenchGeometry.from_design(config.geometry), config.task).n_states
+    assert n == 812
+    chunked = _ReversedExecutor(efficiency.sample_chunk, _fake_sampling)
+    table = efficiency.build_model(chunked, samples=2, cache_dir=tmp_path / "a", overrides=TINY,
+                                   chunk_states=size)
+    chunks = chunked.asked
+    assert [c.states for c in chunks] == [tuple(range(i, min(i + size, n)))
+                                          for i in range(0, n, size)]
+    assert [s for c in chunks for s in c.states] == list(range(n))  # every state once, in order
+    assert len({c.seed for c in chunks}) == len(chunks)  # no two chunks draw the same starts
+    assert all(c.samples == 2 and c.overrides == TINY for c in chunks)
+    whole = _ReversedExecutor(efficiency.sample_chunk, _fake_sampling)
+    one_chunk = efficiency.build_model(whole, samples=2, cache_dir=tmp_path / "b", overrides=TINY,
+                                       chunk_states=n)
+    assert [c.states for c in whole.asked] == [tuple(range(n))]
+    assert table.shape == (n, 6, 2) and table.dtype == np.int32
+    assert np.array_equal(table, one_chunk)
+    assert np.array_equal(table, _fake_sampling(whole.asked[0])[1])
+    assert len(list((tmp_path / "a").glob("model-*.npz"))) == 1  # the cache serves that table
+    assert np.array_equal(efficiency.build_model(None, samples=2, cache_dir=tmp_path / "a",
+                                                 overrides=TINY, chunk_states=size), table)
