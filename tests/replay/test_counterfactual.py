@@ -302,3 +302,58 @@ def test_a_recorded_frame_that_locates_elsewhere_than_its_recorded_state_is_coun
     bench.reset_part(x_mm, y_mm)
     _, after = bench.push(action)
     assert bench.state_mismatches == 1 and bench.model_pushes == 2
+
+
+def _inside_mm(model, state):
+    """The centre of `state`'s pixel in mm, if it lies well inside the disc the part's centre
+    can reach (None otherwise)."""
+    import math
+    x_mm, y_mm = model.geometry.px_to_mm(*model.index.state_pixels[state])
+    return (x_mm, y_mm) if math.hypot(x_mm, y_mm) < 0.8 * model.geometry.centroid_radius_mm else None
+
+
+def _shows(observation, frames):
+    return any(np.array_equal(observation.frame.image, f.image) for f in frames)
+
+
+def test_with_the_simulator_as_fallback_only_what_no_recording_holds_is_simulated(pool):
+    """With fallback "sim", a reset to a state no recorded frame shows is the simulator's
+    placement and frame there (not the nearest recorded state's, nor counted as substituted),
+    and a push of a pair never recorded is the simulator's push from where the part was
+    located (counted in `fallback_pushes`); a recorded state or pair is still answered from the
+    recordings (counted in `model_pushes`), before and after the simulator was needed."""
+    bench = CounterfactualBench.from_recordings(pool, seed=6, fallback="sim")
+    model = bench.model
+    viewed = next(s for s in model.views if _inside_mm(model, s)
+                  and any((s, a) in model.outcomes for a in range(6))
+                  and any((s, a) not in model.outcomes for a in range(6)))
+    recorded = next(a for a in range(6) if (viewed, a) in model.outcomes)
+    unrecorded = next(a for a in range(6) if (viewed, a) not in model.outcomes)
+    unviewed = next(s for s in range(model.n_states) if s not in model.views and _inside_mm(model, s))
+    views = [v.frame for v in model.views[viewed]]
+    reference = open_bench("sim", bench.settings, seed=6)  # what the fallback answers
+    # a recorded state and pair: the recordings' frames
+    assert _shows(bench.reset_part(*_inside_mm(model, viewed)), views)
+    _, after = bench.push(recorded)
+    assert _shows(after, [o.frame for o in model.outcomes[(viewed, recorded)]])
+    assert (bench.model_pushes, bench.fallback_pushes) == (1, 0)
+    # a state no recording shows: the simulator's part and frame, there
+    start = bench.reset_part(*_inside_mm(model, unviewed))
+    expected = reference.reset_part(*_inside_mm(model, unviewed))
+    assert np.array_equal(start.frame.image, expected.frame.image)
+    assert start.location == expected.location
+    assert model.index.state_of(start.location.x_px, start.location.y_px) == unviewed
+    assert bench.resets_substituted == 0
+    # a recorded state again: its frames, though the simulator is open now
+    before = bench.reset_part(*_inside_mm(model, viewed))
+    assert _shows(before, views)
+    # a pair never recorded: the simulator's push, from the located position
+    report, after = bench.push(unrecorded)
+    reference.reset_part(before.location.x_mm, before.location.y_mm)
+    expected_report, expected = reference.push(unrecorded)
+    assert np.array_equal(after.frame.image, expected.frame.image)
+    assert after.location == expected.location
+    assert report.action == expected_report.action
+    assert (bench.model_pushes, bench.fallback_pushes, bench.resets_substituted) == (1, 1, 0)
+    reference.close()
+    bench.close()
