@@ -25,7 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .outputs import fsync_folder, new_file_mode, remove_stale
+from replay.durable import fsync_folder
+
+from .outputs import new_file_mode, remove_stale
 
 FORMAT = "microbench-checkpoint"
 FORMAT_VERSION = 1

@@ -10,7 +10,6 @@ temporary file, removed at once: permission bits alone do not say so, e.g. for r
 user passed `force_option`), for outputs that would otherwise be replaced silently.
 `remove_stale(folder, pattern, older_than_s)` removes what a killed writer left beside its
 outputs (temporary files, staging folders) once nothing has touched it for `older_than_s`.
-`fsync_folder(folder)` puts a folder's entries (a new or renamed file) on the disk, and
 `new_file_mode()` is the mode a plain `open` would give a new file.
 Each raises `OutputPathError` (a ValueError) whose message names the option and the path and
 says what to do; nothing is written at `path` itself.
@@ -40,19 +39,6 @@ def new_file_mode() -> int:
     mask = os.umask(0o022)  # read by setting it and putting it back at once
     os.umask(mask)
     return 0o666 & ~mask
-
-
-def fsync_folder(folder: str | Path) -> None:
-    """Sync `folder`'s entries to the disk, so that a file created or renamed in it survives a
-    power cut (where the file system allows; an error is ignored: the data are synced apart)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:
-        pass
 
 
 def write_error_text(path: str | Path, exc: OSError) -> str:

@@ -8,12 +8,12 @@ import time
 from pathlib import Path
 
 from replay import SessionRecorder
+from replay.durable import fsync_folder
 from replay.records import RecorderPosition
 from replay.writer import segment_path
 
 from .events import (EpisodeEnded, FrameObserved, PushDone, SessionEnded, SessionStarted,
                      StatelessSink, StepDone)
-from .outputs import fsync_folder
 from .session_files import RECORDING_BASE, stored_recording_path
 
 

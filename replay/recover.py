@@ -37,6 +37,7 @@ from mcap.writer import CompressionType, Writer
 
 from . import _scan
 from . import schema as S
+from .durable import fsync_folder
 from .errors import RecordingError
 from .reader import _read_head, check_channel, check_recording_path, decode_message
 
@@ -216,26 +217,12 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
             tmp.unlink(missing_ok=True)
             raise
     os.replace(tmp, dst)
-    _sync_folder(Path(dst).parent)
+    fsync_folder(Path(dst).parent)  # the rename too: a power cut finds the recovered file
     return RecoveryReport(
         src=str(src), dst=str(dst), ended=ended[0], offset=ended[1], reason=ended[2],
         steps_kept=len(complete), steps_dropped=len(steps) - len(complete),
         kept=kept, dropped=dropped, attachments_kept=attachments,
     )
-
-
-def _sync_folder(folder: Path) -> None:
-    """Put the rename of the recovered file on the disk too (a power cut right after the
-    recovery would otherwise find the old `dst`, or none); where the file system does not
-    allow it, the file itself is synced already."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError:
-        pass
 
 
 def _push_key(path, event, cls):
