@@ -448,21 +448,22 @@ def _check_move_timeout(push, far_mm: float, where: str, time_scale: float | Non
             / push.push_velocity_mm_s,
             "push.fast_velocity_mm_s": (far_mm - push.home_mm) / push.fast_velocity_mm_s}
     key, slowest_s = max(legs.items(), key=lambda item: item[1])
+    scale = 1.0 if time_scale is None else time_scale
+    wall_s, allowed_s = slowest_s / scale, push.move_timeout_s / min(scale, 1.0)
+    if wall_s <= allowed_s:
+        return
     value = getattr(push, key.split(".")[1])
     if time_scale is None:
-        if slowest_s > push.move_timeout_s:
-            raise ConfigError(
-                f"{where}: a move at {key} = {value:g} takes up to {slowest_s:.1f} s, longer "
-                f"than push.move_timeout_s = {push.move_timeout_s:g}: every such move would "
-                "time out; raise the velocity or the timeout")
-        return
-    wall_s, allowed_s = slowest_s / time_scale, push.move_timeout_s / min(time_scale, 1.0)
-    if wall_s > allowed_s:
-        raise ConfigError(
-            f"{where}: a move at {key} = {value:g} takes up to {slowest_s:.1f} s of emulated "
-            f"time, {wall_s:.1f} s of wall time at hil.time_scale = {time_scale:g}, longer than "
-            f"the {allowed_s:g} s that push.move_timeout_s = {push.move_timeout_s:g} allows: "
-            "every such move would time out; raise the velocity, the timeout or hil.time_scale")
+        takes = (f"{slowest_s:.1f} s, longer than push.move_timeout_s = "
+                 f"{push.move_timeout_s:g}")
+        fix = "raise the velocity or the timeout"
+    else:
+        takes = (f"{slowest_s:.1f} s of emulated time, {wall_s:.1f} s of wall time at "
+                 f"hil.time_scale = {time_scale:g}, longer than the {allowed_s:g} s that "
+                 f"push.move_timeout_s = {push.move_timeout_s:g} allows")
+        fix = "raise the velocity, the timeout or hil.time_scale"
+    raise ConfigError(f"{where}: a move at {key} = {value:g} takes up to {takes}: every such "
+                      f"move would time out; {fix}")
 
 
 def check_given_config(config: Config, where: str) -> None:

@@ -41,6 +41,7 @@ import gc
 import signal
 import sys
 import threading
+import types
 
 _kept = threading.local()
 
@@ -130,11 +131,13 @@ def _handled_stop_signals() -> list[int]:
     return found
 
 
+#: The main thread's collection in progress: the stop signals held, and the handlers to put
+#: back (None between collections).
+_collection = types.SimpleNamespace(held=[], previous=None)
+
+
 def _hold_signal(signum, _frame) -> None:
     _collection.held.append(signum)
-
-
-_collection = threading.local()
 
 
 def _hold_stop_signals_while_collecting(phase: str, _info: dict) -> None:
@@ -150,10 +153,9 @@ def _hold_stop_signals_while_collecting(phase: str, _info: dict) -> None:
             _collection.previous = {signum: signal.signal(signum, _hold_signal)
                                     for signum in _handled_stop_signals()}
             return
-        previous = getattr(_collection, "previous", None)
+        previous, _collection.previous = _collection.previous, None
         if previous is None:
             return
-        _collection.previous = None
         for signum, handler in previous.items():
             signal.signal(signum, handler)
         if _collection.held:
