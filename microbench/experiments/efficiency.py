@@ -26,7 +26,8 @@ import numpy as np
 
 from ..events import StatelessSink
 from .executor import RunFailed, RunsStopped
-from .journal import ExperimentInterrupted, RunJournal, journal_key, runs_stopped
+from .journal import (ExperimentInterrupted, RunJournal, journal_key, runs_stopped,
+                      source_digest)
 from .publish import Staged
 
 INFINITE = math.inf
@@ -66,13 +67,16 @@ def sample_chunk(chunk: ModelChunk) -> tuple[tuple[int, ...], np.ndarray]:
 
 #: Bump when the table's layout or its sampling protocol changes.
 MODEL_FORMAT = 2
-#: The code a table depends on: the simulated bench, the push and the task's states and
-#: starts (with `sample_chunk` and `build_model` themselves). Its digest is part of the cache
-#: key, so a table sampled by other code is never served.
+#: The code a table depends on: the simulated bench, the stages' common moves
+#: (`drivers/protocols.py`), the push, the configuration's defaults and its mapping to the
+#: bench (`microbench/config.py`), and the task's states and starts (with `sample_chunk` and
+#: `build_model` themselves). Its digest is part of the cache key, so a table sampled by other
+#: code is never served. A test runs `sample_chunk` and checks that every file of ours it
+#: executes is here.
 _SAMPLING_SOURCES = ("drivers/sim", "drivers/bench.py", "drivers/geometry.py",
                      "drivers/locator.py", "drivers/pixel_grid.py", "drivers/motion.py",
-                     "drivers/types.py", "drivers/backends.py", "drivers/settings.py",
-                     "microbench/task.py")
+                     "drivers/protocols.py", "drivers/types.py", "drivers/backends.py",
+                     "drivers/settings.py", "microbench/config.py", "microbench/task.py")
 #: The configuration sections that shape the world (the learner and session do not).
 _WORLD_SECTIONS = ("geometry", "push", "locator", "sim", "task")
 
@@ -85,17 +89,7 @@ def sampling_code_digest() -> str:
     code of that moment, and an experiment whose source files are edited while it runs still
     finds the tables it built (their names hold the digest)."""
     import inspect
-
-    import cv2
-    import pymunk
-    root = Path(__file__).resolve().parents[2]
-    digest = hashlib.sha256(f"pymunk {pymunk.version} numpy {np.__version__} "
-                            f"opencv {cv2.__version__}\n".encode())
-    for name in _SAMPLING_SOURCES:
-        path = root / name
-        for file in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
-            digest.update(f"{file.relative_to(root)}\n".encode())
-            digest.update(file.read_bytes())
+    digest = source_digest(_SAMPLING_SOURCES)
     for function in (sample_chunk, build_model):
         digest.update(inspect.getsource(function).encode())
     return digest.hexdigest()

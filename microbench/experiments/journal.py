@@ -33,25 +33,36 @@ log = logging.getLogger(__name__)
 
 #: Bump when the header or the records change meaning.
 JOURNAL_FORMAT = 1
-#: The packages whose source a run's result depends on.
-_RUN_SOURCES = ("drivers", "learners", "microbench")
+#: The source a run's result depends on (folders or files, from the repository's root):
+#: the learning session, and the Q digest `replay.records.q_sha256` it reports.
+_RUN_SOURCES = ("drivers", "learners", "microbench", "replay/records.py")
+
+
+def source_digest(sources, root: Path | None = None) -> "hashlib._Hash":
+    """sha256 over the numpy, pymunk and OpenCV versions (physics, random draws, rendering)
+    and every `.py` file of `sources` (folders or files under `root`, by default the
+    repository's), each preceded by its path; a missing source is a FileNotFoundError, not
+    an empty part of the digest. The caller may update it with more before `hexdigest()`."""
+    import cv2
+    import numpy as np
+    import pymunk
+    root = Path(__file__).resolve().parents[2] if root is None else root
+    digest = hashlib.sha256(f"pymunk {pymunk.version} numpy {np.__version__} "
+                            f"opencv {cv2.__version__}\n".encode())
+    for name in sources:
+        path = root / name
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: a source of the code digest is missing")
+        for file in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+            digest.update(f"{file.relative_to(root)}\n".encode())
+            digest.update(file.read_bytes())
+    return digest
 
 
 @functools.lru_cache(maxsize=1)
 def run_code_digest() -> str:
-    """sha256 over every `.py` file of `_RUN_SOURCES` and the numpy, pymunk and OpenCV versions
-    (physics, random draws, rendering): a change to any of them can change a run's result."""
-    import cv2
-    import numpy as np
-    import pymunk
-    root = Path(__file__).resolve().parents[2]
-    digest = hashlib.sha256(f"pymunk {pymunk.version} numpy {np.__version__} "
-                            f"opencv {cv2.__version__}\n".encode())
-    for package in _RUN_SOURCES:
-        for file in sorted((root / package).rglob("*.py")):
-            digest.update(f"{file.relative_to(root)}\n".encode())
-            digest.update(file.read_bytes())
-    return digest.hexdigest()
+    """`source_digest` of `_RUN_SOURCES`: a change to any of them can change a run's result."""
+    return source_digest(_RUN_SOURCES).hexdigest()
 
 
 class ExperimentInterrupted(PicklesByState, KeyboardInterrupt):

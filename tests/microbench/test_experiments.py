@@ -85,6 +85,83 @@ def test_the_sampling_code_digest_is_read_once_per_process(monkeypatch):
     efficiency.sampling_code_digest.cache_clear()
 
 
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _repo_code_run_by(function, *args) -> dict[str, set[str]]:
+    """The repository's `.py` files (relative paths) whose code runs in `function(*args)`,
+    each with the names of its functions that ran; `function` is called once before, to do
+    its imports (an import is not a dependency of the result)."""
+    import sys
+    function(*args)
+    ran: dict[str, set[str]] = {}
+
+    def profile(frame, event, arg):
+        if event == "call":
+            ran.setdefault(frame.f_code.co_filename, set()).add(frame.f_code.co_name)
+    sys.setprofile(profile)
+    try:
+        function(*args)
+    finally:
+        sys.setprofile(None)
+    ours = {}
+    for name, functions in ran.items():
+        path = Path(name).resolve()
+        if (name.endswith(".py") and path.is_relative_to(REPO)
+                and not {".venv", "tests"} & set(path.parts)):
+            ours[str(path.relative_to(REPO))] = functions
+    return ours
+
+
+def _hashed(sources) -> set[str]:
+    """The files a code digest over `sources` (folders or files) reads."""
+    files = set()
+    for name in sources:
+        path = REPO / name
+        files |= ({str(f.relative_to(REPO)) for f in path.rglob("*.py")} if path.is_dir()
+                  else {name})
+    return files
+
+
+def test_the_model_tables_digest_covers_every_file_sampling_runs():
+    """A model table is served from the cache while its code digest is unchanged: a file the
+    sampling executes but the digest leaves out would serve tables made by other code."""
+    from microbench.experiments import efficiency
+    ran = _repo_code_run_by(efficiency.sample_chunk,
+                            efficiency.ModelChunk(states=(0, 1), samples=1, seed=0))
+    assert {"drivers/sim/world.py", "microbench/task.py"} <= set(ran)  # the trace saw it
+    # the real and hil backends' settings, which every Config builds and the simulator ignores
+    not_the_world = {"drivers/real_config.py", "drivers/pi/config.py"}
+    # efficiency.py is hashed by its two functions' source, not as a file
+    assert ran.pop("microbench/experiments/efficiency.py") <= {"sample_chunk", "build_model"}
+    assert set(ran) - not_the_world - _hashed(efficiency._SAMPLING_SOURCES) == set()
+
+
+def test_the_run_digest_covers_every_file_a_learning_runs():
+    """A journalled run is reused while the run digest is unchanged (its Q digest included)."""
+    from microbench.experiments import journal
+    ran = set(_repo_code_run_by(run_learning, RunSpec("t", "stmq", "stmq", 1, 2, QUICK)))
+    assert {"learners/stmq.py", "drivers/sim/world.py", "replay/records.py"} <= ran
+    assert ran - _hashed(journal._RUN_SOURCES) == set()
+
+
+def test_a_code_digest_changes_with_a_source_and_refuses_a_missing_one(tmp_path):
+    from microbench.experiments.journal import source_digest
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "a.py").write_text("x = 1\n")
+    (tmp_path / "b.py").write_text("y = 2\n")
+    first = source_digest(["pkg", "b.py"], tmp_path).hexdigest()
+    assert source_digest(["pkg", "b.py"], tmp_path).hexdigest() == first
+    (tmp_path / "pkg" / "a.py").write_text("x = 3\n")
+    assert source_digest(["pkg", "b.py"], tmp_path).hexdigest() != first
+    (tmp_path / "pkg" / "a.py").rename(tmp_path / "pkg" / "c.py")  # same bytes, another file
+    renamed = source_digest(["pkg", "b.py"], tmp_path).hexdigest()
+    (tmp_path / "pkg" / "c.py").rename(tmp_path / "pkg" / "a.py")
+    assert renamed != source_digest(["pkg", "b.py"], tmp_path).hexdigest()
+    with pytest.raises(FileNotFoundError, match="missing.py"):
+        source_digest(["pkg", "missing.py"], tmp_path)
+
+
 def test_a_model_table_removed_mid_experiment_is_named_not_a_write_error(tmp_path, monkeypatch):
     from click.testing import CliRunner
 
