@@ -17,6 +17,7 @@ from pathlib import Path
 
 import click
 
+from learners import LEARNERS
 from learners.defaults import MAX_SEED
 
 from .exits import config_or_fail as _load
@@ -50,7 +51,6 @@ def _check_resume_options(ctx, given: dict) -> None:
 
 def _check_learner_options(ctx, config, given: dict) -> None:
     """A learner option the configured learner does not have is a mistake, not a no-op."""
-    from learners import LEARNERS
     cls = LEARNERS.get(config.learner.name)
     if cls is None:
         return
@@ -66,7 +66,8 @@ def _check_learner_options(ctx, config, given: dict) -> None:
 @click.option("--backend", help="sim (default), hil, hil:daisy, real[:CALIBRATION.json], or "
                                  "replay:RUN.mcap[,MORE.mcap] with ?mode=strict or "
                                  "?fallback=sim (the README's Backends table).")
-@click.option("--learner", help="Learner name (see `microbench learners`).")
+@click.option("--learner", type=click.Choice(list(LEARNERS)),
+              help="Learner (see `microbench learners`; default stmq).")
 @click.option("--episodes", type=click.IntRange(1),
               help="Episodes to learn (default 50); with --resume, extends the session to N.")
 @click.option("--seed", type=click.IntRange(0, MAX_SEED), help="Seed of the world, the learner and the resets.")

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import click
 
+from learners import LEARNERS
 from learners.defaults import MAX_SEED
 
 from drivers.backends import open_bench
@@ -460,8 +461,9 @@ def _summary(out: dict) -> list[str]:
               help="strict: the learner must make the recorded pushes; open-loop: feed the "
                    "recorded transitions to a learner; counterfactual: learn on the empirical "
                    "bench of the recordings.")
-@click.option("--learner", help="Learner name (default: the recorded one, with the recorded "
-                                "parameters and seed).")
+@click.option("--learner", type=click.Choice(list(LEARNERS)),
+              help="Learner (default: the recorded one, with the recorded parameters and "
+                   "seed).")
 @click.option("--fallback", type=click.Choice(["none", "sim"]), default=None,
               help="counterfactual: answer pairs never recorded with the simulator.")
 @click.option("--seed", type=click.IntRange(0, MAX_SEED), help="open-loop/counterfactual: the seed of the "

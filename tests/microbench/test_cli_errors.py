@@ -101,6 +101,16 @@ def test_command_line_push_lengths_are_checked_before_the_session():
                  "[0.001, 5]")
 
 
+@pytest.mark.parametrize("args", [["learn", "--episodes", "1"],
+                                  ["replay", RECORDINGS / "sim-qlearning-capped.mcap",
+                                   "--mode", "open-loop"]])
+def test_an_unknown_learner_is_refused_by_its_option_with_the_choices(args):
+    result = mb(*args, "--learner", "stmg")
+    assert result.exit_code == 2
+    assert "Invalid value for '--learner': 'stmg' is not one of" in result.stderr
+    assert "'stmq-local'" in result.stderr and "episode" not in result.stderr
+
+
 @pytest.mark.parametrize("args, words", [
     (["learn", "--alpha", "0.2"], ["--alpha", "'stmq'"]),
     (["learn", "--learner", "qlearning", "--memory", "3"], ["--memory", "'qlearning'"]),
