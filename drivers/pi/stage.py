@@ -205,6 +205,10 @@ class PIStage(Stage):
                         f"{self.name}: {self.reference_mode} ended but the axis is not "
                         f"referenced (ERR? {code}: {meaning(code)}); check the stage's "
                         "reference/limit switch and cabling")
+            else:
+                # Busy (again): a ready seen before the controller took up the referencing
+                # does not start the wait for `FRF?`, which counts from the ready that ends it.
+                ready_since = None
             if time.monotonic() >= deadline:
                 self._stop_every_axis()
                 raise DeviceTimeout(

@@ -202,3 +202,38 @@ def test_close_stops_the_axis(server):
     stage.move_to(14.0, velocity_mm_s=0.2)
     stage.close()
     assert not server.controller().is_moving("1")
+
+
+def test_a_ready_signal_seen_before_the_referencing_started_does_not_shorten_the_lag_wait(monkeypatch):
+    """A controller may still say ready (`#7`) at the first poll after `FRF`, before it is
+    busy; the wait for a lagging `FRF?` counts from the ready signal that ends the
+    referencing, not from that early one (else a referencing longer than the wait fails at
+    its end, with an `ERR? 0` read long before)."""
+    import drivers.pi.stage as stage_module
+    monkeypatch.setattr(stage_module, "REFERENCE_RESULT_WAIT_S", 0.3)  # wall s
+    # 7.5 mm from the power-on position at 1.5 mm/s: 0.5 s of wall time at 10x; FRF? lags
+    # the end by 1 emulated s (0.1 s of wall time)
+    config = AxisConfig(power_on_mm=0.0, reference_mm=7.5,
+                        reference_result_delay_s=1.0)
+    with EmulatorServer.create(1, axis_config=config, clock_ns=scaled_clock(10.0)) as server:
+        controller = server.controller()
+        original = controller.handle_byte
+        early = {"pending": False}
+        frf = controller.handle_line
+
+        def handle_line(line):
+            if line.split()[:1] == ["FRF"]:
+                early["pending"] = True
+            return frf(line)
+
+        def handle_byte(code):
+            if code == 0x07 and early.pop("pending", False):
+                return "\xb1\n"  # ready, once, before the referencing shows as busy
+            return original(code)
+
+        controller.handle_line = handle_line
+        controller.handle_byte = handle_byte
+        with GCSConnection(server.port(), timeout_s=LINE_TIMEOUT_S) as connection:
+            stage = PIStage(connection, "1")
+            stage.reference()
+            assert stage.is_referenced and stage.position_mm == pytest.approx(7.5)
