@@ -226,10 +226,20 @@ def open_stage(cfg: RealConfig, pusher: int, p: PusherConfig, settings) -> Bench
     command-line option. A controller that does not answer (a wrong daisy-chain address or
     baud rate) raises `DeviceTimeout` naming `real.pushers[i]`; a velocity the controller
     refuses raises `BackendError` naming `push.fast_velocity_mm_s` or
-    `push.push_velocity_mm_s`, before anything moves (not in the middle of the first push)."""
+    `push.push_velocity_mm_s`, before anything moves (not in the middle of the first push);
+    an axis the controller lacks or soft limits off its travel raise `BackendError` naming
+    `real.pushers[i].axis` or `real.pushers[i].low_mm / high_mm`."""
     port = next(q for q in cfg.ports if q.port == p.port)
     try:
         return _open_stage(cfg, pusher, p, port, settings)
+    except BackendError as exc:  # PIStage's: an axis the controller lacks, limits off its travel
+        text = str(exc)
+        for generic, keys in (("fix the stage's axis in the configuration",
+                               f"fix real.pushers[{pusher}].axis"),
+                              ("fix them in the configuration",
+                               f"fix real.pushers[{pusher}].low_mm / high_mm")):
+            text = text.replace(generic, keys)
+        raise BackendError(text) from exc
     except DeviceTimeout as exc:
         where = f"address {p.address} on {p.port}" if p.address else p.port
         raise DeviceTimeout(

@@ -100,6 +100,7 @@ class PIStage(Stage):
                             self.name, pending, meaning(pending))
             low = self._value("TMN?")
             high = self._value("TMX?")
+            travel = (low, high)
             if soft_limits_mm is not None:
                 soft_low, soft_high = (float(v) for v in soft_limits_mm)
                 if not soft_low <= soft_high:
@@ -108,7 +109,8 @@ class PIStage(Stage):
             if not (math.isfinite(low) and math.isfinite(high) and low <= high):
                 raise BackendError(
                     f"{self.name}: soft limits {soft_limits_mm} do not overlap the controller's "
-                    "travel range (TMN?/TMX?); fix them in the configuration"
+                    f"travel range [{travel[0]:g}, {travel[1]:g}] mm (TMN?/TMX?); fix them in "
+                    "the configuration"
                 )
             self._limits_mm = (low, high)
             if velocity_mm_s is not None:
