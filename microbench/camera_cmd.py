@@ -61,8 +61,10 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
     geometry = _geometry(config)
     try:
         cam = OpenCVCamera(source, **cam_cfg.camera_kwargs())
-    except (DeviceError, ValueError) as exc:
+    except DeviceError as exc:
         _fail(str(exc))
+    except ValueError as exc:  # a [real.camera] setting that does not fit the source (roi)
+        _fail(f"{config_path}: real.camera: {exc}" if config_path else str(exc))
     if (cam.width_px, cam.height_px) != (geometry.frame_width_px, geometry.frame_height_px):
         click.echo(f"warning: {source} delivers {cam.width_px}x{cam.height_px} px frames but the "
                    f"geometry expects {geometry.frame_width_px}x{geometry.frame_height_px} px: "

@@ -472,3 +472,16 @@ def test_sources_that_are_no_images_say_what_is_wrong(tmp_path):
         assert result.exit_code == 2, result.output
         assert expected in result.stderr, result.stderr
         assert "cable" not in result.stderr and "device index" not in result.stderr
+
+
+def test_an_roi_that_does_not_fit_the_source_names_the_configuration(tmp_path):
+    """The README's first check (`camera 0 --config examples/real_bench.toml`) with a camera
+    smaller than the example's roi: the error names the file and its [real.camera] table,
+    as the real backend names real.camera."""
+    src = write_sequence(tmp_path / "frames", [(40.0, 50.0)] * 3, size=96)
+    config = tmp_path / "bench.toml"
+    config.write_text("[real.camera]\nroi = [256, 176, 128, 128]\n")
+    result = CliRunner().invoke(camera_cmd, [src, "--frames", "3", "--config", str(config)])
+    assert result.exit_code == 2, result.output
+    assert f"error: {config}: real.camera: " in result.stderr
+    assert "roi (x=256, y=176, w=128, h=128) does not fit the 96x96 px frames" in result.stderr
