@@ -374,16 +374,21 @@ def load_calibration(path: str | Path) -> BenchGeometry:
                                    f"{version!r} is not one this version reads; run "
                                    f"`microbench calibrate --out {path}` again")
         data = data["geometry"]
+    again = (f"; point it at the file `microbench calibrate --out` wrote, or run `microbench "
+             f"calibrate --backend real --config BENCH.toml --out {path}` again")
     try:
         geometry = BenchGeometry.from_dict(data)
     except (KeyError, TypeError, ValueError, IndexError) as exc:
-        raise CalibrationError(f"{path}: not a calibration ({type(exc).__name__}: {exc})") from None
+        raise CalibrationError(f"{path}: not a calibration ({type(exc).__name__}: {exc})"
+                               f"{again}") from None
     if len(geometry.pushers) != N_PUSHERS or not geometry.px_per_mm > 0:
-        raise CalibrationError(f"{path}: needs {N_PUSHERS} pushers and a positive px_per_mm")
+        raise CalibrationError(f"{path}: needs {N_PUSHERS} pushers and a positive px_per_mm"
+                               f"{again}")
     for i, p in enumerate(geometry.pushers):
         if not all(math.isfinite(v) for v in (*p.home_px, *p.direction)):
             raise CalibrationError(f"{path}: pusher {i}'s home_px {p.home_px} / direction "
                                    f"{p.direction} are not finite numbers; calibrate again")
         if abs(math.hypot(*p.direction) - 1.0) > 1e-3:
-            raise CalibrationError(f"{path}: pusher {i}'s direction {p.direction} is not a unit vector")
+            raise CalibrationError(f"{path}: pusher {i}'s direction {p.direction} is not a unit "
+                                   f"vector{again}")
     return geometry

@@ -105,6 +105,13 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
     bad.write_text('{"geometry": {"px_per_mm": 20}}')
     with pytest.raises(CalibrationError, match="not a calibration"):
         load_calibration(bad)
+    # a JSON file that is no calibration (the wrong file named): what to do, too
+    for text in ('{}', '{"px_per_mm": 20, "pushers": []}'):
+        bad.write_text(text)
+        with pytest.raises(CalibrationError, match=r"bad.json: .*; point it at the file "
+                           r"`microbench calibrate --out` wrote, or run `microbench calibrate "
+                           r"--backend real --config BENCH.toml --out .*bad.json` again$"):
+            load_calibration(bad)
 
 
 def test_a_damaged_calibration_file_is_refused_naming_it(tmp_path):
