@@ -108,3 +108,13 @@ class PushAborted(DeviceError):
 
 class BackendError(DeviceError, LookupError):
     """An unknown backend name, or a backend that cannot be built from its configuration."""
+
+
+class StageSettingError(BackendError):
+    """A stage setting its controller cannot take: `setting` is "axis" (an axis the
+    controller lacks) or "soft_limits" (reversed, or off the controller's travel). The message
+    says what the controller has; the caller that read the setting names its key."""
+
+    def __init__(self, message: str, setting: str) -> None:
+        super().__init__(message)
+        self.setting = setting

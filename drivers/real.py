@@ -49,7 +49,7 @@ from typing import Callable
 from .bench import INSIDE_TOLERANCE_MM, GenericBench, stop_after_error
 from .calibration import CalibrationError, load_calibration
 from .clocks import unix_monotonic_clock
-from .errors import BackendError, ControllerError, DeviceError, DeviceTimeout
+from .errors import BackendError, ControllerError, DeviceError, DeviceTimeout, StageSettingError
 from .geometry import BenchGeometry
 from .locator import PartLocator
 from .opencv_camera import OpenCVCamera
@@ -232,14 +232,10 @@ def open_stage(cfg: RealConfig, pusher: int, p: PusherConfig, settings) -> Bench
     port = next(q for q in cfg.ports if q.port == p.port)
     try:
         return _open_stage(cfg, pusher, p, port, settings)
-    except BackendError as exc:  # PIStage's: an axis the controller lacks, limits off its travel
-        text = str(exc)
-        for generic, keys in (("fix the stage's axis in the configuration",
-                               f"fix real.pushers[{pusher}].axis"),
-                              ("fix them in the configuration",
-                               f"fix real.pushers[{pusher}].low_mm / high_mm")):
-            text = text.replace(generic, keys)
-        raise BackendError(text) from exc
+    except StageSettingError as exc:
+        keys = {"axis": "axis", "soft_limits": "low_mm / high_mm"}[exc.setting]
+        raise StageSettingError(f"{exc}; fix real.pushers[{pusher}].{keys} in the configuration",
+                                exc.setting) from exc
     except DeviceTimeout as exc:
         where = f"address {p.address} on {p.port}" if p.address else p.port
         raise DeviceTimeout(

@@ -23,7 +23,7 @@ import math
 import time
 from typing import Callable
 
-from ..errors import BackendError, DeviceError, DeviceTimeout
+from ..errors import DeviceError, DeviceTimeout, StageSettingError
 from ..protocols import Stage
 from .codes import STOPPED_BY_COMMAND, controller_error, meaning
 from .gcs import DEFAULT_BAUD, DEFAULT_TIMEOUT_S, GCSConnection, GCSProtocolError, open_shared
@@ -47,7 +47,7 @@ class PIStage(Stage):
     On construction it identifies the controller (`*IDN?`), checks the axis exists
     (`SAI?`), clears a pending error (logging it as a warning) and reads the travel range:
     `limits_mm` is the intersection of `TMN?`/`TMX?` and `soft_limits_mm`. Raises
-    `BackendError` when the axis does not exist or the intersection is empty, and the
+    `StageSettingError` when the axis does not exist or the intersection is empty, and the
     connection's errors otherwise.
 
     Timeouts: each exchange `connection.timeout_s`; `wait()` `move_timeout_s`;
@@ -90,10 +90,9 @@ class PIStage(Stage):
             self.idn = connection.query_one("*IDN?", self.target)
             axes = [a.strip() for a in connection.query("SAI?", self.target)]
             if self.axis not in axes:
-                raise BackendError(
+                raise StageSettingError(
                     f"{self.name}: controller {self.idn!r} has no axis {self.axis!r}; its axes "
-                    f"are {axes} (SAI?) - fix the stage's axis in the configuration"
-                )
+                    f"are {axes} (SAI?)", "axis")
             pending = connection.read_error(self.target)  # start from a clean error register
             if pending:
                 log.warning("%s: the controller had error %d pending at open (%s); cleared it",
@@ -104,14 +103,13 @@ class PIStage(Stage):
             if soft_limits_mm is not None:
                 soft_low, soft_high = (float(v) for v in soft_limits_mm)
                 if not soft_low <= soft_high:
-                    raise BackendError(f"{self.name}: soft limits {soft_limits_mm} are reversed")
+                    raise StageSettingError(f"{self.name}: soft limits {soft_limits_mm} are "
+                                            "reversed", "soft_limits")
                 low, high = max(low, soft_low), min(high, soft_high)
             if not (math.isfinite(low) and math.isfinite(high) and low <= high):
-                raise BackendError(
+                raise StageSettingError(
                     f"{self.name}: soft limits {soft_limits_mm} do not overlap the controller's "
-                    f"travel range [{travel[0]:g}, {travel[1]:g}] mm (TMN?/TMX?); fix them in "
-                    "the configuration"
-                )
+                    f"travel range [{travel[0]:g}, {travel[1]:g}] mm (TMN?/TMX?)", "soft_limits")
             self._limits_mm = (low, high)
             if velocity_mm_s is not None:
                 self.set_velocity(velocity_mm_s)

@@ -13,7 +13,7 @@ import pkgutil
 
 import pytest
 
-from drivers.errors import ControllerError, PartNotFound, PushAborted
+from drivers.errors import ControllerError, PartNotFound, PushAborted, StageSettingError
 from drivers.pi.ports import PortOpenError
 from drivers.settings import SettingError
 from learners.errors import LearnerConfigError
@@ -28,6 +28,7 @@ SAMPLES = {
     ControllerError: ControllerError(10, "controller was stopped by command", "axis 1"),
     PartNotFound: PartNotFound("no blob of the part's area", report=None),
     PushAborted: PushAborted("aborted on request"),
+    StageSettingError: StageSettingError("pi:/dev/ttyUSB0:A: no axis 'A'", "axis"),
     PortOpenError: PortOpenError("/dev/ttyUSB0", "busy", 16, "[Errno 16] busy", "cannot open"),
     SettingError: SettingError("sim_friction", -1.0, "a number >= 0"),
     LearnerConfigError: LearnerConfigError("bad", learner="stmq", parameter="memory", value=0,

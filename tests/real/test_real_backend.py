@@ -12,7 +12,7 @@ import pytest
 
 from drivers.backends import BenchSettings, open_bench
 from drivers.bench import PushConfig
-from drivers.errors import BackendError, DeviceTimeout, NotReferencedError
+from drivers.errors import BackendError, DeviceTimeout, NotReferencedError, StageSettingError
 from drivers.protocols import Bench, Camera, Stage
 from drivers.real import reference_bench
 from drivers.types import Action
@@ -229,10 +229,11 @@ def test_a_camera_that_does_not_open_is_an_input_error_before_anything_moves(cha
 
 
 @pytest.mark.parametrize(("change", "message"), [
-    ({"axis": "A"}, r"has no axis 'A'; its axes are \['1'\] \(SAI\?\) - fix real.pushers\[1\].axis$"),
+    ({"axis": "A"}, r"has no axis 'A'; its axes are \['1'\] \(SAI\?\); fix real.pushers\[1\].axis in the "
+     r"configuration$"),
     ({"low_mm": 16.0, "high_mm": 25.0, "zero_mm": 16.5},
      r"soft limits \(16.0, 25.0\) do not overlap the controller's travel range \[0, 15\] mm "
-     r"\(TMN\?/TMX\?\); fix real.pushers\[1\].low_mm / high_mm$"),
+     r"\(TMN\?/TMX\?\); fix real.pushers\[1\].low_mm / high_mm in the configuration$"),
 ])
 def test_a_pusher_that_does_not_fit_its_controller_names_its_key(chain, video, change, message):
     """An axis the controller lacks, or soft limits outside its travel, is a mistake in the
@@ -244,7 +245,7 @@ def test_a_pusher_that_does_not_fit_its_controller_names_its_key(chain, video, c
     pushers[1] = dataclasses.replace(pushers[1], **change)
     settings = dataclasses.replace(settings, real=dataclasses.replace(settings.real,
                                                                       pushers=tuple(pushers)))
-    with pytest.raises(BackendError, match=message):
+    with pytest.raises(StageSettingError, match=message):
         open_bench("real", settings)
     assert moves(chain) == [] and not chain.any_moving()
     open_bench("real", settings_for(chain, video)).close()  # the ports were given back
