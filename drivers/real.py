@@ -179,8 +179,11 @@ def reference_bench(bench: GenericBench, retract: bool = True) -> None:
 _UNMEASURED = ("barrier_radius_mm", "part_radius_mm", "tip_radius_mm", "centre_px")
 
 
-def bench_geometry(settings, calibration: str | None) -> BenchGeometry:
+def bench_geometry(settings, calibration: str | None,
+                   source: str = "real.calibration") -> BenchGeometry:
     """The calibrated geometry, or the design one when no calibration file is configured.
+    Errors and warnings about the file name `source`, where it was given (the backend spec's
+    `backend real:CAL.json`, or `real.calibration`).
 
     Calibration measures the scale and each pusher's axis and home; those come from the file.
     The barrier (centre, radius), the part's and the tips' radii are not measured: they come
@@ -192,20 +195,20 @@ def bench_geometry(settings, calibration: str | None) -> BenchGeometry:
         try:
             measured = load_calibration(calibration)
         except CalibrationError as exc:
-            raise BackendError(f"real.calibration: {exc}") from None
+            raise BackendError(f"{source}: {exc}") from None
         frame = (measured.frame_width_px, measured.frame_height_px)
         if frame != (design.frame_width_px, design.frame_height_px):
             raise BackendError(
-                f"real.calibration: {calibration} was made for {frame[0]}x{frame[1]} px frames, but "
+                f"{source}: {calibration} was made for {frame[0]}x{frame[1]} px frames, but "
                 f"[geometry] frame_width_px / frame_height_px are {design.frame_width_px}x"
                 f"{design.frame_height_px}; set them back, or calibrate again for these frames")
         changed = [f"{key} {getattr(measured, key)} in the file, {getattr(design, key)} in "
                    f"[geometry]" for key in _UNMEASURED
                    if not _close(getattr(measured, key), getattr(design, key))]
         if changed:
-            log.warning("real.calibration: %s differs from the configuration (%s); pushing with "
+            log.warning("%s: %s differs from the configuration (%s); pushing with "
                         "[geometry]'s values and the file's scale and pusher axes (calibration "
-                        "does not measure these)", calibration, "; ".join(changed))
+                        "does not measure these)", source, calibration, "; ".join(changed))
         return replace(measured, **{key: getattr(design, key) for key in _UNMEASURED})
     log.warning("real: no calibration configured (real.calibration); pushing with the [geometry] "
                 "design - run `microbench calibrate` before learning")
@@ -300,7 +303,8 @@ def build_real_bench(settings, seed: int, argument: str | None = None, *,
             f"the real backend needs {N_PUSHERS} [[real.pushers]] tables (got {len(cfg.pushers)}) "
             "and their [[real.ports]]; start from examples/real_bench.toml")
     if geometry is None:
-        geometry = bench_geometry(settings, argument or cfg.calibration)
+        geometry = bench_geometry(settings, argument or cfg.calibration,
+                                  f"backend real:{argument}" if argument else "real.calibration")
     stages: list[BenchStage] = []
     camera = None
     clock = unix_monotonic_clock()  # the camera's frames and the pushes on one clock

@@ -156,9 +156,14 @@ def test_a_controller_that_does_not_answer_names_its_pusher_and_address(chain, v
         open_bench("real", settings)
 
 
-def test_missing_calibration_file_says_what_to_run(chain, video, tmp_path):
-    with pytest.raises(BackendError, match="microbench calibrate"):
-        open_bench("real", settings_for(chain, video, calibration=str(tmp_path / "none.json")))
+def test_missing_calibration_file_says_what_to_run_and_where_it_was_named(chain, video,
+                                                                         tmp_path):
+    missing = str(tmp_path / "none.json")
+    with pytest.raises(BackendError, match=r"^real.calibration: .*microbench calibrate"):
+        open_bench("real", settings_for(chain, video, calibration=missing))
+    # given as the backend's argument, the file is named there, not as real.calibration
+    with pytest.raises(BackendError, match=rf"^backend real:{missing}: .*microbench calibrate"):
+        open_bench(f"real:{missing}", settings_for(chain, video))
 
 
 def test_unconfigured_real_backend_points_to_the_example():

@@ -99,7 +99,7 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
     bare.write_text(json.dumps(geometry.to_dict()))
     assert load_calibration(bare) == geometry
     with pytest.raises(CalibrationError, match=r"--config BENCH.toml --out .*missing.json` first, "
-                       r"BENCH.toml being the configuration whose real.calibration names"):
+                       r"BENCH.toml being the bench's configuration$"):
         load_calibration(tmp_path / "missing.json")
     bad = tmp_path / "bad.json"
     bad.write_text('{"geometry": {"px_per_mm": 20}}')
