@@ -327,7 +327,7 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
     """The paper's experiments: CSV data, a PNG plot and a section of OUT/report.md each."""
     from drivers.errors import DeviceError
 
-    from .experiments import EXPERIMENTS, make_executor, run_experiment
+    from .experiments import EXPERIMENTS, journal_path, make_executor, run_experiment
     from .experiments.executor import ExecutorError, RunFailed, WorkerCodeDiffers, WorkerLost
     from .experiments.model_world import ModelTableMissing, shared_filesystem_text
     if name in ("efficiency", "all"):
@@ -358,9 +358,12 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
     with executor, signals_interrupt():
         for each in names:
             try:
+                # `all` keeps each experiment's journal until the last one is written: the
+                # same command, stopped in a later experiment, then reuses every finished run
                 summary = run_experiment(each, runs=runs, episodes=episodes, out=out,
                                          executor=executor, progress=not as_json, world=world,
-                                         model_samples=model_samples)
+                                         model_samples=model_samples,
+                                         keep_journal=len(names) > 1)
             except KeyboardInterrupt as exc:
                 signum = _stop_signal(exc)
                 how = "interrupted" if signum == signal.SIGINT else \
@@ -408,6 +411,8 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
                 click.echo(f"{each}{where}: {summary['runs']} runs{reused} in {summary['wall_s']} s"
                            f"{model} on {summary['executor']}; {summary['csv']}, "
                            f"{summary['plot']}")
+    for each in names if len(names) > 1 else ():  # all written: the journals are done with
+        journal_path(each, world, out).unlink(missing_ok=True)
     if as_json:
         click.echo(json.dumps({"experiments": [{k: v for k, v in s.items() if k != "results"}
                                                for s in summaries],

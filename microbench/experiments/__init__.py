@@ -32,10 +32,17 @@ def output_stem(name: str, world: str) -> str:
     return name if world == "sim" else f"{name}-model-world"
 
 
+def journal_path(name: str, world: str, out: str | Path) -> Path:
+    """Where experiment `name` in `world` keeps its finished runs until it is written
+    (`journal.RunJournal`); efficiency learns on the simulator whatever `world`."""
+    stem = "efficiency" if name == "efficiency" else output_stem(name, world)
+    return Path(out) / f"{stem}.runs.jsonl"
+
+
 def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | Path = "out",
                    executor: Executor | None = None, progress: bool = False,
                    overrides: dict | None = None, world: str = "sim",
-                   model_samples: int = 16) -> dict:
+                   model_samples: int = 16, keep_journal: bool = False) -> dict:
     """Run experiment `name`, write its CSV, plot and report section; return a summary.
 
     `overrides` (`Config.replace` keys) apply to every run under the experiment's own.
@@ -48,12 +55,15 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
     replaced together at the end (`publish.Staged`). Each finished run is kept in
     `OUT/STEM.runs.jsonl` (`journal.RunJournal`) until then; run again after an interruption,
     the experiment reuses those runs and runs only the others. Ctrl-C raises
-    `ExperimentInterrupted` (a KeyboardInterrupt) and leaves OUT's outputs as they were."""
+    `ExperimentInterrupted` (a KeyboardInterrupt) and leaves OUT's outputs as they were.
+    The journal is removed once the outputs are written, unless `keep_journal` (`all` keeps
+    every experiment's until the last one is written, so that the same command stopped in a
+    later experiment reuses the runs of those it wrote before; `journal_path`)."""
     if world not in WORLDS:
         raise ValueError(f"unknown world {world!r}; choose one of {', '.join(WORLDS)}")
     if name == "efficiency":
         return _run_efficiency(runs=runs, out=Path(out), executor=executor or LocalExecutor(),
-                               progress=progress, overrides=overrides)
+                               progress=progress, overrides=overrides, keep_journal=keep_journal)
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r}; choose one of "
                          f"{', '.join([*EXPERIMENTS, 'efficiency'])} or all")
@@ -70,7 +80,7 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
                         _model_runner(specs, out, executor, model_samples, progress))
     model_s = time.perf_counter() - start
     stem = output_stem(name, world)
-    journal = RunJournal(out / f"{stem}.runs.jsonl", {
+    journal = RunJournal(journal_path(name, world, out), {
         "experiment": name, "world": world, **({"model_samples": model_samples}
                                                 if world == "model" else {})})
     results: list[RunResult | None] = [None] * len(specs)
@@ -131,7 +141,10 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
             label = {"push-length": "L (mm)", "epsilon": "ε"}.get(name, "world")
             section += "\n".join(["", *model_table(figures, label, f"{name}-model.csv"), ""])
         publishing.report_section(stem, section)
-    journal.remove()
+    if keep_journal:
+        journal.close()
+    else:
+        journal.remove()
     publishing.deliver_deferred()
     return {"experiment": name, "runs": len(done), "reused_runs": reused, "episodes": episodes,
             "wall_s": round(wall, 1), "world": world, "model_wall_s": round(model_s, 1),
@@ -184,12 +197,12 @@ def _model_overrides(overrides: dict) -> dict:
             if not k.startswith(("learner_", "task_", "session_"))}
 
 
-def _run_efficiency(*, runs, out, executor, progress, overrides) -> dict:
+def _run_efficiency(*, runs, out, executor, progress, overrides, keep_journal=False) -> dict:
     from .efficiency import run_efficiency_experiment
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     summary = run_efficiency_experiment(runs=runs, out=out, executor=executor, progress=progress,
-                                        overrides=overrides)
+                                        overrides=overrides, keep_journal=keep_journal)
     return {"experiment": "efficiency", "runs": len(summary["results"]),
             "wall_s": round(time.perf_counter() - start, 1), "executor": executor.name,
             "optimum_mean_steps": round(summary["optimum"], 3), "csv": str(out / "efficiency.csv"),

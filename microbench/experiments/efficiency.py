@@ -440,8 +440,11 @@ def run_efficiency(spec: EfficiencySpec) -> dict:
 def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool = False,
                               overrides: dict | None = None, samples: int = 8,
                               eval_every: int = 500, max_pushes: int = 50_000,
-                              learners: tuple[str, ...] | None = None) -> dict:
-    """Build (or load) the model, compute the optimum, run every learner `runs` times."""
+                              learners: tuple[str, ...] | None = None,
+                              keep_journal: bool = False) -> dict:
+    """Build (or load) the model, compute the optimum, run every learner `runs` times.
+    The journal of the finished runs is removed once the outputs are written, unless
+    `keep_journal` (as `run_experiment`'s)."""
     import csv
 
     from drivers.geometry import BenchGeometry
@@ -529,7 +532,10 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
             lines[-1] += (f"{best:.1f}" if math.isfinite(best) else "-") + f" | {first} |"
         section = "\n".join([*lines, "", "![efficiency](efficiency.png)", ""])
         publishing.report_section("efficiency", section)
-    journal.remove()
+    if keep_journal:
+        journal.close()
+    else:
+        journal.remove()
     publishing.deliver_deferred()
     return {"optimum": optimum, "results": results, "section": section}
 

@@ -1621,3 +1621,52 @@ def test_the_model_table_is_sampled_in_chunks_that_cover_every_state_once_and_la
     assert len(list((tmp_path / "a").glob("model-*.npz"))) == 1  # the cache serves that table
     assert np.array_equal(efficiency.build_model(None, samples=2, cache_dir=tmp_path / "a",
                                                  overrides=TINY, chunk_states=size), table)
+
+
+def test_all_stopped_in_a_later_experiment_reuses_the_runs_of_those_it_wrote(tmp_path,
+                                                                            monkeypatch):
+    """`all` stopped by Ctrl-C in its second experiment: the same command ran the first one's
+    runs again from scratch (its journal was removed once its CSV was written), although the
+    line said "the same command runs only the other N". Each experiment's journal is now kept
+    until the whole of `all` is written, then removed."""
+    import dataclasses
+
+    from click.testing import CliRunner
+
+    import microbench.experiments as experiments
+    from microbench.cli import main
+    from microbench.experiments import RunResult, efficiency
+    calls: list = []
+    cut = {"compare": 2}  # the first invocation: Ctrl-C when compare's second run starts
+
+    def fake_run(spec):
+        calls.append((spec.experiment, spec.seed))
+        if spec.experiment == "compare" and cut and len(
+                [c for c in calls if c[0] == "compare"]) == cut["compare"]:
+            cut.clear()
+            raise KeyboardInterrupt
+        return RunResult(spec=spec, steps_per_episode=[3 + spec.seed] * spec.episodes,
+                         reached_goal=[True] * spec.episodes, q_sha256="q", wall_s=0.0)
+
+    monkeypatch.setattr(experiments, "run_learning", fake_run)
+    for name in ("epsilon", "push-length", "value-map"):
+        monkeypatch.delitem(experiments.EXPERIMENTS, name)
+    for name in ("memory", "compare"):
+        monkeypatch.setitem(experiments.EXPERIMENTS, name, dataclasses.replace(
+            experiments.EXPERIMENTS[name], make_specs=lambda runs, episodes, name=name: [
+                RunSpec(name, "stmq", "stmq", seed, episodes) for seed in range(1, runs + 1)]))
+    monkeypatch.setattr(efficiency, "run_efficiency_experiment",
+                        lambda **kwargs: {"optimum": 1.0, "results": []})
+    out = tmp_path / "out"
+    command = ["experiment", "all", "--runs", "3", "--episodes", "2", "--workers", "1",
+               "--out", str(out), "--json"]
+    first = CliRunner().invoke(main, command)
+    assert first.exit_code == 130, (first.output, first.exception)
+    assert "1 of its 3 runs finished and are kept" in first.stderr
+    memory_csv = (out / "memory.csv").read_bytes()
+    calls.clear()
+    again = CliRunner().invoke(main, command)
+    assert again.exit_code == 0, (again.output, again.exception)
+    assert calls == [("compare", 2), ("compare", 3)]  # memory's runs and compare's first kept
+    assert (out / "memory.csv").read_bytes() == memory_csv
+    assert not list(out.glob("*.runs*.jsonl"))  # all written: no journal left
