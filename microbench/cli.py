@@ -287,6 +287,21 @@ def _kept_runs_text(stop: BaseException) -> str:
     return "run it again: its results depend only on the seeds"
 
 
+def _write_failed_text(exc: OSError, out: str, journal: Path) -> str:
+    """An experiment's write that failed (`exc`), and what the same command will reuse: the
+    runs `journal` holds are in OUT, so "choose a writable folder" would run them all again."""
+    try:
+        runs = any(line.startswith('{"key":') for line in
+                   journal.read_text(encoding="utf-8").splitlines()[1:])
+    except OSError:  # no journal: no run finished (or it cannot be read either)
+        runs = False
+    if not runs:
+        return write_error_text(exc.filename or out, exc)
+    return (f"{exc.filename or out}: {exc.strerror or exc}; the runs that finished are kept in "
+            f"{journal}: free space there (or make it writable) and run the same command, which "
+            "runs only the others (another --out runs them all again)")
+
+
 def _check_experiment_options(ctx, name: str, world: str) -> None:
     """Options the efficiency experiment does not take: a mistake for `efficiency`, a warning
     for `all` (where the other experiments take them)."""
@@ -399,8 +414,8 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
                 raise exc.error from exc.error.__cause__
             except ModelTableMissing as exc:
                 _fail(f"{exc}; {each}'s CSV, plot and report section are as they were")
-            except OSError as exc:
-                _fail(write_error_text(exc.filename or out, exc))
+            except OSError as exc:  # a full disk or a folder made read-only meanwhile
+                _fail(_write_failed_text(exc, out, journal_path(each, world, out)))
             summaries.append(summary)
             if not as_json:
                 where = f" ({summary['world']})" if "world" in summary else ""

@@ -1670,3 +1670,42 @@ def test_all_stopped_in_a_later_experiment_reuses_the_runs_of_those_it_wrote(tmp
     assert calls == [("compare", 2), ("compare", 3)]  # memory's runs and compare's first kept
     assert (out / "memory.csv").read_bytes() == memory_csv
     assert not list(out.glob("*.runs*.jsonl"))  # all written: no journal left
+
+
+def test_a_full_disk_as_the_outputs_are_written_says_the_finished_runs_are_kept(tmp_path,
+                                                                               monkeypatch):
+    """ENOSPC while the CSV is written, after every run finished: the line was "OUT: No space
+    left on device; choose a writable folder", which says nothing of the runs kept in OUT's
+    journal, and another folder would run them all again. It names the journal and says to
+    free space and run the same command."""
+    import dataclasses
+    import errno
+
+    from click.testing import CliRunner
+
+    import microbench.experiments as experiments
+    from microbench.cli import main
+    from microbench.experiments import RunResult
+
+    def fake_run(spec):
+        return RunResult(spec=spec, steps_per_episode=[3] * spec.episodes,
+                         reached_goal=[True] * spec.episodes, q_sha256="q", wall_s=0.0)
+
+    def disk_full(results, path):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(experiments, "run_learning", fake_run)
+    monkeypatch.setattr(experiments, "write_csv", disk_full)
+    monkeypatch.setitem(experiments.EXPERIMENTS, "memory", dataclasses.replace(
+        experiments.EXPERIMENTS["memory"], make_specs=lambda runs, episodes: [
+            RunSpec("memory", "4", "stmq", seed, episodes) for seed in range(1, runs + 1)]))
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, ["experiment", "memory", "--runs", "2", "--episodes", "2",
+                                       "--workers", "1", "--out", str(out), "--json"])
+    assert result.exit_code == 2, (result.output, result.exception)
+    journal = out / "memory.runs.jsonl"
+    assert len(journal.read_text().splitlines()) == 1 + 2
+    line = result.stderr.strip().splitlines()[-1]
+    assert line.startswith(f"error: {out}: No space left on device; ")
+    assert f"the runs that finished are kept in {journal}: free space there" in line
+    assert "run the same command" in line and "choose a writable folder" not in line
