@@ -105,8 +105,11 @@ class LocalExecutor(Executor):
                 yield i, result
             return
         # Workers ignore SIGINT: a terminal's Ctrl-C reaches the whole process group, and only
-        # this process should act on it (by ending the workers below, at once).
-        pool = ProcessPoolExecutor(max_workers=self.workers, initializer=_leave_stops_to_the_parent,
+        # this process should act on it (by ending the workers below, at once). No more
+        # workers than runs: a forked pool starts all of its processes at once, idle or not.
+        specs = list(specs)
+        pool = ProcessPoolExecutor(max_workers=max(1, min(self.workers, len(specs))),
+                                   initializer=_leave_stops_to_the_parent,
                                    initargs=(_handles_hangup(),))
         finished = False
         try:

@@ -1709,3 +1709,25 @@ def test_a_full_disk_as_the_outputs_are_written_says_the_finished_runs_are_kept(
     assert line.startswith(f"error: {out}: No space left on device; ")
     assert f"the runs that finished are kept in {journal}: free space there" in line
     assert "run the same command" in line and "choose a writable folder" not in line
+
+
+def _pid(spec):
+    import os
+    return os.getpid()
+
+
+def test_local_workers_are_no_more_than_the_runs(monkeypatch):
+    """`--workers 1000` for 4 runs forked 1000 processes (a forked pool starts them all at
+    once), each a copy of this one, on a machine of a few cores."""
+    from microbench.experiments import executor
+    sizes = []
+    real = executor.ProcessPoolExecutor
+
+    def recorded(max_workers, **kwargs):
+        sizes.append(max_workers)
+        return real(max_workers=max_workers, **kwargs)
+
+    monkeypatch.setattr(executor, "ProcessPoolExecutor", recorded)
+    with LocalExecutor(workers=50) as local:
+        pids = dict(local.imap(_pid, [1, 2, 3]))
+    assert sorted(pids) == [0, 1, 2] and sizes == [3]
