@@ -290,12 +290,8 @@ def _kept_runs_text(stop: BaseException) -> str:
 def _write_failed_text(exc: OSError, out: str, journal: Path) -> str:
     """An experiment's write that failed (`exc`), and what the same command will reuse: the
     runs `journal` holds are in OUT, so "choose a writable folder" would run them all again."""
-    try:
-        runs = any(line.startswith('{"key":') for line in
-                   journal.read_text(encoding="utf-8").splitlines()[1:])
-    except OSError:  # no journal: no run finished (or it cannot be read either)
-        runs = False
-    if not runs:
+    from .experiments.journal import holds_runs
+    if not holds_runs(journal):
         return write_error_text(exc.filename or out, exc)
     return (f"{exc.filename or out}: {exc.strerror or exc}; the runs that finished are kept in "
             f"{journal}: free space there (or make it writable) and run the same command, which "

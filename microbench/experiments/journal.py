@@ -39,16 +39,19 @@ _RUN_SOURCES = ("drivers", "learners", "microbench", "replay/records.py")
 
 
 def source_digest(sources, root: Path | None = None) -> "hashlib._Hash":
-    """sha256 over the numpy, pymunk and OpenCV versions (physics, random draws, rendering)
-    and every `.py` file of `sources` (folders or files under `root`, by default the
-    repository's), each preceded by its path; a missing source is a FileNotFoundError, not
-    an empty part of the digest. The caller may update it with more before `hexdigest()`."""
+    """sha256 over the numpy, pymunk, OpenCV and SciPy versions (physics, random draws,
+    rendering, the efficiency experiment's exact policy evaluation) and every `.py` file of
+    `sources` (folders or files under `root`, by default the repository's), each preceded by
+    its path; a missing source is a FileNotFoundError, not an empty part of the digest. The
+    caller may update it with more before `hexdigest()`."""
+    from importlib.metadata import version
+
     import cv2
     import numpy as np
     import pymunk
     root = Path(__file__).resolve().parents[2] if root is None else root
     digest = hashlib.sha256(f"pymunk {pymunk.version} numpy {np.__version__} "
-                            f"opencv {cv2.__version__}\n".encode())
+                            f"opencv {cv2.__version__} scipy {version('scipy')}\n".encode())
     for name in sources:
         path = root / name
         if not path.exists():
@@ -98,6 +101,17 @@ def runs_stopped(stop: BaseException, experiment: str, journal: Path, finished: 
 def journal_key(fields: dict[str, Any]) -> str:
     """The canonical text of a run's key (sorted JSON), the same in every process."""
     return json.dumps(fields, sort_keys=True, separators=(",", ":"))
+
+
+def holds_runs(path: str | Path) -> bool:
+    """Whether the journal at `path` holds a finished run (of any provenance); False when it
+    does not exist or cannot be read."""
+    try:
+        with Path(path).open(encoding="utf-8") as f:
+            next(f, None)  # the header
+            return any(line.strip() for line in f)
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
 class RunJournal:
