@@ -53,8 +53,10 @@ def learner_params(config: Config, task: PushTask) -> dict:
     and epsilon = 0, and Dyna-Q its 20 planning updates.
 
     `stmq-goal` gets its initial values from each state's distance to the goal pixel, in units
-    of half the long push's length in pixels (the typical progress a push makes); `stmq-local`
-    gets the goal state and every state's pixel (it lends displacements between nearby pixels)."""
+    of half the long push's length in pixels (the typical progress a push makes), at the task
+    geometry's scale (a real bench's calibrated px/mm, by which the distances are measured,
+    not the design's); `stmq-local` gets the goal state and every state's pixel (it lends
+    displacements between nearby pixels)."""
     cls = LEARNERS[config.learner.name] if config.learner.name in LEARNERS else None
     if cls is None:
         return {}
@@ -68,7 +70,7 @@ def learner_params(config: Config, task: PushTask) -> dict:
             continue
         params[key] = value
     if config.learner.name == "stmq-goal":
-        step_px = 0.5 * config.push.long_push_mm * config.geometry.px_per_mm
+        step_px = 0.5 * config.push.long_push_mm * task.geometry.px_per_mm
         params["q0"] = distance_initial_values(task.distances_to_goal_px(), task.n_actions,
                                                config.learner.gamma, step_px)
     if config.learner.name == "stmq-local":

@@ -204,3 +204,21 @@ def test_distances_to_the_goal_are_correctly_rounded():
     gx, gy = task.goal_px
     expected = [math.sqrt(float((x - gx) ** 2 + (y - gy) ** 2)) for x, y in task.state_pixels]
     assert task.distances_to_goal_px().tolist() == expected
+
+
+def test_goal_directed_initial_values_use_the_task_geometrys_scale():
+    """stmq-goal's Q0 measures each state's distance to the goal in the task's pixels, so its
+    unit, half the long push, is in those pixels too: on a real bench the calibration's
+    px/mm, not the design's (`geometry.px_per_mm`), which the calibration replaces."""
+    import dataclasses
+
+    from learners import distance_initial_values
+    from microbench.learn import learner_params
+    config = Config().replace(learner_name="stmq-goal")
+    calibrated = dataclasses.replace(BenchGeometry.from_design(config.geometry),
+                                     px_per_mm=0.8 * config.geometry.px_per_mm)
+    task = PushTask(calibrated, config.task)
+    step_px = 0.5 * config.push.long_push_mm * calibrated.px_per_mm
+    expected = distance_initial_values(task.distances_to_goal_px(), task.n_actions,
+                                       config.learner.gamma, step_px)
+    assert learner_params(config, task)["q0"].tobytes() == expected.tobytes()
