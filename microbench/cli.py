@@ -28,6 +28,7 @@ from .outputs import check_image_file, check_output_dir, check_output_file, writ
 from .replay_cmd import replay
 from .sinks import terminal_bar
 from .view_cmd import view
+from .wording import counted
 
 
 class _Group(click.Group):
@@ -85,8 +86,10 @@ def sim(config_path, pushes, seed, snapshot, as_json):
     if as_json:
         click.echo(json.dumps(out))
     else:
-        click.echo(f"{out['pushes']} pushes on the simulated bench ({out['n_states']} states): "
-                   f"{out['misses']} misses, {out['states_visited']} states visited, "
+        click.echo(f"{counted(out['pushes'], 'push', 'pushes')} on the simulated bench "
+                   f"({out['n_states']} states): "
+                   f"{counted(out['misses'], 'miss', 'misses')}, "
+                   f"{counted(out['states_visited'], 'state')} visited, "
                    f"{out['steps_per_s']:.0f} pushes/s")
         click.echo(f"trajectory sha256 {out['trajectory_sha256']}")
         if snapshot:
@@ -159,7 +162,6 @@ def _recovery_text(report) -> str:
     """'kept 81 steps (84 frames, 2 episodes), dropped 0; cut at offset 149538: <why>'."""
     from replay import schema as S
 
-    from .wording import counted
     kept = report.kept
     text = (f"{report.dst}: kept {counted(report.steps_kept, 'step')} "
             f"({counted(kept.get(S.TOPIC_FRAME, 0), 'frame')}, "
@@ -281,7 +283,8 @@ def _kept_runs_text(stop: BaseException) -> str:
     from .experiments import ExperimentInterrupted
     from .experiments.executor import RunsStopped
     if isinstance(stop, (ExperimentInterrupted, RunsStopped)) and stop.journal is not None:
-        return (f"{stop.finished} of its {stop.total} runs finished and are kept in "
+        kept = "is kept" if stop.finished == 1 else "are kept"
+        return (f"{stop.finished} of its {stop.total} runs finished and {kept} in "
                 f"{stop.journal}; the same command runs only the other "
                 f"{stop.total - stop.finished}")
     return "run it again: its results depend only on the seeds"

@@ -160,6 +160,6 @@ def _geometry_diff(recorded, configured) -> str:
 
 
 register_backend("replay", build_replay_bench,
-                 "recorded sessions: replay:PATH[,PATH...][?mode=strict][&fallback=sim] "
+                 "recorded sessions: replay:PATH[,PATH...][?mode=strict] or ...?fallback=sim "
                  "(counterfactual by default: pushes sample recorded outcomes)",
                  check_argument=parse_argument)

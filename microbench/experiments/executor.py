@@ -276,7 +276,8 @@ def _worker_code_digest() -> str:
 def _other_code_text(workers, theirs: str, ours: str) -> str:
     return (f"the Dask worker {', '.join(map(str, workers))} runs other code than this "
             f"client (code digest {theirs[:12]} there, {ours[:12]} here: another checkout of "
-            "drivers/, learners/ or microbench/, or other numpy, pymunk or OpenCV versions); "
+            "drivers/, learners/, microbench/ or replay/records.py, or other numpy, pymunk, "
+            "OpenCV or SciPy versions); "
             "give every worker this checkout and these packages")
 
 

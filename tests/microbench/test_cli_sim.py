@@ -32,6 +32,24 @@ def test_sim_json_and_snapshot(tmp_path):
     assert (picture[:, :, 0].astype(int) - picture[:, :, 2].astype(int)).__abs__().max() > 100
 
 
+def test_sim_text_counts_in_english():
+    """The summary line counts as the JSON does, in the singular for one (seed 0's first five
+    pushes miss once)."""
+    from click.testing import CliRunner
+
+    from microbench.cli import main
+    for pushes in ("1", "5"):
+        text = CliRunner().invoke(main, ["sim", "--pushes", pushes, "--seed", "0"])
+        data = json.loads(CliRunner().invoke(main, ["sim", "--pushes", pushes, "--seed", "0",
+                                                    "--json"]).stdout.splitlines()[-1])
+        line = text.stdout.splitlines()[0]
+        misses = "1 miss" if data["misses"] == 1 else f"{data['misses']} misses"
+        assert line.startswith(f"{pushes} push{'es' if pushes != '1' else ''} on the simulated "
+                               f"bench ({data['n_states']} states): {misses}, "
+                               f"{data['states_visited']} states visited, "), line
+        assert data["misses"] == (1 if pushes == "5" else 0)
+
+
 def test_same_seed_same_trajectory_other_seed_different():
     hashes = []
     for seed in (5, 5, 6):

@@ -976,7 +976,7 @@ def test_a_worker_killed_mid_run_is_an_error_line_that_says_what_is_kept(tmp_pat
     assert "error: WorkerLost: a local worker process died" in result.stderr
     assert "compare's CSV, plot and report section are as they were" in result.stderr
     assert not (out / "compare.csv").exists()
-    kept = re.search(r"(\d+) of its (\d+) runs finished and are kept in (\S+); the same "
+    kept = re.search(r"(\d+) of its (\d+) runs finished and (?:is|are) kept in (\S+); the same "
                      r"command runs only the other (\d+)", result.stderr)
     if kept is None:  # the kill came before any other run finished
         assert "run it again: its results depend only on the seeds" in result.stderr
@@ -1662,7 +1662,7 @@ def test_all_stopped_in_a_later_experiment_reuses_the_runs_of_those_it_wrote(tmp
                "--out", str(out), "--json"]
     first = CliRunner().invoke(main, command)
     assert first.exit_code == 130, (first.output, first.exception)
-    assert "1 of its 3 runs finished and are kept" in first.stderr
+    assert "1 of its 3 runs finished and is kept" in first.stderr
     memory_csv = (out / "memory.csv").read_bytes()
     calls.clear()
     again = CliRunner().invoke(main, command)
