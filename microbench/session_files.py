@@ -160,8 +160,9 @@ def check_resumed_recording(state: dict, checkpoint: str, session_id: str,
             f"{checkpoint}: the session's recording is expected at {first} and is not there; "
             "put it back (a session folder moves as a whole: keep the recording and its "
             "checkpoint side by side)")
+    _check_recording_session(first, session_id, checkpoint)
     segment = RecorderPosition.from_dict(state["position"]).segment + 1
-    _check_segments_before(first, segment - 1, checkpoint)
+    _check_segments_before(first, segment - 1, checkpoint, session_id)
     following = segment_path(first, segment)
     # Any segment from `segment` on belongs to a run this checkpoint has not seen (resumed
     # from it before, or from a later checkpoint written elsewhere): the reader would chain
@@ -179,7 +180,36 @@ def check_resumed_recording(state: dict, checkpoint: str, session_id: str,
     return first, stale
 
 
-def _check_segments_before(first: Path, current: int, checkpoint: str) -> None:
+def _check_recording_session(path: Path, session_id: str, checkpoint: str) -> None:
+    """`path`, a file the resumed session continues, is a recording of that session: a new
+    segment of one session written beside another session's file (a new session recorded
+    over `run.mcap` with --force and another --checkpoint, a checkpoint copied from another
+    folder) would leave both unreadable as a session. `CheckpointError` naming both otherwise,
+    or when its head (written before any checkpoint named it) no longer reads: not a
+    recording, or replaced by another file."""
+    from replay import RecordingError
+    from replay.reader import _read_head
+    try:
+        recorded = _read_head(path).session["session_id"]
+    except RecordingError as exc:
+        raise CheckpointError(
+            f"{checkpoint}: the session's recording {path} does not read as one ({exc}); "
+            "a resumed run's segment chained onto it would not read either: put back the "
+            "recording this checkpoint was made with, or start a new session") from None
+    _refuse_other_session(path, recorded, session_id, checkpoint)
+
+
+def _refuse_other_session(path: Path, recorded: str, session_id: str, checkpoint: str) -> None:
+    if recorded != session_id:
+        raise CheckpointError(
+            f"{checkpoint}: the session's recording {path} is of another session "
+            f"({_short(recorded)}; this checkpoint's is {_short(session_id)}): a resumed run "
+            "would write its segment beside it, and neither session would read; put back "
+            "the recording this checkpoint was made with, or start a new session")
+
+
+def _check_segments_before(first: Path, current: int, checkpoint: str,
+                           session_id: str | None = None) -> None:
     """The segment the checkpoint was written in (`current`) and every one it continues, back
     to `first`, are there: a new segment chained onto a missing one makes the session's
     recording unreadable from there on (`RecordingError`: "continues segment k, which is
@@ -195,9 +225,12 @@ def _check_segments_before(first: Path, current: int, checkpoint: str) -> None:
                 f"{current}), which is not there; put it back beside {first} (a session "
                 "folder moves as a whole: keep every segment file with the checkpoint)")
         try:
-            resumes = _read_head(path).resumes_segment
+            head = _read_head(path)
         except RecordingError:
             return  # unreadable: reported by the replay that reads it, not a reason to stop
+        if session_id is not None:
+            _refuse_other_session(path, head.session["session_id"], session_id, checkpoint)
+        resumes = head.resumes_segment
         current = current - 1 if resumes is None else min(int(resumes), current - 1)
 
 

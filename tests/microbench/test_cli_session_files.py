@@ -615,3 +615,44 @@ def test_a_checkpoint_without_session_data_is_a_clear_error(tmp_path):
     assert result.exit_code == 2, result.output
     assert "bad.ckpt.npz: damaged session data" in result.stderr
     assert "config_toml" in result.stderr and "Traceback" not in result.output
+
+
+def test_resume_refuses_a_recording_of_another_session_in_its_place(tmp_path):
+    """A new session recorded over run.mcap (--force, another --checkpoint) leaves the old
+    run.ckpt.npz naming run.mcap: resuming it would write the old session's run.seg1.mcap
+    beside the new session's file, and `info` / `replay` of run.mcap would then refuse both
+    sessions. The resume is refused, naming the file, and nothing is written."""
+    learn_tiny(tmp_path, episodes=1)
+    learn_tiny(tmp_path, "--checkpoint", tmp_path / "new.ckpt.npz", "--force", episodes=1,
+               seed=7)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    refused = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 2)
+    assert refused.exit_code == 2, refused.output
+    assert "Traceback" not in refused.output
+    assert str(tmp_path / "run.mcap") in refused.stderr and "another session" in refused.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert mb("info", tmp_path / "run.mcap").exit_code == 0
+
+
+def test_resume_refuses_a_first_file_that_is_not_a_recording(tmp_path):
+    learn_tiny(tmp_path, episodes=1)
+    (tmp_path / "run.mcap").write_bytes(b"not a recording at all\n")
+    refused = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 2)
+    assert refused.exit_code == 2, refused.output
+    assert "Traceback" not in refused.output and str(tmp_path / "run.mcap") in refused.stderr
+    assert not (tmp_path / "run.seg1.mcap").exists()
+
+
+def test_resume_refuses_a_segment_of_another_session_it_continues(tmp_path):
+    learn_tiny(tmp_path, episodes=1)
+    ckpt = tmp_path / "run.ckpt.npz"
+    assert mb("learn", "--resume", ckpt, "--episodes", 2).exit_code == 0
+    other = tmp_path / "other"
+    other.mkdir()
+    learn_tiny(other, episodes=1, seed=7)
+    assert mb("learn", "--resume", other / "run.ckpt.npz", "--episodes", 2).exit_code == 0
+    (other / "run.seg1.mcap").replace(tmp_path / "run.seg1.mcap")  # copied over by mistake
+    refused = mb("learn", "--resume", ckpt, "--episodes", 3)
+    assert refused.exit_code == 2, refused.output
+    assert str(tmp_path / "run.seg1.mcap") in refused.stderr and "another session" in refused.stderr
+    assert not (tmp_path / "run.seg2.mcap").exists()
