@@ -18,8 +18,12 @@ Contract
   keeps what ended it, as the checkpoint at its end counted.
   Dropped: incomplete step records, step pushes of no complete step, and pushes and frames
   logged after the last complete step and the last episode end (the step in flight).
-  Episode and snapshot records are kept. The same rule applies to a file that was closed
-  properly (e.g. on Ctrl-C in the middle of a step).
+  Episode and snapshot records are kept, and so are messages on topics this version does not
+  read (another tool's; copied as they are, counted in `kept` under their topic). No CRC
+  covers a channel record: a file where one of our topics has no channel and messages come
+  on a topic we do not read (a flipped bit in a topic name) raises RecordingError and nothing
+  is written, rather than dropping those messages. The same rule applies to a file that was closed properly (e.g. on Ctrl-C in the
+  middle of a step).
 - Log times, publish times and sequences are copied unchanged. `dst` is written to a
   temporary file beside it, synced, and renamed (the folder synced after), so it never holds
   half a file and survives a power cut once `recover` returns; `dst` may not be `src`.
@@ -106,15 +110,20 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
     ended = ("complete", None, "")
     stop = None  # the ordinal of the message that does not decode
     last_episode_end = -1  # the ordinal of the last episode end or snapshot
+    ours: set[str] = set()  # our topics that have a channel
+    others: dict[str, int] = {}  # messages on topics we do not read
     try:
         for item in _messages(src):
             if item[0] == "end":
                 ended = item[1:]
                 break
+            if item[0] == "other" and item[1][0] == "channel" and item[1][2].topic in S.TOPICS:
+                ours.add(item[1][2].topic)
             if item[0] != "message":
                 continue
             _, ordinal, topic, cls, event = item
             if cls is None:
+                others[topic] = others.get(topic, 0) + 1
                 continue
             try:
                 rec = decode_message(src, event[1], topic, cls, event[6], event[5],
@@ -138,6 +147,17 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
         raise RecordingError(f"cannot read the file ({exc})", path=src) from None
     if ended[0] == "foreign":
         raise RecordingError(f"{ended[2]}; not a microbench recording", path=src, offset=ended[1])
+    missing = [t for t in S.TOPICS if t not in ours]
+    if missing and others:
+        # Our recorder declares every topic before its first message, and no CRC covers a
+        # channel record: one of ours missing while messages come on a name we do not know is
+        # a damaged topic name, and its messages (the steps, say) are there under it.
+        listed = ", ".join(f"{t} ({n} messages)" for t, n in sorted(others.items()))
+        raise RecordingError(
+            f"no channel for {', '.join(missing)}, and messages on topics microbench does not "
+            f"read: {listed}; a damaged channel record (no CRC covers one) hides the session's "
+            "messages under another name, and recovering would drop them: nothing was written; "
+            "keep this file as it is (its messages are whole)", path=src)
     complete = {
         ordinal for ordinal, key, nxt in steps if key in push_keys and nxt in frame_seqs
     }
@@ -193,7 +213,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
                 if ordinal > settled and topic in (S.TOPIC_FRAME, S.TOPIC_PUSH, S.TOPIC_STEP):
                     keep = False  # the step in flight
                 elif cls is None:
-                    keep = False
+                    keep = True  # a topic we do not read (a damaged channel record's, too): as it is
                 elif topic == S.TOPIC_STEP:
                     keep = ordinal in complete
                 elif topic == S.TOPIC_PUSH:
@@ -202,8 +222,8 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
                     keep = ordinal < settled or event[5] in referenced_frames
                 else:
                     keep = True
-                if cls is not None:
-                    (kept if keep else dropped)[topic] += 1
+                counts = kept if keep else dropped
+                counts[topic] = counts.get(topic, 0) + 1
                 if keep:
                     _, _, channel_id, log_time, publish_time, sequence, data = event
                     writer.add_message(channel_ids[channel_id], log_time, data, publish_time, sequence)

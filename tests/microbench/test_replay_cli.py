@@ -388,3 +388,19 @@ def test_view_shows_its_progress_on_a_terminal(monkeypatch, tmp_path):
     monkeypatch.undo()
     assert "to Rerun" in terminal.text.getvalue()
     assert f"0/{summary.steps} " in terminal.text.getvalue()  # the total known from the start
+
+
+
+def test_recover_of_a_damaged_channel_name_is_a_clear_error_that_writes_nothing(tmp_path):
+    from microbench.cli import main
+    src = Path(__file__).resolve().parents[2] / "recordings" / "sim-qlearning-capped.mcap"
+    data = bytearray(src.read_bytes())
+    at = data.index(b"/session/step")
+    data[at + 12] ^= 0x01
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    result = CliRunner().invoke(main, ["recover", str(bad), "-o", str(tmp_path / "fixed.mcap")])
+    assert result.exit_code == 2, result.output
+    assert result.output.startswith(f"error: {bad}: no channel for /session/step")
+    assert "/session/steq (94 messages)" in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "fixed.mcap").exists()

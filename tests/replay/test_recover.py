@@ -256,3 +256,55 @@ def test_a_recovered_file_and_its_rename_are_on_the_disk_when_recover_returns(tm
     cut.write_bytes(session.path.read_bytes()[: session.step_end_offsets[2] + 3])
     recover(cut, tmp_path / "fixed.mcap")
     assert synced == [False, True]  # the file, then the folder that holds its new name
+
+
+
+def test_recover_refuses_a_file_whose_step_channel_lost_its_name(tmp_path, session):
+    """A channel record has no CRC: a flipped bit in the step channel's topic hid every step
+    record under another name, and recover wrote a file without steps or pushes, reporting
+    'dropped 0'. It refuses, naming both topics, and writes nothing."""
+    data = bytearray(session.path.read_bytes())
+    name = S.TOPIC_STEP.encode()
+    at = data.index(name)
+    data[at + len(name) - 1] ^= 0x01
+    damaged = bytes(data[at:at + len(name)]).decode()
+    src = tmp_path / "bad.mcap"
+    src.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=rf"bad.mcap: no channel for {S.TOPIC_STEP}.*"
+                       rf"{damaged} \({len(session.steps)} messages\).*nothing was written"):
+        recover(src, tmp_path / "fixed.mcap")
+    assert not (tmp_path / "fixed.mcap").exists()
+
+
+def test_recover_keeps_the_messages_of_another_tools_topic(tmp_path, session):
+    """Every message but those of incomplete steps is kept, a topic we do not read too."""
+    from mcap.writer import Writer
+
+    from replay import _scan
+    src = tmp_path / "extra.mcap"
+    with open(src, "wb") as f:
+        w = Writer(f)
+        ids, schemas, extra = {}, {}, None
+        for event in _scan.scan(session.path):
+            kind = event[0]
+            if kind == "header":
+                w.start(profile=event[2].profile, library=event[2].library)
+            elif kind == "metadata":
+                w.add_metadata(event[2], event[3])
+            elif kind == "schema":
+                schemas[event[2].id] = w.register_schema(event[2].name, event[2].encoding,
+                                                         event[2].data)
+            elif kind == "channel":
+                ch = event[2]
+                ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
+                                                schemas[ch.schema_id])
+            elif kind == "message":
+                if extra is None:
+                    extra = w.register_channel("/operator/notes", "json", 0)
+                    w.add_message(extra, event[3], b'{"note": "lamp changed"}', event[4])
+                w.add_message(ids[event[2]], event[3], event[6], event[4], event[5])
+        w.finish()
+    report = recover(src, tmp_path / "fixed.mcap")
+    assert report.kept.get("/operator/notes") == 1
+    assert report.steps_kept == len(session.steps)
+    assert summary_counts(tmp_path / "fixed.mcap").get("/operator/notes") == 1
