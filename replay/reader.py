@@ -549,6 +549,17 @@ class Recording:
                     )
                 topic, msg_class = entry
                 if msg_class is None:
+                    missing = [t for t in S.TOPICS
+                               if t not in {c[0] for c in channels.values()}]
+                    if missing:
+                        # Our recorder declares every topic before its first message, and no
+                        # CRC covers a channel record: this is one of ours, its name damaged.
+                        raise RecordingError(
+                            f"no channel for {', '.join(missing)}, and messages on {topic!r}, "
+                            "a topic microbench does not read: a damaged channel record (no "
+                            "CRC covers one) hides the session's messages under another name; "
+                            "the file cannot be read as a session (its messages are whole: "
+                            "keep it as it is)", path=path, offset=offset)
                     continue  # a topic we do not know: skip (forward compatibility)
                 if cut is not None and counts[topic] >= cut.get(topic, 0):
                     continue  # written after the checkpoint a later segment resumed from

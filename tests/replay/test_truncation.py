@@ -160,3 +160,23 @@ def test_a_crash_loses_at_most_the_step_in_flight(tmp_path):
     report = recover(path, tmp_path / "fixed.mcap")
     assert report.steps_kept == 25 and report.ended == "truncated"
     assert len(list(open_recording(tmp_path / "fixed.mcap", allow_truncated=False).steps())) == 25
+
+
+def test_a_damaged_channel_name_is_an_error_not_a_session_without_steps(tmp_path):
+    """No CRC covers a channel record: one flipped bit in the step channel's topic made the
+    reader skip every step as another tool's topic, and `info` reported 0 steps without a
+    word. It is a RecordingError naming the file and both topics."""
+    from replay import RecordingError, describe, open_recording
+    from replay import schema as S
+    from replay_helpers import write_session
+    s = write_session(tmp_path / "run.mcap")
+    data = bytearray(s.path.read_bytes())
+    at = data.index(S.TOPIC_STEP.encode())
+    data[at + len(S.TOPIC_STEP) - 1] ^= 0x01
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=rf"bad.mcap, offset \d+: no channel for "
+                                             rf"{S.TOPIC_STEP}, and messages on"):
+        describe(bad)
+    with pytest.raises(RecordingError, match="damaged channel record"):
+        list(open_recording(bad))
