@@ -55,10 +55,18 @@ class RecorderSink:
         self.path = segment_path(self.first_path, segment) if segment else self.first_path
         self._folder_synced = False  # the new file's entry, synced before the first checkpoint
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.recorder = SessionRecorder(
-            self.path, session_id=session_id, segment=segment, config_toml=config_toml,
-            geometry=geometry, seed=seed, learner=learner, resume_from=resume_from,
-            frame_format=frame_format, overwrite=overwrite, session_rules=session_rules)
+        try:
+            self.recorder = SessionRecorder(
+                self.path, session_id=session_id, segment=segment, config_toml=config_toml,
+                geometry=geometry, seed=seed, learner=learner, resume_from=resume_from,
+                frame_format=frame_format, overwrite=overwrite, session_rules=session_rules)
+        except FileExistsError:
+            # checked absent before the bench opened: another `learn` made it since
+            raise FileExistsError(
+                f"{self.path} was created while this session was starting (another `microbench "
+                "learn` of the same files, or a --resume of the same checkpoint, running at "
+                "the same time?); nothing was written: let that run finish, then resume from "
+                "the latest checkpoint") from None
         self._push: PushDone | None = None  # held: the push of the step in progress
         self._frame: FrameObserved | None = None  # held: the frame after it
 

@@ -656,3 +656,23 @@ def test_resume_refuses_a_segment_of_another_session_it_continues(tmp_path):
     assert refused.exit_code == 2, refused.output
     assert str(tmp_path / "run.seg1.mcap") in refused.stderr and "another session" in refused.stderr
     assert not (tmp_path / "run.seg2.mcap").exists()
+
+
+def test_a_segment_made_by_a_concurrent_resume_is_named_with_what_to_do(tmp_path, monkeypatch):
+    """Two `--resume` of one checkpoint started together both find run.seg1.mcap absent; the
+    one that opens it second said only `[Errno 17] File exists: 'run.seg1.mcap'`."""
+    import microbench.learn as learn_module
+    learn_tiny(tmp_path, episodes=1)
+    real = learn_module.RecorderSink
+
+    def racing(first, **kwargs):  # the other run creates the segment just before this one
+        (tmp_path / "run.seg1.mcap").write_bytes(b"")
+        return real(first, **kwargs)
+    monkeypatch.setattr(learn_module, "RecorderSink", racing)
+    result = mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 2)
+    assert result.exit_code == 2, result.output
+    assert "Errno" not in result.stderr and "Traceback" not in result.output
+    assert str(tmp_path / "run.seg1.mcap") in result.stderr
+    assert "at the same time" in result.stderr and "resume from the latest checkpoint" \
+        in result.stderr
+    assert (tmp_path / "run.seg1.mcap").read_bytes() == b""  # the other run's file is left alone
