@@ -175,9 +175,30 @@ def _failed_write_text(exc: OSError, record: str | None, checkpoint: str | None)
         or "a session file"
     resume = (f"; then resume with 'microbench learn --resume {checkpoint}'"
               if checkpoint and Path(checkpoint).exists() else "")
+    if resume and _session_complete(checkpoint):
+        # the write that failed was the recording's closing (its index): nothing is left to
+        # learn, and a resume would only say so
+        how = (f"'microbench recover {record} -o FIXED.mcap'" if record else
+               "'microbench recover SEGMENT -o FIXED.mcap' on its last recording segment")
+        resume = (f"; the session is complete (its final checkpoint {checkpoint} is whole), "
+                  f"only the recording's index was not written: then run {how} to keep "
+                  "every step")
     if exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
         return f"{where}: {exc.strerror}; free disk space or raise the file size limit{resume}"
     return write_error_text(where, exc) + resume
+
+
+def _session_complete(checkpoint: str) -> bool:
+    """Whether the checkpoint file is of a session with no episode left."""
+    from .checkpoint import Checkpoint
+    from .learn import SessionComplete, _resumed_config
+    try:
+        _resumed_config(Checkpoint.load(checkpoint), checkpoint, None)
+    except SessionComplete:
+        return True
+    except Exception:  # noqa: BLE001 - unreadable: the plain advice stands
+        return False
+    return False
 
 
 def _print_learn_summary(out: dict, outcome) -> None:

@@ -676,3 +676,25 @@ def test_a_segment_made_by_a_concurrent_resume_is_named_with_what_to_do(tmp_path
     assert "at the same time" in result.stderr and "resume from the latest checkpoint" \
         in result.stderr
     assert (tmp_path / "run.seg1.mcap").read_bytes() == b""  # the other run's file is left alone
+
+
+def test_a_disk_full_while_closing_a_complete_session_says_to_recover_not_resume(tmp_path,
+                                                                                 monkeypatch):
+    """Every step and the final checkpoint written, the recording's summary then fails (a
+    full disk): the line said to resume, which only answers 'session already complete'."""
+    import errno
+
+    from replay.writer import SessionRecorder
+
+    def full(self):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(SessionRecorder, "_finish", full)
+    result = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "r.mcap")
+    monkeypatch.undo()
+    assert result.exit_code == 2, result.output
+    line = result.stderr.strip().splitlines()[-1]
+    assert "No space left on device" in line and "session is complete" in line
+    assert f"microbench recover {tmp_path / 'r.mcap'} -o FIXED.mcap" in line
+    assert "--resume" not in line
+    again = mb("recover", tmp_path / "r.mcap", "-o", tmp_path / "fixed.mcap")
+    assert again.exit_code == 0 and "kept 40 steps" in again.output, again.output
