@@ -196,7 +196,7 @@ def _session_complete(checkpoint: str) -> bool:
         _resumed_config(Checkpoint.load(checkpoint), checkpoint, None)
     except SessionComplete:
         return True
-    except Exception:  # noqa: BLE001 - unreadable: the plain advice stands
+    except (OSError, ValueError):  # unreadable or damaged: the plain advice stands
         return False
     return False
 

@@ -22,8 +22,8 @@ Contract
   read (another tool's; copied as they are, counted in `kept` under their topic). No CRC
   covers a channel record: a file where one of our topics has no channel and messages come
   on a topic we do not read (a flipped bit in a topic name) raises RecordingError and nothing
-  is written, rather than dropping those messages. The same rule applies to a file that was closed properly (e.g. on Ctrl-C in the
-  middle of a step).
+  is written, rather than dropping those messages. The same rules apply to a file that was
+  closed properly (e.g. on Ctrl-C in the middle of a step).
 - Log times, publish times and sequences are copied unchanged. `dst` is written to a
   temporary file beside it, synced, and renamed (the folder synced after), so it never holds
   half a file and survives a power cut once `recover` returns; `dst` may not be `src`.
@@ -213,7 +213,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
                 if ordinal > settled and topic in (S.TOPIC_FRAME, S.TOPIC_PUSH, S.TOPIC_STEP):
                     keep = False  # the step in flight
                 elif cls is None:
-                    keep = True  # a topic we do not read (a damaged channel record's, too): as it is
+                    keep = True  # a topic we do not read: copied as it is
                 elif topic == S.TOPIC_STEP:
                     keep = ordinal in complete
                 elif topic == S.TOPIC_PUSH:
