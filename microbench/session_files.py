@@ -169,7 +169,15 @@ def check_resumed_recording(state: dict, checkpoint: str, session_id: str,
     # it onto the new run's segment.
     stale = [p for p in find_segments(first)[1:] if _segment_index(p) >= segment]
     if stale and not force:
+        from replay.reader import holds_steps
         names = ", ".join(str(p) for p in stale)
+        if not any(holds_steps(p) for p in stale):
+            raise SessionFileError(
+                f"{names} {'exists' if len(stale) == 1 else 'exist'} but "
+                f"{'holds' if len(stale) == 1 else 'hold'} no step: a run resumed from "
+                f"{checkpoint} (or a later checkpoint) was stopped before its first step, or is "
+                "starting now; if no other `microbench learn` runs on these files, pass --force "
+                "to replace them")
         raise SessionFileError(
             f"{names} {'exists' if len(stale) == 1 else 'exist'}: session "
             f"{_short(session_id)} went on after {checkpoint} was written (a run resumed from "

@@ -189,6 +189,29 @@ def check_recording_path(path: Path) -> None:
         raise RecordingError("no such file; check the path", path=path)
 
 
+def holds_steps(path: str | Path) -> bool:
+    """Whether the file at `path` (one segment, read alone) holds a step record: a run stopped
+    between creating its segment and its first step leaves an MCAP file of its head alone.
+    True too when it is not an MCAP file that reads to its end or its cut (a caller that
+    would replace a file without steps keeps this one)."""
+    steps: set[int] = set()
+    header = False
+    try:
+        for event in _scan.scan(Path(path)):
+            kind = event[0]
+            if kind == "header":
+                header = True
+            elif kind == "channel" and event[2].topic == S.TOPIC_STEP:
+                steps.add(event[2].id)
+            elif kind == "message" and event[2] in steps:
+                return True
+            elif kind in ("foreign", "corrupt"):
+                return True
+    except OSError:
+        return True
+    return not header
+
+
 def _read_head(path: Path) -> Segment:
     """Header and metadata of a file, read up to the first record that is none of header,
     metadata and attachment (the writer puts its metadata first)."""

@@ -187,6 +187,30 @@ def test_an_existing_next_segment_names_the_session_and_what_to_do(tmp_path):
     assert mb("info", tmp_path / "run.mcap").exit_code == 0
 
 
+def test_a_next_segment_without_steps_is_named_so(tmp_path):
+    """A resume stopped between creating its segment and its first step (kill -9) leaves a
+    segment of its head alone: the refusal says it holds no step and that --force replaces
+    it, not that the session went on past the checkpoint."""
+    from replay._scan import scan
+    learn_tiny(tmp_path, episodes=1)
+    old = tmp_path / "run.ckpt.npz"
+    kept = tmp_path / "kept.ckpt.npz"
+    kept.write_bytes(old.read_bytes())
+    assert mb("learn", "--resume", old, "--episodes", 2).exit_code == 0
+    segment = tmp_path / "run.seg1.mcap"
+    first_chunk = next(e[1] for e in scan(segment) if e[0] == "message")
+    with segment.open("r+b") as f:
+        f.truncate(first_chunk)  # its head: metadata, schemas, channels, no step
+    refused = mb("learn", "--resume", kept, "--episodes", 2)
+    assert refused.exit_code == 2
+    assert "run.seg1.mcap exists but holds no step" in refused.stderr
+    assert "stopped before its first step" in refused.stderr and "--force" in refused.stderr
+    assert "those steps are not in this checkpoint" not in refused.stderr
+    forced = mb("learn", "--resume", kept, "--episodes", 2, "--force")
+    assert forced.exit_code == 0, forced.output
+    assert mb("info", tmp_path / "run.mcap").exit_code == 0
+
+
 def test_resuming_an_older_checkpoint_refuses_every_later_segment_and_force_removes_them(tmp_path):
     # a run resumed with --checkpoint elsewhere went on into seg1 and seg2; resuming the first
     # checkpoint again must not leave seg2 to be read as the new seg1's continuation
