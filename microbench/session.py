@@ -52,6 +52,7 @@ from .interrupts import stop_signals
 from .events import (CheckpointWritten, EpisodeEnded, FrameObserved, PushDone, SessionEnded,
                      SessionStarted, Sink, StepDone)
 from .task import PushTask
+from .wording import counted
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +78,8 @@ class Progress:
     @classmethod
     def from_dict(cls, d: dict) -> "Progress":
         """The counters a checkpoint kept; `ValueError` naming the first that is not of its
-        kind (a session would fail on it later, mid-episode)."""
+        kind, or negative, or an episode count the kept episodes do not match (a session would
+        fail on it later, mid-episode, or go on from nonsense)."""
         progress = cls(**d)
         for f in fields(cls):
             value = getattr(progress, f.name)
@@ -94,6 +96,17 @@ class Progress:
                 good = isinstance(value, (int, float)) and not isinstance(value, bool)
             if not good:
                 raise ValueError(f"progress.{f.name} is {value!r}, not {f.type}")
+            least = -1 if f.name in ("state", "start_state") else 0  # -1: none yet
+            if f.type in ("int", int) and value < least:
+                raise ValueError(f"progress.{f.name} is {value!r}, below {least}")
+        if not progress.episode == len(progress.steps_per_episode) == len(progress.reached_goal):
+            raise ValueError(f"progress.episode is {progress.episode}, but "
+                             f"{counted(len(progress.steps_per_episode), 'episode length')} "
+                             f"and {counted(len(progress.reached_goal), 'goal flag')} are kept")
+        steps = sum(progress.steps_per_episode) + (progress.step if progress.in_episode else 0)
+        if progress.global_step != steps:
+            raise ValueError(f"progress.global_step is {progress.global_step}, but the kept "
+                             f"episodes and the one under way hold {steps} steps")
         return progress
 
 

@@ -302,6 +302,13 @@ def _wrong_learner(checkpoint):
     (lambda c: c.meta["progress"].update(steps_per_episode="zz"),
      "progress.steps_per_episode is 'zz'"),
     (lambda c: c.meta["progress"].update(global_step=1.5), "progress.global_step is 1.5"),
+    # counters of the right kind that no session writes (a crafted or edited checkpoint)
+    (lambda c: c.meta["progress"].update(episode=-5), "progress.episode is -5, below 0"),
+    (lambda c: c.meta["progress"].update(reset_step=-3), "progress.reset_step is -3, below 0"),
+    (lambda c: c.meta["progress"].update(episode=0),
+     "progress.episode is 0, but 1 episode length and 1 goal flag"),
+    (lambda c: c.meta["progress"].update(global_step=10**30),
+     f"progress.global_step is {10**30}, but the kept episodes"),
     (lambda c: c.meta["bench"].update(devices=5), "damaged session data"),
     (lambda c: c.meta["sinks"].update(recorder=True), "sinks.recorder is True"),
     (lambda c: c.meta["sinks"]["recorder"]["position"]["message_counts"].update(
