@@ -224,11 +224,30 @@ def _strict_one(recording, *, learner=None, episodes=None, progress=False) -> di
         "final_q_sha256": final_q, "checkpoint_q_sha256": checkpoint_q,
         "checkpoint_q_match": None if checkpoint_q is None else final_q == checkpoint_q,
         "wall_s": round(wall, 3), "steps_per_s": round(steps / wall, 1) if wall > 0 else None,
+        "truncated": _truncated([recording]),
     }
     out["ok"] = (out["divergences"] == 0 and out["states_match"]
                  and out["q_match"] is not False and out["checkpoint_q_match"] is not False
                  and comparer.compared == steps == (sum(ends[:n]) + max(partial, 0)))
     return out
+
+
+def _truncated(recordings) -> list[dict]:
+    """The files of `recordings` cut short (a crash), each `{path, offset, reason}`: replayed
+    up to their last complete message, as the stderr warning says. Reads a recording to its
+    end if nothing has yet (a cut is found where it is read)."""
+    import warnings
+
+    from replay import TruncatedRecordingWarning
+    cuts = []
+    for recording in recordings:
+        if not recording.truncations:
+            with warnings.catch_warnings():  # warned of where the replay read it
+                warnings.simplefilter("ignore", TruncatedRecordingWarning)
+                recording.count_by_segment()
+        cuts += [{"path": t.path, "offset": t.offset, "reason": t.reason}
+                 for t in recording.truncations]
+    return cuts
 
 
 def _attached_checkpoint_q(recording, task, steps: int) -> str | None:
@@ -266,6 +285,7 @@ def _strict(paths, *, learner=None, episodes=None, progress=False) -> dict:
             "q_match": _combined_match(r["q_match"] for r in runs),
             "partial_episode_steps": sum(r["partial_episode_steps"] for r in runs),
             "checkpoint_q_match": _combined_match(r["checkpoint_q_match"] for r in runs),
+            "truncated": [t for r in runs for t in r["truncated"]],
             "ok": all(r["ok"] for r in runs)}
 
 
@@ -349,7 +369,7 @@ def _open_loop(paths, *, learner=None, seed=None, progress=False) -> dict:
             "agreement": round(agree / steps, 4) if steps else None,
             "q_sha256": q_sha256(lrn.values()), "wall_s": round(wall, 3),
             "steps_per_s": round(steps / wall, 1) if wall > 0 else None,
-            "ok": mismatches == 0}
+            "truncated": _truncated(recordings), "ok": mismatches == 0}
 
 
 def _counterfactual(paths, *, learner=None, fallback=None, seed=None, episodes=None,
@@ -372,7 +392,7 @@ def _counterfactual(paths, *, learner=None, fallback=None, seed=None, episodes=N
             "model_pushes": bench.model_pushes, "fallback_pushes": bench.fallback_pushes,
             "coverage": bench.model.coverage(), "q_sha256": result.q_sha256,
             "wall_s": round(wall, 3), "steps_per_s": round(steps / wall, 1) if wall > 0 else None,
-            "ok": bench.state_mismatches == 0}
+            "truncated": _truncated(recordings), "ok": bench.state_mismatches == 0}
 
 
 def run_replay(paths, mode: str = "strict", learner: str | None = None,

@@ -125,6 +125,24 @@ def test_truncated_recording_replays_its_complete_episodes(tmp_path):
     assert result.exit_code == 0 and out["states_match"]
 
 
+@pytest.mark.parametrize("mode", ["strict", "open-loop", "counterfactual"])
+def test_the_json_names_a_cut_recording_in_every_mode(tmp_path, mode):
+    """A CI job reading the JSON line sees that a file was cut short, not only a warning on
+    stderr; a whole recording gives an empty list."""
+    path = tmp_path / "cut.mcap"
+    data = SHORT.read_bytes()
+    path.write_bytes(data[: int(len(data) * 0.5)])
+    extra = ["--fallback", "sim", "--episodes", "1"] if mode == "counterfactual" else []
+    with pytest.warns(UserWarning, match="cut at offset") as warned:
+        result, out = invoke(path, "--mode", mode, *extra, "--json")
+    assert result.exit_code == 0, result.output
+    assert len(warned) == 1  # once, not again for the JSON's sake
+    [cut] = out["truncated"]
+    assert cut["path"] == str(path) and 0 < cut["offset"] < len(data) // 2 and cut["reason"]
+    result, out = invoke(SHORT, "--mode", mode, *extra, "--json")
+    assert result.exit_code == 0 and out["truncated"] == []
+
+
 def _recorded_steps(path) -> int:
     from replay import open_recording
     return sum(1 for _ in open_recording(path).steps())
@@ -306,7 +324,7 @@ def test_several_sessions_strictly_give_every_key_the_readme_lists():
     result, out = invoke(SHORT, RESUMED, "--json")
     assert result.exit_code == 0, result.output
     assert {"steps", "divergences", "states_match", "q_sha256", "q_match",
-            "partial_episode_steps", "checkpoint_q_match"} <= set(out)
+            "partial_episode_steps", "checkpoint_q_match", "truncated"} <= set(out)
     runs = out["sessions"]
     assert out["partial_episode_steps"] == sum(r["partial_episode_steps"] for r in runs)
     assert out["checkpoint_q_match"] is all(r["checkpoint_q_match"] for r in runs) is True
