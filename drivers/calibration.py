@@ -361,7 +361,8 @@ def load_calibration(path: str | Path) -> BenchGeometry:
     except FileNotFoundError:
         raise CalibrationError(
             f"calibration file {path} does not exist; run `microbench calibrate --backend real "
-            f"--config BENCH.toml --out {path}` first, BENCH.toml being the bench's configuration") from None
+            f"--config BENCH.toml --out {path}` first, BENCH.toml being the bench's "
+            "configuration") from None
     except (OSError, ValueError) as exc:
         raise CalibrationError(f"calibration file {path} cannot be read as JSON: {exc}; run "
                                f"`microbench calibrate ... --out {path}` again") from None

@@ -230,8 +230,8 @@ def open_stage(cfg: RealConfig, pusher: int, p: PusherConfig, settings) -> Bench
     baud rate) raises `DeviceTimeout` naming `real.pushers[i]`; a velocity the controller
     refuses raises `BackendError` naming `push.fast_velocity_mm_s` or
     `push.push_velocity_mm_s`, before anything moves (not in the middle of the first push);
-    an axis the controller lacks or soft limits off its travel raise `BackendError` naming
-    `real.pushers[i].axis` or `real.pushers[i].low_mm / high_mm`."""
+    an axis the controller lacks or soft limits off its travel raise `StageSettingError`
+    naming `real.pushers[i].axis` or `real.pushers[i].low_mm / high_mm`."""
     port = next(q for q in cfg.ports if q.port == p.port)
     try:
         return _open_stage(cfg, pusher, p, port, settings)

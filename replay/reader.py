@@ -189,6 +189,19 @@ def check_recording_path(path: Path) -> None:
         raise RecordingError("no such file; check the path", path=path)
 
 
+def damaged_channel_error(path, missing: list[str], unknown: str, consequence: str,
+                          offset: int | None = None) -> RecordingError:
+    """Our topics `missing` have no channel while messages come on `unknown` (topics
+    microbench does not read): our recorder declares every topic before its first message and
+    no CRC covers a channel record, so a damaged topic name hides the session's messages
+    under another name. The error says so, then `consequence`; the messages are whole."""
+    return RecordingError(
+        f"no channel for {', '.join(missing)}, and messages on {unknown}, which microbench "
+        "does not read: a damaged channel record (no CRC covers one) hides the session's "
+        f"messages under another name; {consequence}; keep this file as it is (its messages "
+        "are whole)", path=path, offset=offset)
+
+
 def holds_steps(path: str | Path) -> bool:
     """Whether the file at `path` (one segment, read alone) holds a step record: a run stopped
     between creating its segment and its first step leaves an MCAP file of its head alone.
@@ -575,14 +588,9 @@ class Recording:
                     missing = [t for t in S.TOPICS
                                if t not in {c[0] for c in channels.values()}]
                     if missing:
-                        # Our recorder declares every topic before its first message, and no
-                        # CRC covers a channel record: this is one of ours, its name damaged.
-                        raise RecordingError(
-                            f"no channel for {', '.join(missing)}, and messages on {topic!r}, "
-                            "a topic microbench does not read: a damaged channel record (no "
-                            "CRC covers one) hides the session's messages under another name; "
-                            "the file cannot be read as a session (its messages are whole: "
-                            "keep it as it is)", path=path, offset=offset)
+                        raise damaged_channel_error(
+                            path, missing, repr(topic), "the file cannot be read as a session",
+                            offset)
                     continue  # a topic we do not know: skip (forward compatibility)
                 if cut is not None and counts[topic] >= cut.get(topic, 0):
                     continue  # written after the checkpoint a later segment resumed from

@@ -43,7 +43,8 @@ from . import _scan
 from . import schema as S
 from .durable import fsync_folder
 from .errors import RecordingError
-from .reader import _read_head, check_channel, check_recording_path, decode_message
+from .reader import (_read_head, check_channel, check_recording_path,
+                     damaged_channel_error, decode_message)
 
 
 @dataclass
@@ -149,15 +150,9 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
         raise RecordingError(f"{ended[2]}; not a microbench recording", path=src, offset=ended[1])
     missing = [t for t in S.TOPICS if t not in ours]
     if missing and others:
-        # Our recorder declares every topic before its first message, and no CRC covers a
-        # channel record: one of ours missing while messages come on a name we do not know is
-        # a damaged topic name, and its messages (the steps, say) are there under it.
         listed = ", ".join(f"{t} ({n} messages)" for t, n in sorted(others.items()))
-        raise RecordingError(
-            f"no channel for {', '.join(missing)}, and messages on topics microbench does not "
-            f"read: {listed}; a damaged channel record (no CRC covers one) hides the session's "
-            "messages under another name, and recovering would drop them: nothing was written; "
-            "keep this file as it is (its messages are whole)", path=src)
+        raise damaged_channel_error(src, missing, listed,
+                                    "recovering would drop them: nothing was written")
     complete = {
         ordinal for ordinal, key, nxt in steps if key in push_keys and nxt in frame_seqs
     }
