@@ -217,11 +217,12 @@ def _refuse_other_session(path: Path, recorded: str, session_id: str, checkpoint
 
 
 def _check_segments_before(first: Path, current: int, checkpoint: str,
-                           session_id: str | None = None) -> None:
+                           session_id: str) -> None:
     """The segment the checkpoint was written in (`current`) and every one it continues, back
-    to `first`, are there: a new segment chained onto a missing one makes the session's
-    recording unreadable from there on (`RecordingError`: "continues segment k, which is
-    missing"). `CheckpointError` naming the missing file otherwise."""
+    to `first`, are there and of session `session_id`: a new segment chained onto a missing
+    one makes the session's recording unreadable from there on (`RecordingError`: "continues
+    segment k, which is missing"). `CheckpointError` naming the missing file, or the segment
+    of another session, otherwise."""
     from replay import RecordingError
     from replay.reader import _read_head
     from replay.writer import segment_path
@@ -236,8 +237,7 @@ def _check_segments_before(first: Path, current: int, checkpoint: str,
             head = _read_head(path)
         except RecordingError:
             return  # unreadable: reported by the replay that reads it, not a reason to stop
-        if session_id is not None:
-            _refuse_other_session(path, head.session["session_id"], session_id, checkpoint)
+        _refuse_other_session(path, head.session["session_id"], session_id, checkpoint)
         resumes = head.resumes_segment
         current = current - 1 if resumes is None else min(int(resumes), current - 1)
 
