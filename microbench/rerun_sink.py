@@ -26,7 +26,9 @@ What is logged (entity paths are constants below):
 Timelines: `step` (the session's global step; a frame, push and step record share the step
 they belong to; reset frames and pushes are on the step that follows them), `episode`,
 `frame` (the session's frames in order, one value per frame, counted on across a resumed
-session's segments), `camera_sequence` (the camera's own frame number) and `bench_time` (the
+session's segments; a push is at the frame after it, every other record at its step's last
+frame, so every view has data on it), `camera_sequence` (the camera's own frame number:
+frames and the located part only) and `bench_time` (the
 bench's clock: a duration from about 0 in simulation and hardware in the loop, the time of day
 on a real bench, `drivers/clocks.py`).
 
@@ -193,7 +195,12 @@ class SessionLogger:
 
     # --- time ---------------------------------------------------------------------
     def _at(self, *, step: int | None = None, episode: int | None = None,
-            time_ns: int | None = None, frame: Frame | None = None) -> None:
+            time_ns: int | None = None, frame: Frame | None = None,
+            before_frame: bool = False) -> None:
+        """Set the timelines of the next records. Every record is on the `frame` timeline
+        (Rerun shows an entity only on the timelines it was logged on): a frame at its own
+        index, a push (`before_frame`) at the frame that follows it (as on `step`), anything
+        else at the last frame logged, the frame of its step."""
         rec = self.rec
         rec.reset_time()
         rec.set_time(TIMELINE_STEP, sequence=self.next_step if step is None else int(step))
@@ -207,6 +214,9 @@ class SessionLogger:
         if frame is not None:
             rec.set_time(TIMELINE_FRAME, sequence=self.frames_logged)
             rec.set_time(TIMELINE_CAMERA, sequence=int(frame.sequence))
+        else:
+            rec.set_time(TIMELINE_FRAME, sequence=self.frames_logged if before_frame
+                         else max(self.frames_logged - 1, 0))
 
     # --- static: geometry, series styles ---------------------------------------------
     def _axes(self) -> tuple[list[np.ndarray], list[tuple[float, float]]]:
@@ -283,7 +293,7 @@ class SessionLogger:
         """A push; `step` is the step within the episode (negative for a reset's pushes);
         `lost`: its outcome never reached the learner (part not found, or aborted)."""
         self.episode = int(episode)
-        self._at(time_ns=report.end_time_ns)
+        self._at(time_ns=report.end_time_ns, before_frame=True)
         rec, g = self.rec, self.geometry
         a = report.action
         i = a.stage

@@ -238,6 +238,31 @@ def test_each_episode_end_is_its_own_return_and_goal_on_the_episode_timeline(tmp
         assert [scalar(r) for r in got] == pytest.approx(expected), entity
 
 
+def test_every_record_is_on_the_frame_timeline_too(session, converted):
+    """Rerun shows an entity only on the timelines it was logged on: the pushes, tips, time
+    series, learning curve and value map were on `step`, `episode` and `bench_time` only, so
+    choosing the `frame` timeline (the one that counts on across a resumed session) left the
+    camera without its tips and push and every other view empty. A push is at the frame after
+    it (as on `step`), a step, episode end and value map at their step's last frame."""
+    mcap, live, _ = session
+    recording = open_recording(mcap)
+    steps = list(recording.steps())
+    for rrd in (live, converted[0]):
+        rows = read_rrd(rrd)
+        for entity, entity_rows in rows.items():
+            assert all(TIMELINE_FRAME in r for r in entity_rows), entity
+        by_step = {s.global_step: s for s in steps}
+        for entity in (PUSH_OUTCOME, "camera/image/push", "camera/image/pushers/tips",
+                       "session/state"):
+            got = sorted((r[TIMELINE_STEP].as_py(), r[TIMELINE_FRAME].as_py())
+                         for r in rows[entity])
+            assert got == [(s.global_step, s.next_frame_sequence) for s in steps], entity
+        ends = [s for s in steps if s.terminal or s.step + 1 == CONFIG.session.max_steps_per_episode]
+        for entity in (EPISODE_STEPS, VALUE_MAP):
+            got = [r[TIMELINE_FRAME].as_py() for r in by(rows[entity], TIMELINE_EPISODE)]
+            assert got == [by_step[s.global_step].next_frame_sequence for s in ends], entity
+
+
 def test_value_map_over_the_pushers_and_goal(session):
     """V is drawn over the frame's pixels with the goal inside the reachable area."""
     mcap, _, _ = session
