@@ -364,10 +364,10 @@ def _parse_target(target: str) -> tuple[str, object]:
     if target == "serve" or target.startswith("serve:"):
         port = 9876
         if target != "serve":
-            try:
-                port = int(target.split(":", 1)[1])
-            except ValueError:
-                raise ValueError(f"--rerun {target!r}: give serve or serve:PORT") from None
+            text = target.split(":", 1)[1]
+            if not (text.isascii() and text.isdigit()):  # int() takes ' 80', '+80', '9_876'
+                raise ValueError(f"--rerun {target!r}: give serve or serve:PORT")
+            port = int(text)
         if not 0 < port < 65536:
             raise ValueError(f"--rerun {target!r}: the port must be 1..65535")
         return "serve", port

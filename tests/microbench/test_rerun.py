@@ -314,6 +314,16 @@ def test_targets_are_checked():
     assert sink.target == "x.rrd" and sink.rec is None  # nothing opened before the session
 
 
+@pytest.mark.parametrize("target", ["serve: 80", "serve:9_876", "serve:+80", "serve:80 ",
+                                    "serve:\u0668\u0660"])
+def test_a_port_is_plain_digits(target):
+    """int() reads ' 80', '9_876', '+80' and Arabic-Indic digits: `--rerun 'serve: 80'` served
+    on port 80 instead of being refused as a malformed target."""
+    with pytest.raises(ValueError, match="serve:PORT"):
+        RerunSink(target)
+    assert RerunSink("serve:9877").target == "serve:9877"
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the display check is Linux's")
 def test_spawning_a_viewer_without_a_display_is_refused_before_any_work(tmp_path, monkeypatch):
     """A headless machine: `--rerun spawn` and `view` say what to do instead, exit 2, and
