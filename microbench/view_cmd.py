@@ -31,7 +31,10 @@ def _check_target(ctx, param, value):
     try:
         _parse_target(value)
     except ValueError as exc:
-        raise click.BadParameter(str(exc).split(": ", 1)[-1], ctx=ctx, param=param) from None
+        message = str(exc)
+        prefix = f"--rerun {value!r}: "  # click names the option itself; the target may hold ': '
+        raise click.BadParameter(message[len(prefix):] if message.startswith(prefix) else message,
+                                 ctx=ctx, param=param) from None
     return value
 
 

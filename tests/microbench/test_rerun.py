@@ -324,6 +324,17 @@ def test_a_port_is_plain_digits(target):
     assert RerunSink("serve:9877").target == "serve:9877"
 
 
+@pytest.mark.parametrize("target", ["serve: 80", "a: b"])
+def test_a_refused_target_is_named_whole_in_the_usage_error(target):
+    """click's message dropped the text up to the first ': ', which may be inside the target
+    itself: `--rerun 'serve: 80'` read "Invalid value for '--rerun': 80': give serve ..."."""
+    from microbench.cli import main
+    result = CliRunner().invoke(main, ["learn", "--rerun", target])
+    assert result.exit_code == 2
+    line = result.output.strip().splitlines()[-1]
+    assert line.startswith("Error: Invalid value for '--rerun': give "), line
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the display check is Linux's")
 def test_spawning_a_viewer_without_a_display_is_refused_before_any_work(tmp_path, monkeypatch):
     """A headless machine: `--rerun spawn` and `view` say what to do instead, exit 2, and
