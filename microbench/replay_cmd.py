@@ -545,7 +545,10 @@ def run_replay_benchmark(path: str | Path | None = None, rounds: int = 3) -> dic
             config = Config().replace(seed=9, session_episodes=12, geometry_px_per_mm=5.0,
                                       geometry_frame_width_px=32, geometry_frame_height_px=32,
                                       push_short_push_mm=0.2)
-            learn(config, record=str(path), progress=False)
+            # a Ctrl-C here stops the benchmark (KeyboardInterrupt), as in bench_recording: the
+            # session's own handling would end this learning, checkpoint into the current
+            # folder and let the benchmark go on with figures of a cut recording
+            learn(config, record=str(path), progress=False, handle_signals=False)
         rates, steps = [], 0
         for _ in range(rounds):
             out = run_replay([str(path)], mode="strict")

@@ -16,3 +16,37 @@ def test_benchmark_reports_its_figures():
     for key in ("replay_strict_steps_per_s", "replay_decode_steps_per_s",
                 "replay_locate_frames_per_s", "replay_open_loop_steps_per_s"):
         assert out[key] > 0
+
+
+def test_ctrl_c_in_the_benchmark_s_own_recording_stops_it_and_leaves_no_checkpoint(
+        tmp_path, monkeypatch):
+    """Without recordings/ (an installed package) the benchmark records a session first. A
+    Ctrl-C in it used to be the session's: that learning ended, wrote
+    `microbench-interrupted-*.ckpt.npz` into the current folder, and the benchmark went on
+    and printed figures of the cut recording (exit 0)."""
+    import os
+    import signal
+
+    import pytest
+
+    import microbench.learn
+    import microbench.replay_cmd as replay_cmd
+    monkeypatch.setattr(replay_cmd, "BENCHMARK_RECORDING", tmp_path / "absent.mcap")
+    monkeypatch.chdir(tmp_path)
+    real_learn = microbench.learn.learn
+
+    def learn_with_ctrl_c(*args, **kwargs):
+        def hook(session):
+            observe, calls = session.learner.observe, []
+
+            def observe_then_ctrl_c(*step):
+                calls.append(1)
+                if len(calls) == 20:
+                    os.kill(os.getpid(), signal.SIGINT)
+                return observe(*step)
+            session.learner.observe = observe_then_ctrl_c
+        return real_learn(*args, session_hook=hook, **kwargs)
+    monkeypatch.setattr(microbench.learn, "learn", learn_with_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        run_replay_benchmark(rounds=1)
+    assert list(tmp_path.iterdir()) == []
