@@ -207,7 +207,9 @@ def test_strings_with_backslashes_quotes_and_controls_load_back_as_written(tmp_p
     from microbench.config import config_docs, config_to_toml, load_config
     folder = tmp_path / 'we"ird'
     folder.mkdir()
-    shutil.copy("recordings/sim-stmq-learning.mcap", folder / "a\\b.mcap")
+    from pathlib import Path
+    recording = Path(__file__).resolve().parents[2] / "recordings" / "sim-stmq-learning.mcap"
+    shutil.copy(recording, folder / "a\\b.mcap")  # the checkout's, from any working folder
     given = tmp_path / "given.toml"
     given.write_text(f"backend = 'replay:{folder}/a\\b.mcap?fallback=sim'\n"
                      "[real.camera]\nsource = \"/videos/tab\\there.mp4\"\n", encoding="utf-8")
