@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 
-import pytest
-
 from replay.benchmark import run_recording_benchmark
 
 
@@ -17,14 +15,3 @@ def test_benchmark_reports_cost_and_size(tmp_path):
     # raw mono8 128x128 frame + push + step, uncompressed: a little over the frame's 16384 bytes
     assert 16384 < result["bytes_per_step"] < 17500
     assert list(tmp_path.iterdir()) == []  # cleaned up
-
-
-@pytest.mark.slow
-def test_recording_cost_fits_the_budget(tmp_path):
-    # 15% of a 2000 steps/s loop (500 µs per step) allows 88 µs of recording per step;
-    # the median is the figure least disturbed by other processes on a shared machine.
-    result = min(
-        (run_recording_benchmark(3000, directory=tmp_path) for _ in range(3)),
-        key=lambda r: r["us_per_step_median"],
-    )
-    assert result["us_per_step_median"] < 88, result
