@@ -7,7 +7,9 @@ Observations are the task's state numbers (`Discrete(n_states)`), actions the si
 (`Discrete(6)`: 2 * pusher + long). Reward 1 on reaching the goal pixel, which terminates the
 episode; `max_episode_steps` truncates it. `info` carries the located centroid in px and the
 push report's contact flag. Works over any backend that `drivers.backends.open_bench` builds;
-on a bench that cannot place the part, `reset` makes `session.reset_pushes` random long pushes.
+on a bench that cannot place the part, `reset` makes `session.reset_pushes` random long pushes,
+and as many rounds more as leave the part on the goal (`session.MAX_RESET_ROUNDS` at most, as
+`learn` does).
 The `seed` seeds the bench and the start states: two envs of one seed give the same episodes;
 `reset(seed=S)` reseeds both.
 
@@ -28,6 +30,7 @@ from drivers.types import N_ACTIONS, Action
 from learners.defaults import MAX_SEED
 
 from .config import Config, ConfigError, load_config
+from .session import MAX_RESET_ROUNDS
 from .task import PushTask
 
 
@@ -75,8 +78,11 @@ class PushEnv(gym.Env):
             observation = self.bench.reset_part(*self.task.start_position_mm(state, rng))
         else:
             observation = self.bench.last_observation or self.bench.observe()
-            for _ in range(self.config.session.reset_pushes):
-                _, observation = self.bench.push(Action(int(rng.integers(3)), True))
+            for _ in range(MAX_RESET_ROUNDS if self.config.session.reset_pushes else 0):
+                for _ in range(self.config.session.reset_pushes):
+                    _, observation = self.bench.push(Action(int(rng.integers(3)), True))
+                if not self.task.is_terminal(self.task.state_of(observation.location)):
+                    break  # else on the goal, where no episode starts: push again, as learn does
         self._state = self.task.state_of(observation.location)
         self._steps = 0
         return int(self._state), self._info(observation)

@@ -56,6 +56,10 @@ from .wording import counted
 
 log = logging.getLogger(__name__)
 
+#: Rounds of `session.reset_pushes` a reset by pushes makes while they leave the part on the
+#: goal (session rules 3) before the episode starts there anyway.
+MAX_RESET_ROUNDS = 10
+
 @dataclass
 class Progress:
     """The session's counters; everything here goes into the checkpoint."""
@@ -332,7 +336,9 @@ class Session:
     async def _reset(self) -> Observation:
         """The episode's start: the part placed and observed (the caller ends the unit that
         begins here), or `reset_pushes` random long pushes, each a unit of its own
-        (`progress.reset_step` counts them, so that a resumed reset continues)."""
+        (`progress.reset_step` counts them, so that a resumed reset continues). Under session
+        rules 3, a round of reset pushes that leaves the part on the goal is followed by
+        another (up to `MAX_RESET_ROUNDS`), so that no episode starts where it would end."""
         p = self.progress
         if self.bench.can_place_part:
             self._mid_step = True
@@ -343,6 +349,22 @@ class Session:
             return observation
         observation = self.bench.last_observation
         n = self.config.session.reset_pushes
+        for round_ in range(1, MAX_RESET_ROUNDS + 1):
+            observation = await self._reset_round(observation, n)
+            on_goal = self.task.is_terminal(self.task.state_of(observation.location))
+            if self.session_rules < 3 or n == 0 or not on_goal:
+                return observation
+            if round_ < MAX_RESET_ROUNDS:
+                p.reset_step = 0  # on the goal: one more round
+        log.warning("%s: the part is still on the goal after %d rounds of %d reset pushes; "
+                    "episode %d starts there and ends at once", self.bench.name,
+                    MAX_RESET_ROUNDS, n, p.episode)
+        return observation
+
+    async def _reset_round(self, observation: Observation | None, n: int) -> Observation:
+        """Reset pushes `progress.reset_step` to `n` (a resumed round goes on where it was),
+        then the part observed again if that observation is stale."""
+        p = self.progress
         for k in range(p.reset_step, n):
             if self._stop_requested:
                 raise SessionInterrupted

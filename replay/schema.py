@@ -36,8 +36,10 @@ SCHEMA_VERSION = 2
 #: The session loop's rules a recording was made under (`session_rules` in the session record;
 #: absent: 1), which strict replay must follow to take the same steps. 1: a lost push, or a
 #: re-observation, that found the part on the goal did not end the episode (the learner acted
-#: from the goal); 2: it ends the episode there.
-SESSION_RULES = 2
+#: from the goal); 2: it ends the episode there; 3: a reset by pushes that leaves the part on
+#: the goal makes another round of them (`microbench.session.MAX_RESET_ROUNDS` at most), where
+#: under 1 and 2 the episode started on the goal and ended with 0 steps.
+SESSION_RULES = 3
 READABLE_SCHEMA_VERSIONS = (1, 2)
 
 TOPIC_FRAME = "/camera/image"

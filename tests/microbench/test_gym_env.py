@@ -64,3 +64,28 @@ def test_step_rewards_and_terminates_on_the_goal_and_truncates_at_the_step_limit
         assert (reward, terminated, truncated) == (1.0, True, False)
     finally:
         env.close()
+
+
+def test_a_reset_by_pushes_does_not_start_on_the_goal():
+    """On a bench that resets by pushes (a real one), a round of reset pushes that leaves the
+    part on the goal is followed by another: `reset` never returns the goal, from which no
+    step could be learnt (as `learn` does under session rules 3)."""
+    env = PushEnv(seed=3)
+    try:
+        bench, task = env.bench, env.task
+        placer, push, pushes = bench._placer, bench.push, []
+        bench._placer = None
+        n = env.config.session.reset_pushes
+
+        def push_then_on_goal(action):
+            report, observation = push(action)
+            pushes.append(action)
+            if len(pushes) == n:  # the first round's last
+                placer(*task.geometry.px_to_mm(*task.goal_px))
+                observation = bench.observe()
+            return report, observation
+        bench.push = push_then_on_goal
+        state, _ = env.reset()
+        assert len(pushes) == 2 * n and state != task.goal_state
+    finally:
+        env.close()

@@ -549,6 +549,50 @@ def test_a_push_lost_with_the_part_found_again_on_the_goal_ends_the_episode(tmp_
     assert replayed["ok"] and replayed["states_match"], replayed
 
 
+def _reset_round_lands_on_the_goal(session):
+    """A bench that resets by pushes (as a real one), whose first round of reset pushes
+    leaves the part on the goal."""
+    bench, task = session.bench, session.task
+    placer, push, pushes = bench._placer, bench.push, []
+    bench._placer = None
+
+    def push_then_on_goal(action):
+        report, observation = push(action)
+        pushes.append(action)
+        if len(pushes) == session.config.session.reset_pushes:  # the first round's last
+            placer(*task.geometry.px_to_mm(*task.goal_px))
+            observation = bench.observe()
+        return report, observation
+    bench.push = push_then_on_goal
+
+
+@pytest.mark.parametrize("rules", [3, 2])
+def test_a_reset_by_pushes_that_ends_on_the_goal_pushes_again(tmp_path, monkeypatch, rules):
+    """Under session rules 3 a round of reset pushes that leaves the part on the goal is
+    followed by another, so the episode starts elsewhere and is learnt from; under 2 (older
+    recordings) the episode started on the goal and ended with 0 steps. Both replay
+    strictly."""
+    import replay.schema
+    from microbench.replay_cmd import run_replay
+    monkeypatch.setattr(replay.schema, "SESSION_RULES", rules)
+    path = tmp_path / "r.mcap"
+    config = _tiny(seed=9, session_episodes=2, session_max_steps_per_episode=30)
+    out = learn(config, record=str(path), progress=False,
+                session_hook=_reset_round_lands_on_the_goal)
+    recording = open_recording(path)
+    n = config.session.reset_pushes
+    first_resets = [p for p in recording.pushes() if p.episode == 0 and p.step < 0]
+    if rules == 3:
+        assert len(first_resets) == 2 * n and [p.step for p in first_resets] == \
+            [*range(-n, 0), *range(-n, 0)]
+        assert out.result.steps_per_episode[0] > 0
+    else:
+        assert len(first_resets) == n
+        assert out.result.steps_per_episode[0] == 0 and out.result.reached_goal[0]
+    replayed = run_replay([str(path)], mode="strict")
+    assert replayed["ok"] and replayed["divergences"] == 0, replayed
+
+
 def test_a_recording_made_under_the_earlier_rule_still_replays_strictly(tmp_path, monkeypatch):
     """Before session rules 2, a lost push that left the part on the goal did not end the
     episode; recordings made then keep replaying (their session record has no rules: 1)."""
@@ -750,11 +794,16 @@ def test_an_in_process_learning_without_signal_handling_leaves_sigint_as_it_was(
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
 
 
-def test_a_checkpoint_that_does_not_say_its_rules_resumes_under_its_recordings(tmp_path):
-    """Checkpoints written under rules 2 before the checkpoint kept them: the recording says."""
+def test_a_checkpoint_that_does_not_say_its_rules_resumes_under_its_recordings(tmp_path,
+                                                                              monkeypatch):
+    """Checkpoints written under rules 2 before the checkpoint kept them: the recording says,
+    and today's code (rules 3) goes on under 2."""
+    import replay.schema
     path, ckpt = tmp_path / "r.mcap", tmp_path / "r.ckpt.npz"
+    monkeypatch.setattr(replay.schema, "SESSION_RULES", 2)
     learn(_tiny(seed=9, session_episodes=1), record=str(path), checkpoint=str(ckpt),
           progress=False)
+    monkeypatch.setattr(replay.schema, "SESSION_RULES", 3)
     assert _resumed_without_rules(ckpt, path) == ["2", "2"]
 
 
@@ -764,21 +813,21 @@ def test_rules_of_a_newer_microbench_are_refused_not_followed_as_todays(tmp_path
     import replay.schema
     from microbench.replay_cmd import run_replay
     from replay import RecordingError
-    monkeypatch.setattr(replay.schema, "SESSION_RULES", 3)
+    monkeypatch.setattr(replay.schema, "SESSION_RULES", 4)
     path, ckpt = tmp_path / "new.mcap", tmp_path / "new.ckpt.npz"
     learn(_tiny(seed=9, session_episodes=1), record=str(path), checkpoint=str(ckpt),
           progress=False)
-    monkeypatch.setattr(replay.schema, "SESSION_RULES", 2)
-    with pytest.raises(RecordingError, match=r"new.mcap: made under session rules '3'; this "
-                                             r"microbench follows rules 1 to 2"):
+    monkeypatch.setattr(replay.schema, "SESSION_RULES", 3)
+    with pytest.raises(RecordingError, match=r"new.mcap: made under session rules '4'; this "
+                                             r"microbench follows rules 1 to 3"):
         run_replay([str(path)], mode="strict")
-    with pytest.raises(CheckpointError, match=r"new.ckpt.npz.*session rules 3; this microbench "
-                                              r"follows rules 1 to 2"):
+    with pytest.raises(CheckpointError, match=r"new.ckpt.npz.*session rules 4; this microbench "
+                                              r"follows rules 1 to 3"):
         learn(None, resume=str(ckpt), episodes=2, progress=False)
     old = Checkpoint.load(ckpt)  # a checkpoint that does not say: its recording does
     old.meta.pop("session_rules")
     old.save(ckpt)
-    with pytest.raises(RecordingError, match="made under session rules '3'"):
+    with pytest.raises(RecordingError, match="made under session rules '4'"):
         learn(None, resume=str(ckpt), episodes=2, progress=False)
 
 
