@@ -147,7 +147,8 @@ def learn(ctx, config_path, backend, learner, episodes, seed, epsilon, gamma, al
             LearnerConfigError, RerunError, FileExistsError, ValueError) as exc:
         _fail(str(exc))
     except OSError as exc:  # a write that failed mid-session (a full disk, a folder removed)
-        _fail(_failed_write_text(exc, record, checkpoint or resume))
+        _fail(_failed_write_text(exc, record, checkpoint or resume,
+                                 episodes if resume is not None else None))
     out = outcome.to_json()
     try:
         if out["interrupted"] and outcome.checkpoint:
@@ -167,15 +168,18 @@ def learn(ctx, config_path, backend, learner, episodes, seed, epsilon, gamma, al
         sys.exit(interrupted_status(outcome.signal))
 
 
-def _failed_write_text(exc: OSError, record: str | None, checkpoint: str | None) -> str:
+def _failed_write_text(exc: OSError, record: str | None, checkpoint: str | None,
+                       episodes: int | None = None) -> str:
     """The error line of a write that failed mid-session. A write (not an open) carries no
     file name: the session's files are named instead. A full disk or file-size limit says
-    so, and a checkpoint that exists is offered for resuming."""
+    so, and a checkpoint that exists is offered for resuming (with `episodes`, the --episodes
+    of a resume that extends the session, again)."""
     where = exc.filename or " or ".join(str(p) for p in (record, checkpoint) if p) \
         or "a session file"
-    resume = (f"; then resume with 'microbench learn --resume {checkpoint}'"
+    extend = f" --episodes {episodes}" if episodes is not None else ""
+    resume = (f"; then resume with 'microbench learn --resume {checkpoint}{extend}'"
               if checkpoint and Path(checkpoint).exists() else "")
-    if resume and _session_complete(checkpoint):
+    if resume and _session_complete(checkpoint, episodes):
         # the write that failed was the recording's closing (its index): nothing is left to
         # learn, and a resume would only say so
         how = (f"'microbench recover {record} -o FIXED.mcap'" if record else
@@ -188,14 +192,17 @@ def _failed_write_text(exc: OSError, record: str | None, checkpoint: str | None)
     return write_error_text(where, exc) + resume
 
 
-def _session_complete(checkpoint: str) -> bool:
-    """Whether the checkpoint file is of a session with no episode left."""
+def _session_complete(checkpoint: str, episodes: int | None = None) -> bool:
+    """Whether the checkpoint file is of a session with no episode left, `episodes` (a
+    resume's --episodes) included: a resume extending a complete session that failed before
+    its first checkpoint leaves that session's, complete on its own count."""
     from .checkpoint import Checkpoint
     from .learn import SessionComplete, _resumed_config
     try:
-        _resumed_config(Checkpoint.load(checkpoint), checkpoint, None)
+        restored = Checkpoint.load(checkpoint)
+        _resumed_config(restored, checkpoint, None)
     except SessionComplete:
-        return True
+        return episodes is None or int(restored.meta["progress"]["episode"]) >= episodes
     except (OSError, ValueError):  # unreadable or damaged: the plain advice stands
         return False
     return False

@@ -729,3 +729,27 @@ def test_a_disk_full_while_closing_a_complete_session_says_to_recover_not_resume
     assert "--resume" not in line
     again = mb("recover", tmp_path / "r.mcap", "-o", tmp_path / "fixed.mcap")
     assert again.exit_code == 0 and "kept 40 steps" in again.output, again.output
+
+
+def test_a_disk_full_as_a_complete_session_is_extended_says_to_resume_not_recover(tmp_path,
+                                                                                 monkeypatch):
+    """`--resume CK --episodes N` extends a complete session; a full disk before the resumed
+    run wrote its first checkpoint leaves CK the complete session's: the line must not say
+    'the session is complete ... run microbench recover', as nothing of the extension ran."""
+    import errno
+
+    from replay.writer import SessionRecorder
+    first = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "r.mcap")
+    assert first.exit_code == 0, first.output
+    checkpoint = tmp_path / "r.ckpt.npz"
+
+    def full(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(SessionRecorder, "__init__", full)
+    result = mb("learn", "--resume", checkpoint, "--episodes", 2)
+    monkeypatch.undo()
+    assert result.exit_code == 2, result.output
+    line = result.stderr.strip().splitlines()[-1]
+    assert "No space left on device" in line
+    assert "session is complete" not in line and "recover" not in line
+    assert f"resume with 'microbench learn --resume {checkpoint} --episodes 2'" in line
