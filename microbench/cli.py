@@ -290,15 +290,17 @@ def _kept_runs_text(stop: BaseException) -> str:
     return "run it again: its results depend only on the seeds"
 
 
-def _write_failed_text(exc: OSError, out: str, journal: Path) -> str:
+def _write_failed_text(exc: OSError, out: str, journals: list[Path]) -> str:
     """An experiment's write that failed (`exc`), and what the same command will reuse: the
-    runs `journal` holds are in OUT, so "choose a writable folder" would run them all again."""
+    runs `journals` hold are in OUT (the failed experiment's, and with `all` those of the
+    experiments written before it), so "choose a writable folder" would run them all again."""
     from .experiments.journal import holds_runs
-    if not holds_runs(journal):
+    kept = [str(journal) for journal in journals if holds_runs(journal)]
+    if not kept:
         return write_error_text(exc.filename or out, exc)
     return (f"{exc.filename or out}: {exc.strerror or exc}; the runs that finished are kept in "
-            f"{journal}: free space there (or make it writable) and run the same command, which "
-            "runs only the others (another --out runs them all again)")
+            f"{', '.join(kept)}: free space there (or make it writable) and run the same "
+            "command, which runs only the others (another --out runs them all again)")
 
 
 def _check_experiment_options(ctx, name: str, world: str) -> None:
@@ -414,7 +416,8 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
             except ModelTableMissing as exc:
                 _fail(f"{exc}; {each}'s CSV, plot and report section are as they were")
             except OSError as exc:  # a full disk or a folder made read-only meanwhile
-                _fail(_write_failed_text(exc, out, journal_path(each, world, out)))
+                _fail(_write_failed_text(exc, out, [journal_path(done, world, out) for done
+                                                     in names[:names.index(each) + 1]]))
             summaries.append(summary)
             if not as_json:
                 where = f" ({summary['world']})" if "world" in summary else ""

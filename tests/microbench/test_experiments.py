@@ -1731,3 +1731,50 @@ def test_local_workers_are_no_more_than_the_runs(monkeypatch):
     with LocalExecutor(workers=50) as local:
         pids = dict(local.imap(_pid, [1, 2, 3]))
     assert sorted(pids) == [0, 1, 2] and sizes == [3]
+
+
+def test_all_on_a_full_disk_in_a_later_experiment_names_the_journals_kept_before(tmp_path,
+                                                                                monkeypatch):
+    """`all` keeps each written experiment's journal until the last one is written: a full
+    disk at compare's first run, after memory was written, said only 'choose a writable
+    folder' (compare's own journal holds no run), though memory's runs are kept in OUT and
+    another folder runs them all again."""
+    import dataclasses
+    import errno
+
+    from click.testing import CliRunner
+
+    import microbench.experiments as experiments
+    from microbench.cli import main
+    from microbench.experiments import RunResult, efficiency
+    from microbench.experiments.journal import RunJournal
+
+    def fake_run(spec):
+        return RunResult(spec=spec, steps_per_episode=[3] * spec.episodes,
+                         reached_goal=[True] * spec.episodes, q_sha256="q", wall_s=0.0)
+
+    real_append = RunJournal.append
+
+    def append(self, key, record):
+        if self.path.name.startswith("compare"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_append(self, key, record)
+
+    monkeypatch.setattr(experiments, "run_learning", fake_run)
+    monkeypatch.setattr(RunJournal, "append", append)
+    for name in ("epsilon", "push-length", "value-map"):
+        monkeypatch.delitem(experiments.EXPERIMENTS, name)
+    for name in ("memory", "compare"):
+        monkeypatch.setitem(experiments.EXPERIMENTS, name, dataclasses.replace(
+            experiments.EXPERIMENTS[name], make_specs=lambda runs, episodes, name=name: [
+                RunSpec(name, "stmq", "stmq", seed, episodes) for seed in range(1, runs + 1)]))
+    monkeypatch.setattr(efficiency, "run_efficiency_experiment",
+                        lambda **kwargs: {"optimum": 1.0, "results": []})
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, ["experiment", "all", "--runs", "2", "--episodes", "2",
+                                       "--workers", "1", "--out", str(out), "--json"])
+    assert result.exit_code == 2, (result.output, result.exception)
+    assert (out / "memory.csv").exists() and (out / "memory.runs.jsonl").exists()
+    line = result.stderr.strip().splitlines()[-1]
+    assert "No space left on device" in line and "choose a writable folder" not in line
+    assert f"kept in {out / 'memory.runs.jsonl'}" in line and "run the same command" in line
