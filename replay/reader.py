@@ -204,17 +204,15 @@ def damaged_channel_error(path, missing: list[str], unknown: str, consequence: s
 
 def holds_steps(path: str | Path) -> bool:
     """Whether the file at `path` (one segment, read alone) holds a step record: a run stopped
-    between creating its segment and its first step leaves an MCAP file of its head alone.
-    True too when it is not an MCAP file that reads to its end or its cut (a caller that
-    would replace a file without steps keeps this one)."""
+    between creating its segment and its first step leaves an MCAP file of its head alone
+    (or, after a power cut before the new file reached the disk, an empty file or its magic
+    alone). True too when it is not an MCAP file that reads to its end or its cut (a caller
+    that would replace a file without steps keeps this one)."""
     steps: set[int] = set()
-    header = False
     try:
         for event in _scan.scan(Path(path)):
             kind = event[0]
-            if kind == "header":
-                header = True
-            elif kind == "channel" and event[2].topic == S.TOPIC_STEP:
+            if kind == "channel" and event[2].topic == S.TOPIC_STEP:
                 steps.add(event[2].id)
             elif kind == "message" and event[2] in steps:
                 return True
@@ -222,7 +220,7 @@ def holds_steps(path: str | Path) -> bool:
                 return True
     except OSError:
         return True
-    return not header
+    return False
 
 
 def _read_head(path: Path) -> Segment:

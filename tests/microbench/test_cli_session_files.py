@@ -211,6 +211,26 @@ def test_a_next_segment_without_steps_is_named_so(tmp_path):
     assert mb("info", tmp_path / "run.mcap").exit_code == 0
 
 
+@pytest.mark.parametrize("size", [0, 8])
+def test_a_next_segment_cut_before_its_header_holds_no_step(tmp_path, size):
+    """A power cut soon after a resume created its segment (not yet synced: nothing of it, or
+    its magic alone, on the disk): the file holds no step either, and is named so."""
+    learn_tiny(tmp_path, episodes=1)
+    old = tmp_path / "run.ckpt.npz"
+    kept = tmp_path / "kept.ckpt.npz"
+    kept.write_bytes(old.read_bytes())
+    assert mb("learn", "--resume", old, "--episodes", 2).exit_code == 0
+    segment = tmp_path / "run.seg1.mcap"
+    with segment.open("r+b") as f:
+        f.truncate(size)
+    refused = mb("learn", "--resume", kept, "--episodes", 2)
+    assert refused.exit_code == 2
+    assert "run.seg1.mcap exists but holds no step" in refused.stderr, refused.stderr
+    forced = mb("learn", "--resume", kept, "--episodes", 2, "--force")
+    assert forced.exit_code == 0, forced.output
+    assert mb("info", tmp_path / "run.mcap").exit_code == 0
+
+
 def test_resuming_an_older_checkpoint_refuses_every_later_segment_and_force_removes_them(tmp_path):
     # a run resumed with --checkpoint elsewhere went on into seg1 and seg2; resuming the first
     # checkpoint again must not leave seg2 to be read as the new seg1's continuation
