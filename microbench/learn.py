@@ -11,6 +11,7 @@ import tomllib
 
 from drivers.backends import open_bench
 from learners import LEARNERS, LearnerError, distance_initial_values, make_learner
+from replay import schema as replay_schema
 
 from .checkpoint import Checkpoint, CheckpointError
 from .config import LEARNER_PARAM_KEYS as _PARAM_KEYS
@@ -47,16 +48,18 @@ _META_KINDS = {"session_id": (str, "a string"), "config_toml": (str, "a string")
 TASK_PARAMS = ("goal_state", "state_pixels")
 
 
-def learner_params(config: Config, task: PushTask) -> dict:
+def learner_params(config: Config, task: PushTask, session_rules: int | None = None) -> dict:
     """The parameters of `config.learner` that its learner accepts; an unset key (None, or
     memory 0) leaves the learner's own default, so `stmq-mbie` keeps its optimistic q0 = 1
     and epsilon = 0, and Dyna-Q its 20 planning updates.
 
     `stmq-goal` gets its initial values from each state's distance to the goal pixel, in units
     of half the long push's length in pixels (the typical progress a push makes), at the task
-    geometry's scale (a real bench's calibrated px/mm, by which the distances are measured,
-    not the design's); `stmq-local` gets the goal state and every state's pixel (it lends
-    displacements between nearby pixels)."""
+    geometry's scale (a real bench's calibrated px/mm, by which the distances are measured),
+    or, for a session of `session_rules` 2 or below (None: today's), at the design's
+    `geometry.px_per_mm`, as those sessions were made (the same on sim and hil); `stmq-local`
+    gets the goal state and every state's pixel (it lends displacements between nearby
+    pixels)."""
     cls = LEARNERS[config.learner.name] if config.learner.name in LEARNERS else None
     if cls is None:
         return {}
@@ -70,7 +73,9 @@ def learner_params(config: Config, task: PushTask) -> dict:
             continue
         params[key] = value
     if config.learner.name == "stmq-goal":
-        step_px = 0.5 * config.push.long_push_mm * task.geometry.px_per_mm
+        rules = replay_schema.SESSION_RULES if session_rules is None else session_rules
+        px_per_mm = task.geometry.px_per_mm if rules >= 3 else config.geometry.px_per_mm
+        step_px = 0.5 * config.push.long_push_mm * px_per_mm
         params["q0"] = distance_initial_values(task.distances_to_goal_px(), task.n_actions,
                                                config.learner.gamma, step_px)
     if config.learner.name == "stmq-local":
@@ -78,9 +83,10 @@ def learner_params(config: Config, task: PushTask) -> dict:
     return params
 
 
-def build_learner(config: Config, task: PushTask):
+def build_learner(config: Config, task: PushTask, session_rules: int | None = None):
+    """`config.learner` for `task`, as a session of `session_rules` (None: today's) built it."""
     return make_learner(config.learner.name, n_states=task.n_states, n_actions=task.n_actions,
-                        seed=config.seed, **learner_params(config, task))
+                        seed=config.seed, **learner_params(config, task, session_rules))
 
 
 @dataclass

@@ -142,7 +142,7 @@ def _run_loop(config, sinks=(), session_rules: int | None = None):
     bench = open_bench(config.backend, config.bench, seed=config.seed)
     try:
         task = PushTask(bench.geometry, config.task)
-        learner = build_learner(config, task)
+        learner = build_learner(config, task, session_rules)
         # A stop signal ends the session after the step in flight (asyncio's own Ctrl-C would
         # wait for the loop to yield: minutes on a virtual-time bench); the replay then
         # raises it (`replay` exits 128 + the signal) and keeps nothing.
@@ -232,16 +232,17 @@ def _strict_one(recording, *, learner=None, episodes=None, progress=False) -> di
     return out
 
 
-def _truncated(recordings) -> list[dict]:
+def _truncated(recordings, *, read: bool = True) -> list[dict]:
     """The files of `recordings` cut short (a crash), each `{path, offset, reason}`: replayed
-    up to their last complete message, as the stderr warning says. Reads a recording to its
-    end if nothing has yet (a cut is found where it is read)."""
+    up to their last complete message, as the stderr warning says. A cut is found where a
+    recording is read: `read=False` for recordings this process has not read to their end
+    (the counterfactual bench reads its own), which are then scanned."""
     import warnings
 
     from replay import TruncatedRecordingWarning
     cuts = []
     for recording in recordings:
-        if not recording.truncations:
+        if not read:
             with warnings.catch_warnings():  # warned of where the replay read it
                 warnings.simplefilter("ignore", TruncatedRecordingWarning)
                 recording.count_by_segment()
@@ -392,7 +393,8 @@ def _counterfactual(paths, *, learner=None, fallback=None, seed=None, episodes=N
             "model_pushes": bench.model_pushes, "fallback_pushes": bench.fallback_pushes,
             "coverage": bench.model.coverage(), "q_sha256": result.q_sha256,
             "wall_s": round(wall, 3), "steps_per_s": round(steps / wall, 1) if wall > 0 else None,
-            "truncated": _truncated(recordings), "ok": bench.state_mismatches == 0}
+            "truncated": _truncated(recordings, read=False),
+            "ok": bench.state_mismatches == 0}
 
 
 def run_replay(paths, mode: str = "strict", learner: str | None = None,

@@ -38,7 +38,8 @@ SCHEMA_VERSION = 2
 #: re-observation, that found the part on the goal did not end the episode (the learner acted
 #: from the goal); 2: it ends the episode there; 3: a reset by pushes that leaves the part on
 #: the goal makes another round of them (`microbench.session.MAX_RESET_ROUNDS` at most), where
-#: under 1 and 2 the episode started on the goal and ended with 0 steps.
+#: under 1 and 2 the episode started on the goal and ended with 0 steps; and `stmq-goal`'s
+#: initial values are in the task's (calibrated) pixels, not the design's px/mm.
 SESSION_RULES = 3
 READABLE_SCHEMA_VERSIONS = (1, 2)
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from .definitions import EXPERIMENTS, write_csv
 from .executor import DaskExecutor, Executor, LocalExecutor, RunFailed, RunsStopped, make_executor
-from .journal import ExperimentInterrupted, RunJournal, journal_key, runs_stopped
+from .journal import ExperimentInterrupted, RunJournal, journal_file, journal_key, runs_stopped
 from .model_figures import model_figures, model_table, write_model_csv
 from .publish import REPORT, Staged
 from .runs import RunResult, RunSpec, run_learning
@@ -35,8 +35,7 @@ def output_stem(name: str, world: str) -> str:
 def journal_path(name: str, world: str, out: str | Path) -> Path:
     """Where experiment `name` in `world` keeps its finished runs until it is written
     (`journal.RunJournal`); efficiency learns on the simulator whatever `world`."""
-    stem = "efficiency" if name == "efficiency" else output_stem(name, world)
-    return Path(out) / f"{stem}.runs.jsonl"
+    return journal_file(out, "efficiency" if name == "efficiency" else output_stem(name, world))
 
 
 def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | Path = "out",

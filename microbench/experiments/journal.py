@@ -103,6 +103,11 @@ def journal_key(fields: dict[str, Any]) -> str:
     return json.dumps(fields, sort_keys=True, separators=(",", ":"))
 
 
+def journal_file(out: str | Path, stem: str) -> Path:
+    """Where the experiment whose outputs are `OUT/STEM.*` keeps its finished runs."""
+    return Path(out) / f"{stem}.runs.jsonl"
+
+
 def holds_runs(path: str | Path) -> bool:
     """Whether the journal at `path` holds a finished run (of any provenance); False when it
     does not exist or cannot be read."""

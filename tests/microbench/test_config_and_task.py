@@ -218,7 +218,12 @@ def test_goal_directed_initial_values_use_the_task_geometrys_scale():
     calibrated = dataclasses.replace(BenchGeometry.from_design(config.geometry),
                                      px_per_mm=0.8 * config.geometry.px_per_mm)
     task = PushTask(calibrated, config.task)
-    step_px = 0.5 * config.push.long_push_mm * calibrated.px_per_mm
-    expected = distance_initial_values(task.distances_to_goal_px(), task.n_actions,
-                                       config.learner.gamma, step_px)
-    assert learner_params(config, task)["q0"].tobytes() == expected.tobytes()
+    def q0(px_per_mm):
+        return distance_initial_values(task.distances_to_goal_px(), task.n_actions,
+                                       config.learner.gamma,
+                                       0.5 * config.push.long_push_mm * px_per_mm).tobytes()
+    assert learner_params(config, task)["q0"].tobytes() == q0(calibrated.px_per_mm)
+    # a session made under rules 2 (before this) used the design's scale: its strict replay
+    # builds the learner as it was built
+    assert learner_params(config, task, session_rules=2)["q0"].tobytes() == \
+        q0(config.geometry.px_per_mm) != q0(calibrated.px_per_mm)
