@@ -60,6 +60,7 @@ log = logging.getLogger(__name__)
 #: goal (session rules 3) before the episode starts there anyway.
 MAX_RESET_ROUNDS = 10
 
+
 @dataclass
 class Progress:
     """The session's counters; everything here goes into the checkpoint."""
