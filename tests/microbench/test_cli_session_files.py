@@ -187,17 +187,23 @@ def test_an_existing_next_segment_names_the_session_and_what_to_do(tmp_path):
     assert mb("info", tmp_path / "run.mcap").exit_code == 0
 
 
-def test_a_next_segment_without_steps_is_named_so(tmp_path):
-    """A resume stopped between creating its segment and its first step (kill -9) leaves a
-    segment of its head alone: the refusal says it holds no step and that --force replaces
-    it, not that the session went on past the checkpoint."""
-    from replay._scan import scan
+def _resumed_once_keeping_the_first_checkpoint(tmp_path):
+    """A 1-episode session resumed to 2 episodes: (a copy of its checkpoint from before the
+    resume, the segment the resume wrote)."""
     learn_tiny(tmp_path, episodes=1)
     old = tmp_path / "run.ckpt.npz"
     kept = tmp_path / "kept.ckpt.npz"
     kept.write_bytes(old.read_bytes())
     assert mb("learn", "--resume", old, "--episodes", 2).exit_code == 0
-    segment = tmp_path / "run.seg1.mcap"
+    return kept, tmp_path / "run.seg1.mcap"
+
+
+def test_a_next_segment_without_steps_is_named_so(tmp_path):
+    """A resume stopped between creating its segment and its first step (kill -9) leaves a
+    segment of its head alone: the refusal says it holds no step and that --force replaces
+    it, not that the session went on past the checkpoint."""
+    from replay._scan import scan
+    kept, segment = _resumed_once_keeping_the_first_checkpoint(tmp_path)
     first_chunk = next(e[1] for e in scan(segment) if e[0] == "message")
     with segment.open("r+b") as f:
         f.truncate(first_chunk)  # its head: metadata, schemas, channels, no step
@@ -215,12 +221,7 @@ def test_a_next_segment_without_steps_is_named_so(tmp_path):
 def test_a_next_segment_cut_before_its_header_holds_no_step(tmp_path, size):
     """A power cut soon after a resume created its segment (not yet synced: nothing of it, or
     its magic alone, on the disk): the file holds no step either, and is named so."""
-    learn_tiny(tmp_path, episodes=1)
-    old = tmp_path / "run.ckpt.npz"
-    kept = tmp_path / "kept.ckpt.npz"
-    kept.write_bytes(old.read_bytes())
-    assert mb("learn", "--resume", old, "--episodes", 2).exit_code == 0
-    segment = tmp_path / "run.seg1.mcap"
+    kept, segment = _resumed_once_keeping_the_first_checkpoint(tmp_path)
     with segment.open("r+b") as f:
         f.truncate(size)
     refused = mb("learn", "--resume", kept, "--episodes", 2)

@@ -1623,19 +1623,34 @@ def test_the_model_table_is_sampled_in_chunks_that_cover_every_state_once_and_la
                                                  overrides=TINY, chunk_states=size), table)
 
 
+def _all_of_memory_and_compare(monkeypatch):
+    """`experiment all` made of memory and compare alone, each one learner's runs by seed,
+    and an efficiency that runs nothing."""
+    import dataclasses
+
+    import microbench.experiments as experiments
+    from microbench.experiments import efficiency
+    for name in ("epsilon", "push-length", "value-map"):
+        monkeypatch.delitem(experiments.EXPERIMENTS, name)
+    for name in ("memory", "compare"):
+        monkeypatch.setitem(experiments.EXPERIMENTS, name, dataclasses.replace(
+            experiments.EXPERIMENTS[name], make_specs=lambda runs, episodes, name=name: [
+                RunSpec(name, "stmq", "stmq", seed, episodes) for seed in range(1, runs + 1)]))
+    monkeypatch.setattr(efficiency, "run_efficiency_experiment",
+                        lambda **kwargs: {"optimum": 1.0, "results": []})
+
+
 def test_all_stopped_in_a_later_experiment_reuses_the_runs_of_those_it_wrote(tmp_path,
                                                                             monkeypatch):
     """`all` stopped by Ctrl-C in its second experiment: the same command ran the first one's
     runs again from scratch (its journal was removed once its CSV was written), although the
     line said "the same command runs only the other N". Each experiment's journal is now kept
     until the whole of `all` is written, then removed."""
-    import dataclasses
-
     from click.testing import CliRunner
 
     import microbench.experiments as experiments
     from microbench.cli import main
-    from microbench.experiments import RunResult, efficiency
+    from microbench.experiments import RunResult
     calls: list = []
     cut = {"compare": 2}  # the first invocation: Ctrl-C when compare's second run starts
 
@@ -1649,14 +1664,7 @@ def test_all_stopped_in_a_later_experiment_reuses_the_runs_of_those_it_wrote(tmp
                          reached_goal=[True] * spec.episodes, q_sha256="q", wall_s=0.0)
 
     monkeypatch.setattr(experiments, "run_learning", fake_run)
-    for name in ("epsilon", "push-length", "value-map"):
-        monkeypatch.delitem(experiments.EXPERIMENTS, name)
-    for name in ("memory", "compare"):
-        monkeypatch.setitem(experiments.EXPERIMENTS, name, dataclasses.replace(
-            experiments.EXPERIMENTS[name], make_specs=lambda runs, episodes, name=name: [
-                RunSpec(name, "stmq", "stmq", seed, episodes) for seed in range(1, runs + 1)]))
-    monkeypatch.setattr(efficiency, "run_efficiency_experiment",
-                        lambda **kwargs: {"optimum": 1.0, "results": []})
+    _all_of_memory_and_compare(monkeypatch)
     out = tmp_path / "out"
     command = ["experiment", "all", "--runs", "3", "--episodes", "2", "--workers", "1",
                "--out", str(out), "--json"]
@@ -1739,14 +1747,13 @@ def test_all_on_a_full_disk_in_a_later_experiment_names_the_journals_kept_before
     disk at compare's first run, after memory was written, said only 'choose a writable
     folder' (compare's own journal holds no run), though memory's runs are kept in OUT and
     another folder runs them all again."""
-    import dataclasses
     import errno
 
     from click.testing import CliRunner
 
     import microbench.experiments as experiments
     from microbench.cli import main
-    from microbench.experiments import RunResult, efficiency
+    from microbench.experiments import RunResult
     from microbench.experiments.journal import RunJournal
 
     def fake_run(spec):
@@ -1762,14 +1769,7 @@ def test_all_on_a_full_disk_in_a_later_experiment_names_the_journals_kept_before
 
     monkeypatch.setattr(experiments, "run_learning", fake_run)
     monkeypatch.setattr(RunJournal, "append", append)
-    for name in ("epsilon", "push-length", "value-map"):
-        monkeypatch.delitem(experiments.EXPERIMENTS, name)
-    for name in ("memory", "compare"):
-        monkeypatch.setitem(experiments.EXPERIMENTS, name, dataclasses.replace(
-            experiments.EXPERIMENTS[name], make_specs=lambda runs, episodes, name=name: [
-                RunSpec(name, "stmq", "stmq", seed, episodes) for seed in range(1, runs + 1)]))
-    monkeypatch.setattr(efficiency, "run_efficiency_experiment",
-                        lambda **kwargs: {"optimum": 1.0, "results": []})
+    _all_of_memory_and_compare(monkeypatch)
     out = tmp_path / "out"
     result = CliRunner().invoke(main, ["experiment", "all", "--runs", "2", "--episodes", "2",
                                        "--workers", "1", "--out", str(out), "--json"])
