@@ -359,6 +359,7 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
               "give one of them")
     names = [*EXPERIMENTS, "efficiency"] if name == "all" else [name]
     summaries = []
+    deferred: list = []  # (journal, keys it used) of each experiment `all` has written
     try:
         executor = make_executor(workers=workers, dask=dask_address)
     except ExecutorError as exc:
@@ -379,7 +380,8 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
                 summary = run_experiment(each, runs=runs, episodes=episodes, out=out,
                                          executor=executor, progress=not as_json, world=world,
                                          model_samples=model_samples,
-                                         keep_journal=len(names) > 1)
+                                         deferred_journals=deferred if len(names) > 1
+                                         else None)
             except KeyboardInterrupt as exc:
                 signum = _stop_signal(exc)
                 how = "interrupted" if signum == signal.SIGINT else \
@@ -428,8 +430,8 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
                 click.echo(f"{each}{where}: {summary['runs']} runs{reused} in {summary['wall_s']} s"
                            f"{model} on {summary['executor']}; {summary['csv']}, "
                            f"{summary['plot']}")
-    for each in names if len(names) > 1 else ():  # all written: the journals are done with
-        journal_path(each, world, out).unlink(missing_ok=True)
+    for journal, used in deferred:  # all written: the journals are done with
+        journal.finish(used)
     if as_json:
         click.echo(json.dumps({"experiments": [{k: v for k, v in s.items() if k != "results"}
                                                for s in summaries],

@@ -41,7 +41,8 @@ def journal_path(name: str, world: str, out: str | Path) -> Path:
 def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | Path = "out",
                    executor: Executor | None = None, progress: bool = False,
                    overrides: dict | None = None, world: str = "sim",
-                   model_samples: int = 16, keep_journal: bool = False) -> dict:
+                   model_samples: int = 16,
+                   deferred_journals: list | None = None) -> dict:
     """Run experiment `name`, write its CSV, plot and report section; return a summary.
 
     `overrides` (`Config.replace` keys) apply to every run under the experiment's own.
@@ -55,14 +56,17 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
     `OUT/STEM.runs.jsonl` (`journal.RunJournal`) until then; run again after an interruption,
     the experiment reuses those runs and runs only the others. Ctrl-C raises
     `ExperimentInterrupted` (a KeyboardInterrupt) and leaves OUT's outputs as they were.
-    The journal is removed once the outputs are written, unless `keep_journal` (`all` keeps
-    every experiment's until the last one is written, so that the same command stopped in a
-    later experiment reuses the runs of those it wrote before; `journal_path`)."""
+    Once the outputs are written the journal is finished (`RunJournal.finish`: removed, or
+    left holding only the runs of other settings it had), or, given `deferred_journals` (a
+    list), appended to it with the keys it used, for the caller to finish: `all` finishes every
+    experiment's once the last one is written, so that the same command stopped in a later
+    experiment reuses the runs of those it wrote before (`journal_path`)."""
     if world not in WORLDS:
         raise ValueError(f"unknown world {world!r}; choose one of {', '.join(WORLDS)}")
     if name == "efficiency":
         return _run_efficiency(runs=runs, out=Path(out), executor=executor or LocalExecutor(),
-                               progress=progress, overrides=overrides, keep_journal=keep_journal)
+                               progress=progress, overrides=overrides,
+                               deferred_journals=deferred_journals)
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r}; choose one of "
                          f"{', '.join([*EXPERIMENTS, 'efficiency'])} or all")
@@ -140,10 +144,12 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
             label = {"push-length": "L (mm)", "epsilon": "ε"}.get(name, "world")
             section += "\n".join(["", *model_table(figures, label, f"{name}-model.csv"), ""])
         publishing.report_section(stem, section)
-    if keep_journal:
+    used = [journal_key(_spec_key(spec)) for spec in specs if not spec.keep_q]
+    if deferred_journals is not None:
         journal.close()
+        deferred_journals.append((journal, used))
     else:
-        journal.remove()
+        journal.finish(used)
     publishing.deliver_deferred()
     return {"experiment": name, "runs": len(done), "reused_runs": reused, "episodes": episodes,
             "wall_s": round(wall, 1), "world": world, "model_wall_s": round(model_s, 1),
@@ -196,12 +202,14 @@ def _model_overrides(overrides: dict) -> dict:
             if not k.startswith(("learner_", "task_", "session_"))}
 
 
-def _run_efficiency(*, runs, out, executor, progress, overrides, keep_journal=False) -> dict:
+def _run_efficiency(*, runs, out, executor, progress, overrides,
+                    deferred_journals=None) -> dict:
     from .efficiency import run_efficiency_experiment
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     summary = run_efficiency_experiment(runs=runs, out=out, executor=executor, progress=progress,
-                                        overrides=overrides, keep_journal=keep_journal)
+                                        overrides=overrides,
+                                        deferred_journals=deferred_journals)
     return {"experiment": "efficiency", "runs": len(summary["results"]),
             "wall_s": round(time.perf_counter() - start, 1), "executor": executor.name,
             "optimum_mean_steps": round(summary["optimum"], 3), "csv": str(out / "efficiency.csv"),

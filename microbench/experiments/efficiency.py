@@ -441,10 +441,10 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
                               overrides: dict | None = None, samples: int = 8,
                               eval_every: int = 500, max_pushes: int = 50_000,
                               learners: tuple[str, ...] | None = None,
-                              keep_journal: bool = False) -> dict:
+                              deferred_journals: list | None = None) -> dict:
     """Build (or load) the model, compute the optimum, run every learner `runs` times.
-    The journal of the finished runs is removed once the outputs are written, unless
-    `keep_journal` (as `run_experiment`'s)."""
+    The journal of the finished runs is finished once the outputs are written, or deferred
+    to the caller (`deferred_journals`, as `run_experiment`'s)."""
     import csv
 
     from drivers.geometry import BenchGeometry
@@ -532,10 +532,12 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
             lines[-1] += (f"{best:.1f}" if math.isfinite(best) else "-") + f" | {first} |"
         section = "\n".join([*lines, "", "![efficiency](efficiency.png)", ""])
         publishing.report_section("efficiency", section)
-    if keep_journal:
+    used = [journal_key(_efficiency_key(spec)) for spec in specs]
+    if deferred_journals is not None:
         journal.close()
+        deferred_journals.append((journal, used))
     else:
-        journal.remove()
+        journal.finish(used)
     publishing.deliver_deferred()
     return {"optimum": optimum, "results": results, "section": section}
 

@@ -3,8 +3,9 @@
 An experiment of 20 runs per setting takes minutes to hours; Ctrl-C, a lost Dask worker or a
 reboot used to throw away every finished run. `RunJournal` appends each finished run to
 `OUT/NAME.runs.jsonl` at once (one JSON object per line, flushed and fsynced), and the same
-command run again reuses the runs it finds there and runs only the rest. The experiment removes
-the journal once its CSV, plot and report section are written.
+command run again reuses the runs it finds there and runs only the rest. Once its CSV, plot and
+report section are written the experiment finishes the journal (`RunJournal.finish`): removed,
+or left holding only the runs of other settings that this command did not use.
 
 A journal is used only by the code and settings that wrote it. Its first line is a header with
 the journal's provenance: the experiment, the world it learnt in, and a digest of the source of
@@ -127,11 +128,12 @@ class RunJournal:
         self.path = Path(path)
         self.header = {"journal": JOURNAL_FORMAT, **provenance, "code": run_code_digest()}
         self._file = None
+        self._loaded_lines: dict[str, str] = {}  # key -> its line, as load() read it
 
     def load(self) -> dict[str, dict]:
         """The records of the runs this journal holds for this provenance, by key. A journal
-        written by other code or settings is renamed `*.stale.jsonl` (and a warning logged) so
-        that the runs appended next start a fresh one."""
+        written by other code or settings is renamed `*.stale.jsonl` (`*.stale-2.jsonl`, ...
+        when that exists; a warning logged) so that the runs appended next start a fresh one."""
         if not self.path.exists():
             return {}
         with self.path.open(encoding="utf-8") as f:
@@ -144,7 +146,7 @@ class RunJournal:
         except json.JSONDecodeError:
             header = None
         if header != self.header:
-            stale = self.path.with_name(self.path.name.replace(".jsonl", "") + ".stale.jsonl")
+            stale = self._unused_stale_path()
             os.replace(self.path, stale)
             log.warning("%s: finished runs of other code or settings; moved to %s, and every "
                         "run is run again", self.path, stale.name)
@@ -153,7 +155,9 @@ class RunJournal:
         for number, line in enumerate(lines[1:], 2):
             try:
                 entry = json.loads(line)
-                records[journal_key(entry["key"])] = entry["record"]
+                key = journal_key(entry["key"])
+                records[key] = entry["record"]
+                self._loaded_lines[key] = line
             except (json.JSONDecodeError, KeyError, TypeError):
                 log.warning("%s line %d: not a complete run (cut off by a crash?); that run is "
                             "run again", self.path, number)
@@ -182,7 +186,34 @@ class RunJournal:
             self._file.close()
             self._file = None
 
-    def remove(self) -> None:
-        """The experiment is written: the journal is no longer needed."""
+    def _unused_stale_path(self) -> Path:
+        """`NAME.runs.stale.jsonl` beside the journal, or the first `NAME.runs.stale-N.jsonl`
+        (N = 2, 3, ...) that does not exist: a journal set aside never replaces another."""
+        stem = self.path.name.removesuffix(".jsonl")
+        stale = self.path.with_name(f"{stem}.stale.jsonl")
+        number = 2
+        while stale.exists():
+            stale = self.path.with_name(f"{stem}.stale-{number}.jsonl")
+            number += 1
+        return stale
+
+    def finish(self, used_keys) -> None:
+        """The experiment is written from the runs of `used_keys` (`journal_key` texts): the
+        journal is removed, unless `load()` found runs among them that this experiment did not
+        use (another `--runs`, `--episodes` or learner set). Those are kept: the journal is
+        rewritten (atomically) to hold only them, for a later command that asks for them, and a
+        warning names it."""
         self.close()
-        self.path.unlink(missing_ok=True)
+        used = set(used_keys)
+        unused = [line for key, line in self._loaded_lines.items() if key not in used]
+        if not unused:
+            self.path.unlink(missing_ok=True)
+            return
+        from ..checkpoint import write_atomically
+        lines = [json.dumps(self.header, sort_keys=True), *unused]
+        write_atomically(self.path, "".join(f"{line}\n" for line in lines).encode())
+        log.warning("%s keeps %d finished %s of other settings (another --runs, --episodes or "
+                    "learner set) that this command did not use: the same command with those "
+                    "settings reuses %s; delete the file if you do not need %s", self.path,
+                    len(unused), "run" if len(unused) == 1 else "runs",
+                    "it" if len(unused) == 1 else "them", "it" if len(unused) == 1 else "them")

@@ -1778,3 +1778,66 @@ def test_all_on_a_full_disk_in_a_later_experiment_names_the_journals_kept_before
     line = result.stderr.strip().splitlines()[-1]
     assert "No space left on device" in line and "choose a writable folder" not in line
     assert f"kept in {out / 'memory.runs.jsonl'}" in line and "run the same command" in line
+
+
+def test_runs_of_other_settings_in_a_journal_are_kept_for_the_command_that_asks_for_them(
+        tmp_path, monkeypatch, caplog):
+    """A Ctrl-C'd `--runs 3 --episodes 2`, then `--episodes 1` to look quickly: the second
+    command used none of the first one's runs, and removed the journal holding them once its
+    CSV was written, so `--episodes 2` ran them all again. Runs a command does not use now stay
+    in the journal, named in a warning, and the command that asks for them reuses them."""
+    import json
+    import logging
+
+    from click.testing import CliRunner
+
+    import microbench.experiments as experiments
+    from microbench.cli import main
+    from microbench.experiments import RunResult
+    calls: list = []
+    cut = [2]  # the first invocation: Ctrl-C when its second run starts
+
+    def fake_run(spec):
+        calls.append((spec.seed, spec.episodes))
+        if cut and len(calls) == cut[0]:
+            cut.clear()
+            raise KeyboardInterrupt
+        return RunResult(spec=spec, steps_per_episode=[3 + spec.seed] * spec.episodes,
+                         reached_goal=[True] * spec.episodes, q_sha256="q", wall_s=0.0)
+
+    monkeypatch.setattr(experiments, "run_learning", fake_run)
+    _all_of_memory_and_compare(monkeypatch)
+    out = tmp_path / "out"
+    journal = out / "memory.runs.jsonl"
+
+    def command(episodes):
+        return ["experiment", "memory", "--runs", "3", "--episodes", str(episodes),
+                "--workers", "1", "--out", str(out), "--json"]
+    assert CliRunner().invoke(main, command(2)).exit_code == 130
+    calls.clear()
+    with caplog.at_level(logging.WARNING):
+        quick = CliRunner().invoke(main, command(1))
+    assert quick.exit_code == 0, (quick.output, quick.exception)
+    assert calls == [(1, 1), (2, 1), (3, 1)]
+    assert f"{journal} keeps 1 finished run of other settings" in caplog.text
+    header, *kept = [json.loads(line) for line in journal.read_text().splitlines()]
+    assert header["experiment"] == "memory" and [r["key"]["episodes"] for r in kept] == [2]
+    calls.clear()
+    again = CliRunner().invoke(main, command(2))
+    assert again.exit_code == 0, (again.output, again.exception)
+    assert calls == [(2, 2), (3, 2)]  # seed 1's 2-episode run came from the journal
+    assert not journal.exists()  # every run it held was used
+
+
+def test_a_journal_set_aside_never_replaces_one_set_aside_before(tmp_path):
+    """Two journals of other code in turn: the second `*.stale.jsonl` replaced the first."""
+    import json
+
+    from microbench.experiments.journal import RunJournal
+    path = tmp_path / "epsilon.runs.jsonl"
+    for n, code in enumerate(("old", "older"), 1):
+        path.write_text(json.dumps({"journal": 1, "code": code}) + f"\n{{\"run\": {n}}}\n")
+        assert RunJournal(path, {"experiment": "epsilon"}).load() == {}
+    assert (tmp_path / "epsilon.runs.stale.jsonl").read_text().endswith('{"run": 1}\n')
+    assert (tmp_path / "epsilon.runs.stale-2.jsonl").read_text().endswith('{"run": 2}\n')
+    assert not path.exists()
