@@ -101,8 +101,9 @@ def run_benchmarks(what: str, echo: Callable[[str], None] | None = None) -> dict
         say("recording: learning with and without --record ...")
         results.update(bench_recording())
         write = run_recording_benchmark()
-        results.update({f"recorder_{k}": v for k, v in write.items()
-                        if isinstance(v, (int, float, str))})
+        width_px, height_px = write.pop("frame_px")
+        write["frame_px"] = f"{width_px}x{height_px}"  # one field, as every other is
+        results.update({f"recorder_{k}": v for k, v in write.items()})
     if what in ("replay", "all"):
         from .replay_cmd import run_replay_benchmark
         say("replay: strict replay of recordings/sim-stmq-learning.mcap ...")

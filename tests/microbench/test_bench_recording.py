@@ -62,3 +62,23 @@ def test_bench_prints_figures_or_one_json_object_and_ctrl_c_exits_130(monkeypatc
     monkeypatch.setattr(benchmarks, "bench_sim", interrupted)
     cut = CliRunner().invoke(main, ["bench", "--what", "sim"])
     assert cut.exit_code == 130 and "interrupted: no figures" in cut.stderr
+
+
+def test_bench_recording_json_names_every_figure_of_the_recorder_benchmark(monkeypatch):
+    """`recorder_frame_px` (a list) was dropped from `bench --what recording`'s figures, so
+    its per-step bytes could not be told apart for another frame size."""
+    import functools
+
+    from click.testing import CliRunner
+
+    import microbench.benchmarks as benchmarks
+    import replay.benchmark
+    from microbench.cli import main
+    monkeypatch.setattr(benchmarks, "bench_recording", lambda: {})
+    monkeypatch.setattr(replay.benchmark, "run_recording_benchmark", functools.partial(
+        replay.benchmark.run_recording_benchmark, n_steps=5))
+    result = CliRunner().invoke(main, ["bench", "--what", "recording", "--json"])
+    assert result.exit_code == 0, result.output
+    figures = json.loads(result.stdout)
+    assert figures["recorder_frame_px"] == "128x128" and figures["recorder_n_steps"] == 5
+    assert figures["recorder_bytes_per_step"] > figures["recorder_raw_frame_bytes"] == 128 * 128
