@@ -23,9 +23,10 @@ What runs, and where:
   the emulator clock to reach the next frame-period boundary, advances the world to it and
   renders: frame times follow the emulator's clock and the world is never ahead of it.
 
-Time scale: the emulator's clock is a monotonic clock scaled by `time_scale` (emulated
-seconds per wall second), starting at 0 ns like the simulator's. It is the keyword
-`time_scale` of `build_hil_bench` if given, else the environment variable
+Time scale: the emulator's clock (`HilClock`) is a monotonic clock scaled by `time_scale`
+(emulated seconds per wall second), starting at 0 ns like the simulator's when the bench opens
+(a resumed session's then jumps on: see Resuming). The scale is the keyword `time_scale` of
+`build_hil_bench` if given, else the environment variable
 `MICROBENCH_HIL_TIME_SCALE`, else `DEFAULT_TIME_SCALE` (20). Moves are scaled on the emulator
 side; the driver's timeouts stay in wall seconds (so they are generous by the scale factor)
 and it polls `ONT?` every `POLL_INTERVAL_S` of wall time. Below a scale of 1 a move lasts
@@ -33,6 +34,14 @@ longer in wall time than in emulated time, so the move timeouts (`push.move_time
 the bench's push configuration and the stages) are stretched by 1 / time_scale: a move
 that fits `push.move_timeout_s` of emulated time never times out as a blocked carriage. Report timings
 (`PushReport.*_s`) and frame times are in emulated time, comparable with the sim backend.
+
+Resuming: a checkpoint keeps the clock's time with the part's position (the bench's device
+state, see `build_hil_bench`), and a bench that restores it (`GenericBench.load_state_dict`, a
+resumed session's, before its first frame) carries its clock, and the world with it, on to that
+time (`HilCoupling.carry_on_to`, every axis standing still): the resumed session's frames,
+pushes and log times follow those of the segments before, as on the sim backend (whose world
+time the checkpoint restores) and on the real one (the time of day). A checkpoint that holds no
+time (written before it was kept) resumes from 0 ns, its segments overlapping in log time.
 
 What it is not: bit-reproducible. Motions start when the driver's commands arrive, i.e. at
 wall-clock-jittered emulated times, so two hil runs with one seed differ slightly (the seed
@@ -54,6 +63,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..bench import GenericBench
+from ..clocks import UNIX_EPOCH_TIMES_FROM_NS
 from ..errors import BackendError, DeviceConnectionError, DeviceError
 from ..locator import PartLocator
 from ..motion import NS_PER_S, Motion
@@ -61,7 +71,7 @@ from ..sim.camera import SimCamera
 from ..sim.world import SimWorld
 from ..types import Frame, N_PUSHERS
 from .config import HilConfig
-from .emulator import AxisConfig, EmulatorServer, scaled_clock
+from .emulator import AxisConfig, ClockNs, EmulatorServer, scaled_clock
 from .stage import PIStage
 
 log = logging.getLogger(__name__)
@@ -106,16 +116,46 @@ def _checked_scale(scale: float, where: str) -> float:
     return float(scale)
 
 
+class HilClock:
+    """The emulator's clock, in emulated ns: `time_scale` times the `base` clock since it was
+    made (so it starts at about 0 ns), plus `offset_ns`, which only `carry_on_to` sets.
+
+    One object is every clock of a hil bench: the emulated controllers' motions, the world's
+    advance, the camera's frame times and the bench's `clock_ns`, so they agree after a carry
+    as before it. It never runs back."""
+
+    def __init__(self, time_scale: float, base: ClockNs = time.monotonic_ns) -> None:
+        t0 = base()
+        self._scaled = scaled_clock(time_scale, base=lambda: base() - t0)
+        #: Emulated ns added to the scaled clock; 0 until `carry_on_to`.
+        self.offset_ns = 0
+
+    def __call__(self) -> int:
+        return self._scaled() + self.offset_ns
+
+    def carry_on_to(self, t_ns: int) -> int:
+        """Jump forward so that the clock reads `t_ns` now (and runs on from there); nothing
+        when it reads `t_ns` or later already. Returns the jump, in ns (0: none). Anything on
+        this clock then sees the jump as time gone by: call it only while no axis moves
+        (`HilCoupling.carry_on_to`)."""
+        jump_ns = int(t_ns) - self()
+        if jump_ns <= 0:
+            return 0
+        self.offset_ns += jump_ns
+        return jump_ns
+
+
 class HilCoupling:
     """The emulator's clock and axes coupled to a `SimWorld`, under one lock.
 
     `on_motion` is the emulator's listener. A motion that started before the world's time
     (the world had been advanced past its start) is applied as it is, so the world's carriage
     still follows the emulator's axis exactly from then on. `failure` is the first exception
-    raised in the listener (the camera then raises it as a `DeviceError`).
+    raised in the listener (the camera then raises it as a `DeviceError`). `carry_on_to`
+    moves the clock and the world forward together (a resumed session).
     """
 
-    def __init__(self, world: SimWorld, clock_ns: Callable[[], int], time_scale: float,
+    def __init__(self, world: SimWorld, clock_ns: HilClock, time_scale: float,
                  pushers: dict[tuple[int, str], int]) -> None:
         self.world = world
         self.clock_ns = clock_ns
@@ -164,6 +204,27 @@ class HilCoupling:
             if now > self.world.time_ns:
                 self.world.advance_to(now)
             self.world.place_part(x_mm, y_mm)
+
+    def carry_on_to(self, t_ns: int, axes_moving: Callable[[], bool]) -> None:
+        """Carry the emulator's clock on to `t_ns` (`HilClock.carry_on_to`; nothing when it
+        reads that or later already) and advance the world to the clock, so that the world's
+        time, its carriages and the emulated axes agree on the new time: every axis stands
+        still, so a carriage is where it was, at a later time. `axes_moving()` says whether any
+        emulated axis moves; `DeviceError` (nothing changed) if one does, since the jump would
+        move it at once to the end of its move."""
+        with self.lock:
+            if self.closed:
+                raise DeviceConnectionError("hil bench is closed; open the bench again")
+            if self.clock_ns() >= t_ns:
+                return
+            if axes_moving():
+                raise DeviceError(
+                    "hil: the emulator's clock cannot be carried on while an axis moves (it "
+                    "would jump to the end of its move); stop every axis first")
+            self.clock_ns.carry_on_to(t_ns)
+            now = self.clock_ns()
+            if now > self.world.time_ns:
+                self.world.advance_to(now)
 
 
 class HilCamera:
@@ -254,6 +315,15 @@ def build_hil_bench(settings, seed: int, argument: str | None = None, *,
     docstring). `seed` fixes the world and the camera noise as on the sim backend. The bench
     has `world`, `emulator` and `hil` (the `HilCoupling`) attributes for tests. Closing it
     stops every axis, closes the ports and stops the emulator's threads.
+
+    Its device state (`state_dict()["devices"]`, a checkpoint's) is `part_mm`, the part's
+    position, and `time_ns`, the clock's time when it was taken: at or after every time the
+    bench stamped before (frames, pushes, episode ends). Restoring it (`load_state_dict`, with
+    every axis still) carries the clock and the world on to `time_ns` if the clock reads less
+    (never back), then places the part: a resumed session's times follow its earlier
+    segments'. Without `time_ns` (a checkpoint written before it was kept) the clock is left
+    alone; a `time_ns` that is not an emulated time raises ValueError, and a moving axis
+    DeviceError, before anything changes.
     """
     check_hil_argument(argument)
     daisy = argument == "daisy"
@@ -266,8 +336,7 @@ def build_hil_bench(settings, seed: int, argument: str | None = None, *,
     if len(world.geometry.pushers) != N_PUSHERS:
         raise BackendError(f"hil needs {N_PUSHERS} pushers, the geometry has "
                            f"{len(world.geometry.pushers)}")
-    t0 = time.monotonic_ns()
-    clock = scaled_clock(scale, base=lambda: time.monotonic_ns() - t0)  # starts at ~0 ns
+    clock = HilClock(scale)  # starts at ~0 ns
     if daisy:
         pushers = {(i + 1, "1"): i for i in range(N_PUSHERS)}
     else:
@@ -303,16 +372,37 @@ def build_hil_bench(settings, seed: int, argument: str | None = None, *,
             with coupling.lock:  # the emulator's thread may still be applying a motion
                 world.close()
 
+    def save_devices() -> dict:
+        with coupling.lock:  # the clock read after every time logged so far
+            return {"part_mm": list(world.part_position_mm),
+                    "time_ns": max(clock(), world.time_ns)}
+
+    def restore_devices(state: dict) -> None:
+        time_ns = state.get("time_ns")  # None: a checkpoint of before the time was kept
+        if time_ns is not None:
+            coupling.carry_on_to(_checked_time_ns(time_ns), server.any_moving)
+        coupling.place_part(*state["part_mm"])
+
     label = "hil bench (daisy chain)" if daisy else "hil bench"
     bench = GenericBench(camera, stages, world.geometry, push,
                          PartLocator(world.geometry, settings.locator),
                          clock_ns=clock, placer=coupling.place_part, on_close=on_close, name=label,
-                         device_state=(lambda: {"part_mm": list(world.part_position_mm)},
-                                       lambda state: coupling.place_part(*state["part_mm"])))
+                         device_state=(save_devices, restore_devices))
     bench.world = world
     bench.emulator = server
     bench.hil = coupling
     return bench
+
+
+def _checked_time_ns(value) -> int:
+    """A device state's `time_ns`: a whole number of emulated ns, from 0 up to (not including)
+    `UNIX_EPOCH_TIMES_FROM_NS`, where times of day begin; else ValueError (an edited or foreign
+    checkpoint)."""
+    if (isinstance(value, bool) or not isinstance(value, int)
+            or not 0 <= value < UNIX_EPOCH_TIMES_FROM_NS):
+        raise ValueError(f"the hil device state's time_ns is {value!r}, not an emulated time "
+                         f"(a whole number of ns, 0 <= time_ns < {UNIX_EPOCH_TIMES_FROM_NS})")
+    return value
 
 
 def _shut_down(stages: list[PIStage], server: EmulatorServer, coupling: HilCoupling) -> None:

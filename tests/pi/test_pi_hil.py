@@ -163,6 +163,70 @@ def test_moves_take_their_emulated_time_scaled_in_wall_time(bench):
     _assert_axes_match_world(bench)
 
 
+
+# --------------------------------------------------------------------- resuming
+AN_HOUR_NS = 3600 * 10**9
+
+
+def test_the_device_state_keeps_a_time_at_or_after_everything_stamped_so_far(bench):
+    report, seen = bench.push(Action(0, True))
+    devices = bench.state_dict()["devices"]
+    assert devices["part_mm"] == list(bench.world.part_position_mm)
+    stamped = max(report.end_time_ns, seen.frame.time_ns, bench.world.time_ns)
+    assert stamped <= devices["time_ns"] <= bench.clock_ns()
+
+
+def test_a_restored_state_carries_the_clock_and_the_world_on_to_its_time(bench):
+    """A resumed session's bench, just opened (its clock near 0), restores a state taken an
+    hour of emulated time into the session: its clock, the world's time, the frames and the
+    pushes go on from there, and the emulated axes and the world's carriages still agree."""
+    later_ns = bench.clock_ns() + AN_HOUR_NS
+    x_mm, y_mm = _on_axis_point(bench, 0, 0.5)
+    bench.load_state_dict({"devices": {"part_mm": [x_mm, y_mm], "time_ns": later_ns}})
+    assert bench.hil.clock_ns.offset_ns > 0
+    assert later_ns <= bench.world.time_ns <= bench.clock_ns()
+    assert bench.world.part_position_mm == pytest.approx((x_mm, y_mm), abs=1e-9)
+    _assert_axes_match_world(bench)
+    report, after = bench.push(Action(0, True))
+    assert report.contact
+    assert later_ns <= report.start_time_ns < report.end_time_ns <= after.frame.time_ns
+    assert math.dist(bench.world.part_position_mm, (x_mm, y_mm)) > 0.5  # pushed, not jumped
+    _assert_axes_match_world(bench)
+    # an earlier time (a state of before) never runs the clock back
+    now_ns, offset_ns = bench.clock_ns(), bench.hil.clock_ns.offset_ns
+    bench.load_state_dict({"devices": {"part_mm": list(bench.world.part_position_mm),
+                                       "time_ns": 0}})
+    assert bench.hil.clock_ns.offset_ns == offset_ns and bench.clock_ns() >= now_ns
+
+
+def test_a_device_state_without_a_time_leaves_the_clock_alone(bench):
+    """A checkpoint written before the time was kept: the part is placed, the clock goes on
+    from where the bench opened."""
+    bench.load_state_dict({"devices": {"part_mm": [0.0, 0.0]}})
+    assert bench.hil.clock_ns.offset_ns == 0
+
+
+def test_a_device_state_whose_time_is_not_an_emulated_time_is_refused():
+    with build_hil_bench(BenchSettings(), seed=1, time_scale=FAST_SCALE) as bench:
+        for time_ns in (-1, 1.5, "5", True, 10**18):
+            with pytest.raises(ValueError, match="time_ns"):
+                bench.load_state_dict({"devices": {"part_mm": [0.0, 0.0], "time_ns": time_ns}})
+        assert bench.hil.clock_ns.offset_ns == 0
+
+
+def test_the_clock_is_not_carried_on_while_an_axis_moves(bench):
+    """The jump would finish a move at once: refused, nothing changed."""
+    address, axis_id = _emulated_axes(bench)[1]
+    bench.emulator.stall(axis_id, controller=address)
+    bench.stages[1].move_to(1.0)  # held up by the stall: reported moving until stopped
+    assert bench.emulator.any_moving()
+    with pytest.raises(DeviceError, match="while an axis moves"):
+        bench.load_state_dict({"devices": {"part_mm": [0.0, 0.0],
+                                           "time_ns": bench.clock_ns() + AN_HOUR_NS}})
+    assert bench.hil.clock_ns.offset_ns == 0
+    bench.stop()
+
+
 # --------------------------------------------------------------------- pushes
 @pytest.mark.parametrize("pusher", [0, 1, 2])
 def test_head_on_long_push_moves_the_part_about_one_mm_along_the_axis(pusher):

@@ -1,6 +1,7 @@
 """The session loop on the hil bench (the real PI driver over ptys to the emulator): Ctrl-C in
 the middle of a push stops every axis and nothing moves after it; the aborted push is neither
-learnt nor recorded as a step; the session resumes and its recording replays strictly."""
+learnt nor recorded as a step; the session resumes, its segments follow one another in log
+time and its recording replays strictly."""
 
 from __future__ import annotations
 
@@ -9,10 +10,11 @@ import threading
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 from microbench.checkpoint import Checkpoint
 from microbench.config import load_config
-from microbench.events import PushDone, StatelessSink
+from microbench.events import PushDone, StatelessSink, StepDone
 from microbench.learn import learn
 from microbench.replay_cmd import run_replay
 from replay import find_segments, open_recording
@@ -22,6 +24,17 @@ from pi_helpers import wait_until
 
 TINY = Path(__file__).resolve().parents[2] / "recordings" / "tiny-capped.toml"
 MOTION = {"MOV", "MVR", "FRF", "FNL", "FPL", "SVO", "VEL"}  # commands that move or arm an axis
+
+
+def _log_times_ns(path: Path) -> list[int]:
+    """Every log time in the MCAP file `path`: its messages' and its attachments', as written
+    (read with the mcap library, not ours: what Foxglove shows)."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        times = [message.log_time for _, _, message in reader.iter_messages(log_time_order=False)]
+    with open(path, "rb") as f:
+        times += [attachment.log_time for attachment in make_reader(f).iter_attachments()]
+    return times
 
 
 class _CtrlCDuringPush(StatelessSink):
@@ -105,6 +118,8 @@ def test_ctrl_c_in_a_push_moves_nothing_after_the_abort_and_the_session_resumes(
     assert not out.result.interrupted and out.result.steps_per_episode == [8, 8]
     segments = find_segments(rec)
     assert len(segments) == 2
+    # the resumed segment's log times follow the first's (the clock carried on past the abort)
+    assert min(_log_times_ns(segments[1])) >= max(_log_times_ns(segments[0]))
     items = list(iter_script(open_recording(segments)))
     assert [s.record.global_step for s in items if isinstance(s, Step)] == list(range(16))
     lost = [i for i, item in enumerate(items) if isinstance(item, LostPush)]
@@ -114,6 +129,57 @@ def test_ctrl_c_in_a_push_moves_nothing_after_the_abort_and_the_session_resumes(
     if placing:
         assert following.record.frame_sequence == items[lost[0]].frame.sequence
     # the two segments replay strictly: the choice spent on the aborted push included
+    out = run_replay([str(rec)], mode="strict")
+    assert out["ok"] and out["divergences"] == 0 and out["states_match"] and out["q_match"], out
+    assert out["steps"] == 16
+
+
+class _StopAfterStep(StatelessSink):
+    """Asks the session to stop once global step `at` - 1 is done (between two pushes)."""
+
+    name = "stop-after-step"
+
+    def __init__(self, at: int) -> None:
+        self.at = at
+        self.session = None
+
+    def hook(self, session) -> None:
+        self.session = session
+
+    def handle(self, event) -> None:
+        if isinstance(event, StepDone) and event.record.global_step + 1 == self.at:
+            self.session.request_stop()
+
+
+def test_a_resumed_session_carries_its_log_times_on_after_the_last_segment(tmp_path):
+    """Each time a hil session resumes, the emulator's clock (and with it the world's time,
+    the frames and the pushes) goes on from the time the checkpoint was taken instead of from
+    0: every log time of a segment is at or after the last log time of the segment before,
+    so the segments follow one another in Foxglove, and the session still replays strictly."""
+    config = load_config(TINY).replace(backend="hil", seed=4, session_episodes=2,
+                                       session_max_steps_per_episode=8, hil_time_scale=100.0)
+    rec, ckpt = tmp_path / "run.mcap", tmp_path / "run.ckpt.npz"
+    stop = _StopAfterStep(5)
+    first = learn(config, record=str(rec), checkpoint=str(ckpt), progress=False,
+                  extra_sinks=[stop], session_hook=stop.hook)
+    assert first.result.interrupted and first.result.global_step == 5
+    stop = _StopAfterStep(11)
+    second = learn(config, resume=str(ckpt), progress=False, extra_sinks=[stop],
+                   session_hook=stop.hook)
+    assert second.result.interrupted and second.result.global_step == 11
+    third = learn(config, resume=str(ckpt), progress=False)
+    assert not third.result.interrupted and third.result.steps_per_episode == [8, 8]
+
+    segments = find_segments(rec)
+    assert len(segments) == 3
+    times = [_log_times_ns(path) for path in segments]
+    assert all(times)
+    for k in range(1, len(segments)):
+        assert min(times[k]) >= max(times[k - 1]), (k, min(times[k]), max(times[k - 1]))
+    # and the frames, as our reader gives them, are in time order across the segments
+    recording = open_recording(segments)
+    frame_times = [frame.time_ns for frame in recording.frames()]
+    assert frame_times == sorted(frame_times)
     out = run_replay([str(rec)], mode="strict")
     assert out["ok"] and out["divergences"] == 0 and out["states_match"] and out["q_match"], out
     assert out["steps"] == 16
