@@ -19,10 +19,25 @@ Events (tuples, first item the kind):
     terminal, exactly one, last:
     ("complete", offset)               footer and closing magic found and checked
     ("truncated", offset, reason)      the file ends inside or right after a record (a cut)
-    ("corrupt", offset, reason)        a record is present but malformed
+    ("corrupt", offset, reason, framed) a record is present but malformed; `framed` is True
+                                       when its framing is intact (see below)
     ("foreign", offset, reason)        not an MCAP file at all
 `offset` is the byte offset of the top-level record concerned (for messages inside a chunk,
 the chunk's offset).
+
+Damaged records. A record's framing is its opcode and length: a damaged record whose framing
+is intact can be stepped over, by its length, to the next one. That holds for a Chunk whose
+content fails (its CRC, its decompression, its sizes, the records inside it) while its outer
+length agrees with the length of compressed data it declares inside (two fields that a
+flipped bit cannot both change), and for an Attachment whose CRC fails while its fields fill
+its length exactly. Every other malformed record, an unknown opcode where a record must start,
+and a length that runs past the end of the file break the framing: nothing after them is
+located without guessing, and the scan stops there (`framed` False). With
+`skip_damaged=True`, a damaged record whose framing is intact yields
+    ("damaged", offset, reason, length)   the record's bytes (header included), skipped
+and the scan goes on with the next record (which must itself start with a known opcode and a
+length inside the file, else the scan stops there as above); without, such a record ends the
+scan with ("corrupt", offset, reason, True). No byte-level resynchronisation is attempted.
 """
 
 from __future__ import annotations
@@ -90,6 +105,11 @@ class _Bad(Exception):
     """A malformed record (internal)."""
 
 
+class _Damaged(_Bad):
+    """A malformed record whose framing (opcode and length) is intact: a scan that skips
+    damage goes on with the next record (internal)."""
+
+
 def _parse_simple(opcode: int, body: bytes):
     stream = ReadDataStream(BytesIO(body))
     try:
@@ -106,12 +126,14 @@ def _parse_simple(opcode: int, body: bytes):
         if stream.count != len(body):
             raise _Bad(f"attachment {record.name!r} length disagrees with its record")
         if crc != 0 and crc != zlib.crc32(memoryview(body)[:-4]):
-            raise _Bad(f"attachment {record.name!r} fails its CRC")
+            raise _Damaged(f"attachment {record.name!r} fails its CRC")
     return record
 
 
 def _read_chunk(body: bytes):
-    """(records bytes, error) of a Chunk body: decompressed, size- and CRC-checked."""
+    """The records bytes of a Chunk body: decompressed, size- and CRC-checked. `_Damaged` when
+    the content is bad but the record's framing holds (its data ends exactly where the record
+    does), `_Bad` when the framing itself is in doubt."""
     if len(body) < _CHUNK_HEAD.size + 4:
         raise _Bad("chunk record too short")
     _, _, usize, ucrc = _CHUNK_HEAD.unpack_from(body, 0)
@@ -126,9 +148,13 @@ def _read_chunk(body: bytes):
     pos += 8
     if pos + dlen > len(body):
         raise _Bad(f"chunk data of {dlen} bytes overruns its record")
+    # The record's length and the data length it declares agree: its framing holds, a
+    # damaged content can be stepped over. (Bytes after the data, which a later MCAP version
+    # may add, read; but a chunk that holds them and is damaged is not stepped over.)
+    bad = _Damaged if pos + dlen == len(body) else _Bad
     data = memoryview(body)[pos : pos + dlen]
     if usize > MAX_CHUNK_UNCOMPRESSED:
-        raise _Bad(f"chunk claims {usize} uncompressed bytes (limit {MAX_CHUNK_UNCOMPRESSED})")
+        raise bad(f"chunk claims {usize} uncompressed bytes (limit {MAX_CHUNK_UNCOMPRESSED})")
     try:
         if compression == b"":
             raw = data
@@ -141,16 +167,25 @@ def _read_chunk(body: bytes):
                 raise _Bad("lz4 chunk but the lz4 package is missing")
             raw = lz4_frame.decompress(bytes(data))
         else:
-            raise _Bad(f"unknown chunk compression {compression!r}")
+            raise bad(f"unknown chunk compression {compression!r}")
     except _Bad:
         raise
     except Exception as exc:
-        raise _Bad(f"chunk does not decompress ({type(exc).__name__}: {exc})") from None
+        raise bad(f"chunk does not decompress ({type(exc).__name__}: {exc})") from None
     if len(raw) != usize:
-        raise _Bad(f"chunk inflates to {len(raw)} bytes, its header says {usize}")
+        raise bad(f"chunk inflates to {len(raw)} bytes, its header says {usize}")
     if ucrc != 0 and zlib.crc32(raw) != ucrc:
-        raise _Bad("chunk fails its CRC")
-    return raw
+        raise bad("chunk fails its CRC")
+    return raw, bad
+
+
+def _chunk_body_events(body: bytes, offset: int) -> list[tuple]:
+    """The events of a Chunk body (all, or `_Bad` / `_Damaged` as `_read_chunk` says)."""
+    raw, bad = _read_chunk(body)
+    try:
+        return _chunk_events(raw, offset)
+    except _Bad as exc:  # records inside the chunk: its content, not its framing
+        raise bad(str(exc)) from None
 
 
 def _chunk_events(raw, offset: int) -> list[tuple]:
@@ -201,18 +236,20 @@ def _zeros_to_end(f: IO[bytes], head: bytes, remaining: int) -> bool:
         f.seek(pos)
 
 
-def scan(path: str | Path, file: IO[bytes] | None = None) -> Iterator[tuple]:
-    """Scan the MCAP file at `path` from the start (see the module docstring)."""
+def scan(path: str | Path, file: IO[bytes] | None = None, *,
+         skip_damaged: bool = False) -> Iterator[tuple]:
+    """Scan the MCAP file at `path` from the start (see the module docstring): with
+    `skip_damaged`, damaged records whose framing is intact are reported and stepped over."""
     own = file is None
     f = open(path, "rb") if own else file
     try:
-        yield from _scan(f)
+        yield from _scan(f, skip_damaged)
     finally:
         if own:
             f.close()
 
 
-def _scan(f: IO[bytes]) -> Iterator[tuple]:
+def _scan(f: IO[bytes], skip_damaged: bool = False) -> Iterator[tuple]:
     f.seek(0, 2)
     size = f.tell()
     f.seek(0)
@@ -242,7 +279,7 @@ def _scan(f: IO[bytes]) -> Iterator[tuple]:
             what = "before the summary/footer" if not in_summary else "inside the summary"
             # A file with a footer ends with it; reaching its end otherwise means a damaged
             # length skipped over the footer.
-            yield (cut, offset, f"the file ends {where}, {what}")
+            yield _ending(cut, offset, f"the file ends {where}, {what}")
             return
         opcode, length = _HDR.unpack(head)
         if opcode == 0 and _zeros_to_end(f, head, size - offset):
@@ -251,12 +288,12 @@ def _scan(f: IO[bytes]) -> Iterator[tuple]:
             return
         if length > size - offset - 9:
             if opcode in _KNOWN:
-                yield (
+                yield _ending(
                     cut, offset,
                     f"{Opcode(opcode).name} record of {length} bytes runs past the end of the file",
                 )
             else:
-                yield ("corrupt", offset, f"unknown record opcode 0x{opcode:02x}")
+                yield ("corrupt", offset, f"unknown record opcode 0x{opcode:02x}", False)
             return
         body = f.read(length)
         try:
@@ -267,8 +304,7 @@ def _scan(f: IO[bytes]) -> Iterator[tuple]:
             if opcode == Opcode.CHUNK:
                 if in_summary:
                     raise _Bad("chunk record in the summary section")
-                events = _chunk_events(_read_chunk(body), offset)
-                yield from events
+                yield from _chunk_body_events(body, offset)
             elif opcode == Opcode.MESSAGE:
                 if length < _MSG.size:
                     raise _Bad("message record too short")
@@ -313,10 +349,21 @@ def _scan(f: IO[bytes]) -> Iterator[tuple]:
                 elif opcode == Opcode.CHANNEL:
                     yield ("channel", offset, record)
                 # MessageIndex, and other index records in the data section: nothing to do
+        except _Damaged as exc:
+            if not skip_damaged:
+                yield ("corrupt", offset, str(exc), True)
+                return
+            yield ("damaged", offset, str(exc), 9 + length)
         except _Bad as exc:
-            yield ("corrupt", offset, str(exc))
+            yield ("corrupt", offset, str(exc), False)
             return
         offset += 9 + length
+
+
+def _ending(kind: str, offset: int, reason: str) -> tuple:
+    """The terminal event of a file that ends (`kind` "truncated") or whose framing breaks
+    ("corrupt", with `framed` False) at `offset`."""
+    return (kind, offset, reason, False) if kind == "corrupt" else (kind, offset, reason)
 
 
 def read_footer(f: IO[bytes]) -> Footer | None:
@@ -391,7 +438,7 @@ def messages_at(f: IO[bytes], offset: int) -> list[tuple]:
     try:
         if opcode == Opcode.CHUNK:
             body = f.read(length)
-            return [e for e in _chunk_events(_read_chunk(body), offset) if e[0] == "message"]
+            return [e for e in _chunk_body_events(body, offset) if e[0] == "message"]
         if opcode == Opcode.MESSAGE:
             body = f.read(length)
             if length < _MSG.size:

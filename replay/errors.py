@@ -15,8 +15,8 @@ class RecordingError(ValueError):
     """A recording could not be read: truncated, corrupted, foreign, or of another schema version.
 
     `path` is the file, `offset` the byte offset of the bad record (or None), `topic` the
-    channel concerned (or None). The message says what to do, e.g. run
-    `microbench recover IN -o OUT` on a truncated or damaged file.
+    channel concerned (or None), `reason` the message without them. The message says what to
+    do, e.g. run `microbench recover IN -o OUT` on a truncated or damaged file.
     """
 
     def __init__(
@@ -30,6 +30,7 @@ class RecordingError(ValueError):
         self.path = None if path is None else str(path)
         self.offset = offset
         self.topic = topic
+        self.reason = message
         where = []
         if self.path is not None:
             where.append(self.path)

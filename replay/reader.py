@@ -19,6 +19,11 @@ Contract
 - Corrupted data (bad CRC, malformed record), a foreign file (not MCAP, not microbench, or
   a schema version not in READABLE_SCHEMA_VERSIONS) and messages that do not decode raise `RecordingError` naming the
   file, the offset or topic, and what to do. Nothing else escapes from the libraries below.
+- A file `recover --skip-damaged` wrote lists the damaged records it skipped in its
+  `microbench.gaps` metadata: `Recording.gaps` gives them (`Gap`), and its messages read as
+  any file's, the lost steps missing. Strict replay and a resume refuse such a file; a segment
+  with gaps that a later segment resumed from is refused here (`RecordingError`): the
+  checkpoint's message counts, which cut it, counted what the gaps lost.
 - Iterating a Recording yields, in log-time order (segment by segment; within a segment the
   writer guarantees file order is log-time order): `drivers.types.Frame`, `PushRecord`,
   `StepRecord`, `EpisodeRecord`, `SnapshotRecord`. Every iteration reads the files again; no
@@ -147,6 +152,114 @@ class Truncation:
     reason: str
 
 
+StepAt = tuple[int | None, int | None, int | None]  # (episode, step, global step)
+
+
+@dataclass(frozen=True)
+class Gap:
+    """A damaged record `recover --skip-damaged` skipped: at byte `offset` of `source` (the
+    damaged file, as recover was given it), `length` bytes (None: one message of an intact
+    record, which did not decode), and why (`reason`); `path` is the recovered file it is a gap
+    of, as read. `last_step_before` / `first_step_after` are the steps kept on either side of
+    it (None at the file's start or end), `lost_steps` the steps missing between them
+    (episode and step None where they cannot be told; when several gaps lie between the same
+    two kept steps, the first lists them), `steps_lost` how many."""
+
+    path: str
+    source: str
+    offset: int
+    length: int | None
+    reason: str
+    last_step_before: StepAt | None
+    first_step_after: StepAt | None
+    lost_steps: tuple[StepAt, ...]
+    steps_lost: int
+
+    def where(self) -> str:
+        """'at episode 2 step 7' (its first lost step), 'after episode 2 step 6', 'before
+        episode 3 step 0', or 'at offset N of SOURCE'."""
+        named = [s for s in self.lost_steps if s[0] is not None]
+        if named:
+            return f"at episode {named[0][0]} step {named[0][1]}"
+        if self.last_step_before is not None:
+            return f"after episode {self.last_step_before[0]} step {self.last_step_before[1]}"
+        if self.first_step_after is not None:
+            return f"before episode {self.first_step_after[0]} step {self.first_step_after[1]}"
+        return f"at offset {self.offset} of {self.source}"
+
+    def to_dict(self) -> dict:
+        """The JSON-able form `info` and `replay --json` show (`path` with the entry)."""
+        return {"path": self.path, **gap_entry(self)}
+
+
+_GAP_STEP_KEYS = ("episode", "step", "global_step")
+
+
+def _step_dict(step: StepAt | None) -> dict | None:
+    return None if step is None else dict(zip(_GAP_STEP_KEYS, step))
+
+
+def gap_entry(gap: Gap) -> dict:
+    """One entry of the `microbench.gaps` metadata (its JSON list): source, offset, length,
+    reason, last_step_before, first_step_after (each {episode, step, global_step} or null),
+    lost_steps ([{episode, step, global_step}]), steps_lost."""
+    return {"source": gap.source, "offset": gap.offset, "length": gap.length,
+            "reason": gap.reason, "last_step_before": _step_dict(gap.last_step_before),
+            "first_step_after": _step_dict(gap.first_step_after),
+            "lost_steps": [_step_dict(s) for s in gap.lost_steps], "steps_lost": gap.steps_lost}
+
+
+def _step_at(value, nullable_fields: bool) -> StepAt | None:
+    if value is None:
+        return None
+    out = tuple(value[k] for k in _GAP_STEP_KEYS)
+    if not all(v is None and nullable_fields or type(v) is int for v in out):
+        raise ValueError(f"not a step: {value!r}")
+    return out
+
+
+def parse_gaps(path, metadata: dict[str, dict[str, str]]) -> list[Gap]:
+    """The gaps a file's `microbench.gaps` metadata lists (none without it), `path` the file;
+    RecordingError naming the file if the record is malformed."""
+    record = metadata.get(S.META_GAPS)
+    if record is None:
+        return []
+    try:
+        entries = json.loads(record["json"])
+        if not isinstance(entries, list):
+            raise ValueError("not a list")
+        gaps = []
+        for e in entries:
+            length = e["length"]
+            if (type(e["offset"]) is not int or not (length is None or type(length) is int)
+                    or not isinstance(e["source"], str) or not isinstance(e["reason"], str)
+                    or type(e["steps_lost"]) is not int):
+                raise ValueError(f"malformed entry {e!r}")
+            gaps.append(Gap(
+                path=str(path), source=e["source"], offset=e["offset"], length=length,
+                reason=e["reason"], last_step_before=_step_at(e["last_step_before"], False),
+                first_step_after=_step_at(e["first_step_after"], False),
+                lost_steps=tuple(_step_at(s, True) for s in e["lost_steps"]),
+                steps_lost=e["steps_lost"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RecordingError(
+            f"malformed {S.META_GAPS!r} metadata ({type(exc).__name__}: {exc}): the list of the "
+            "damaged records recover skipped is damaged itself; recover the damaged file again "
+            "with --skip-damaged", path=path) from None
+    return gaps
+
+
+def gaps_error(gaps: list[Gap], consequence: str) -> RecordingError:
+    """The error of a consumer that cannot cross a gap: it names the file, how many gaps it
+    has, the first one (where, why, and its place in the damaged file) and `consequence`."""
+    first = gaps[0]
+    n = len(gaps)
+    return RecordingError(
+        f"{n} gap{'s' if n != 1 else ''} where `microbench recover --skip-damaged` skipped "
+        f"damaged records, the first {first.where()} ({first.reason}; offset {first.offset} "
+        f"of {first.source}); {consequence}", path=first.path)
+
+
 @dataclass
 class Segment:
     """One file of a session, as found at open time."""
@@ -159,6 +272,11 @@ class Segment:
     resume_counts: dict[str, int] | None
     cut_counts: dict[str, int] | None = None  # set when a later segment resumes from this one
     cut_by: int | None = None  # the index of that later segment
+
+    @property
+    def gaps(self) -> list[Gap]:
+        """The gaps its `microbench.gaps` metadata lists (`parse_gaps`)."""
+        return parse_gaps(self.path, self.metadata)
 
 
 _SEG_RE = re.compile(r"^(?P<stem>.+)\.seg(?P<n>\d+)\.mcap$")
@@ -350,6 +468,8 @@ def open_recording(
         check_recording_path(p)
     segments = [_read_head(p) for p in paths]
     chain, superseded = _chain(segments)
+    for seg in chain:
+        _check_gaps_before_cut(seg)
     rec = Recording(chain, superseded, allow_truncated=allow_truncated)
     if not allow_truncated:
         for seg in chain:
@@ -366,6 +486,21 @@ def open_recording(
                         "allow_truncated=True to read its complete messages", path=seg.path,
                     )
     return rec
+
+
+def _check_gaps_before_cut(seg: Segment) -> None:
+    """RecordingError for a segment with gaps that a later segment resumed from: the reader
+    cuts it at the checkpoint's message counts, which counted the messages the gaps lost, so
+    past a gap they no longer find where the checkpoint was taken (they would keep steps the
+    resumed run made again)."""
+    gaps = seg.gaps
+    if not gaps or seg.cut_counts is None:
+        return
+    alone = (" copy it under another name to read it alone (a file is read with the segments "
+             "named after it)" if seg.index == 0 else " its steps cannot be read with the session")
+    raise gaps_error(gaps, f"segment {seg.cut_by} resumed from a checkpoint of it, whose message "
+                           "counts include what the gaps lost: where that checkpoint was taken "
+                           f"cannot be found in this file any more;{alone}")
 
 
 _DECODERS = {
@@ -405,7 +540,7 @@ def check_channel(path, offset, channel, schemas):
 
 def decode_message(path, offset, topic, msg_class, data, sequence, hint=None):
     """The typed record of one message; RecordingError if it does not decode (`hint`: what
-    to do, by default `recover_hint(path)`)."""
+    to do, by default `recover_hint(path)`; "" for none)."""
     try:
         msg = msg_class.FromString(data)
         if topic == S.TOPIC_FRAME:
@@ -414,9 +549,10 @@ def decode_message(path, offset, topic, msg_class, data, sequence, hint=None):
             return S.compressed_image_to_frame(msg, sequence)
         return _DECODERS[topic](msg)
     except Exception as exc:  # DecodeError, ValueError from the checks in schema.py
+        hint = recover_hint(path) if hint is None else hint
         raise RecordingError(
             f"a {msg_class.DESCRIPTOR.full_name} message does not decode "
-            f"({type(exc).__name__}: {exc}); {hint or recover_hint(path)}",
+            f"({type(exc).__name__}: {exc})" + (f"; {hint}" if hint else ""),
             path=path, offset=offset, topic=topic,
         ) from None
 
@@ -432,6 +568,14 @@ class Recording:
         self.superseded = superseded
         self.truncations: list[Truncation] = []
         self._attachments: list[Attachment] | None = None
+        self._gaps = [gap for seg in segments for gap in seg.gaps]
+
+    @property
+    def gaps(self) -> list[Gap]:
+        """The gaps of the segments read, in order: damaged records `recover --skip-damaged`
+        skipped (their `microbench.gaps` metadata). Strict replay and a resume refuse a
+        recording with gaps; the other readers read across them."""
+        return list(self._gaps)
 
     # ----------------------------------------------------------------- identity & metadata
 
@@ -641,9 +785,11 @@ class Recording:
                     )
                 return
             elif kind in ("corrupt", "foreign"):
+                skip = (", and with --skip-damaged the complete steps after this damaged record "
+                        "too" if kind == "corrupt" and event[3] else "")
                 raise RecordingError(
                     f"corrupted: {event[2]}; {hint} (it keeps what comes before "
-                    "this offset)", path=path, offset=event[1],
+                    f"this offset{skip})", path=path, offset=event[1],
                 )
 
     def _short_of_checkpoint(self, seg: Segment, offset: int, counts: dict[str, int]) -> None:

@@ -5,7 +5,29 @@ Contract
 - `src` is one segment file of ours (else RecordingError, as open_recording). It is read with
   the streaming scan up to its end, its cut (a crash), or its first corrupted record: a
   malformed record, or a message of ours that does not decode (every one is decoded, so that
-  `dst` reads); nothing from there on is kept.
+  `dst` reads); nothing from there on is kept. The report says when that record is damaged
+  with its framing (opcode and length) intact (`skippable`), which `skip_damaged` goes past.
+- `skip_damaged=True` (`microbench recover --skip-damaged`) skips, instead of stopping at it,
+  a damaged record whose framing is intact: a chunk that fails its CRC, does not decompress
+  or holds malformed records, while its length agrees with the data it declares; an
+  attachment that fails its CRC; a message of ours that does not decode (alone: the rest of
+  its chunk is kept). The scan goes on with the next record. Where the framing itself is
+  broken (a length that runs past the end of the file or disagrees with the chunk's own, an
+  unknown opcode where a record must start, any other malformed record) it stops there as
+  without the option: nothing past that point can be located without guessing, and no
+  byte-level resynchronisation is attempted. The steps that lose their step record, push or
+  frame to a skipped record are dropped by the completeness rules below, and so are, next to
+  a skipped record, the reset or lost pushes whose frame is gone, and the frames of steps
+  that are dropped. Every skipped record is listed in a `microbench.gaps` metadata record of
+  `dst` ({"json": a JSON list}, one entry per skipped record: `source` (src as given),
+  `offset` of the record in it, `length` in bytes (null for a message), `reason`,
+  `last_step_before` and `first_step_after` ({episode, step, global_step} of the steps kept
+  on either side, or null), `lost_steps` (the steps missing between them, from their global
+  step numbers; episode and step null where they cannot be told; the first of several gaps
+  between the same two kept steps lists them) and `steps_lost`). A src that has such a record
+  (recovered with gaps before) keeps its entries, first. `open_recording(dst).gaps` reads
+  them; strict replay and `learn --resume` refuse a file with gaps, the other readers read
+  across them.
 - `dst` receives a valid, indexed MCAP file (summary, chunk/message/attachment/metadata
   indexes, footer) that any MCAP reader opens: the same metadata records (so segment
   and resume information are kept), schemas and channels, every attachment read, and every
@@ -33,7 +55,9 @@ Contract
 
 from __future__ import annotations
 
+import json
 import os
+from bisect import bisect_left
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -43,14 +67,20 @@ from . import _scan
 from . import schema as S
 from .durable import fsync_folder
 from .errors import RecordingError
-from .reader import (_read_head, check_channel, check_recording_path,
-                     damaged_channel_error, decode_message)
+from .reader import (Gap, _read_head, check_channel, check_recording_path,
+                     damaged_channel_error, decode_message, gap_entry, parse_gaps)
+
+#: At most this many lost steps are named in a gap's entry (`steps_lost` counts them all).
+MAX_NAMED_LOST_STEPS = 1000
 
 
 @dataclass
 class RecoveryReport:
     """What `recover` did. `ended` is how src ended: "complete", "truncated" or "corrupt";
-    `offset` and `reason` say where and why for the last two."""
+    `offset` and `reason` say where and why for the last two. `skippable`: src ended
+    "corrupt" at a damaged record whose framing is intact, which `skip_damaged=True` skips.
+    `gaps`: the entries of the `microbench.gaps` record written (those src had, then the
+    records skipped this time), empty without one."""
 
     src: str
     dst: str
@@ -62,16 +92,20 @@ class RecoveryReport:
     kept: dict[str, int] = field(default_factory=dict)
     dropped: dict[str, int] = field(default_factory=dict)
     attachments_kept: int = 0
+    skippable: bool = False
+    gaps: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def _messages(path: Path):
-    """(ordinal, topic, msg_class, event) for each message of ours, plus other events."""
+def _messages(path: Path, skip_damaged: bool = False):
+    """(ordinal, topic, msg_class, event) for each message of ours, plus other events: a
+    skipped damaged record as ("damaged", offset, reason, length), and last ("end", kind,
+    offset, reason, framed)."""
     schemas, channels = {}, {}
     ordinal = 0
-    for event in _scan.scan(path):
+    for event in _scan.scan(path, skip_damaged=skip_damaged):
         kind = event[0]
         if kind == "schema":
             schemas[event[2].id] = event[2]
@@ -81,19 +115,220 @@ def _messages(path: Path):
             entry = channels.get(event[2])
             if entry is None:
                 # A message on a channel never defined: treat as corruption, stop here.
-                yield ("end", "corrupt", event[1], f"message on unknown channel {event[2]}")
+                yield ("end", "corrupt", event[1], f"message on unknown channel {event[2]}",
+                       False)
                 return
             yield ("message", ordinal, entry[0], entry[1], event)
             ordinal += 1
             continue
+        elif kind == "damaged":
+            yield event
+            continue
         if kind in ("complete", "truncated", "corrupt", "foreign"):
-            yield ("end", kind, event[1], event[2] if len(event) > 2 else "")
+            yield ("end", kind, event[1], event[2] if len(event) > 2 else "",
+                   len(event) > 3 and event[3])
             return
         yield ("other", event)
 
 
-def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> RecoveryReport:
-    """Rewrite `src` into a valid, indexed `dst` keeping every complete step (module doc)."""
+@dataclass
+class _Survey:
+    """What pass 1 learns of src: its steps and pushes, where it stops being readable, and
+    (with skip_damaged) the records it skipped. Ordinals count src's messages in file order."""
+
+    skip_damaged: bool
+    steps: list = field(default_factory=list)  # (ordinal, (episode, step), next frame, global step)
+    push_keys: set = field(default_factory=set)  # (episode, step) of every push
+    stepless_pushes: set = field(default_factory=set)  # ordinals of reset and lost pushes kept
+    # skip_damaged: ordinal of a step push -> ((episode, step), ordinal of the frame after it)
+    step_push_frames: dict = field(default_factory=dict)
+    frame_seqs: set = field(default_factory=set)
+    last_episode_end: int = -1  # the ordinal of the last episode end or snapshot
+    episode_steps: dict = field(default_factory=dict)  # episode index -> its record's steps
+    ours: set = field(default_factory=set)  # our topics that have a channel
+    others: dict = field(default_factory=dict)  # messages on topics we do not read
+    ended: tuple = ("complete", None, "", False)  # kind, offset, reason, framed
+    stop: int | None = None  # the ordinal of the message that does not decode (no skipping)
+    bad: set = field(default_factory=set)  # skip_damaged: ordinals of messages skipped
+    gaps: list = field(default_factory=list)  # [offset, length, reason, ordinal after it]
+    old_gaps: list = field(default_factory=list)  # src's own microbench.gaps entries
+    # a reset or lost push waiting for its frame, a step push for its frame (skip_damaged)
+    _pending_stepless: int | None = None
+    _pending_step_push: tuple | None = None
+
+    def damaged(self, offset: int, length: int | None, reason: str, ordinal: int) -> None:
+        """A skipped record (or message) before message `ordinal`: what waited for a frame
+        across it has lost it."""
+        if length is None and self.gaps and self.gaps[-1][0] == offset:
+            return  # another message of the same chunk: one gap
+        self.gaps.append([offset, length, reason, ordinal])
+        self._pending_stepless = self._pending_step_push = None
+
+    def message(self, ordinal: int, topic: str, rec, sequence: int) -> None:
+        """Note one decoded message of ours."""
+        if topic == S.TOPIC_FRAME:
+            self.frame_seqs.add(sequence)
+            if self._pending_stepless is not None:
+                self.stepless_pushes.add(self._pending_stepless)
+            if self._pending_step_push is not None:
+                self.step_push_frames[self._pending_step_push[0]] = (
+                    self._pending_step_push[1], ordinal)
+            self._pending_stepless = self._pending_step_push = None
+            return
+        self._pending_stepless = self._pending_step_push = None
+        if topic in (S.TOPIC_EPISODE, S.TOPIC_SNAPSHOT):
+            self.last_episode_end = ordinal
+            if topic == S.TOPIC_EPISODE:
+                self.episode_steps[rec.index] = rec.steps
+        elif topic == S.TOPIC_PUSH:
+            key = (rec.episode, rec.step)
+            self.push_keys.add(key)
+            if rec.step < 0 or rec.lost:
+                if self.skip_damaged:  # kept once its frame follows it
+                    self._pending_stepless = ordinal
+                else:
+                    self.stepless_pushes.add(ordinal)
+            elif self.skip_damaged:
+                self._pending_step_push = (ordinal, key)
+        elif topic == S.TOPIC_STEP:
+            self.steps.append((ordinal, (rec.episode, rec.step), rec.next_frame_sequence,
+                               rec.global_step))
+
+
+def _survey(src: Path, skip_damaged: bool) -> _Survey:
+    """Pass 1: which steps are complete, and where src stops being readable: its end, or the
+    first message of ours that does not decode (pass 2 copies nothing from there on); with
+    `skip_damaged`, the damaged records and messages skipped instead."""
+    survey = _Survey(skip_damaged)
+    ordinal = 0  # the ordinal of the next message
+    try:
+        for item in _messages(src, skip_damaged):
+            if item[0] == "end":
+                survey.ended = item[1:]
+                break
+            if item[0] == "damaged":
+                survey.damaged(item[1], item[3], item[2], ordinal)
+                continue
+            if item[0] == "other":
+                event = item[1]
+                if event[0] == "channel" and event[2].topic in S.TOPICS:
+                    survey.ours.add(event[2].topic)
+                elif event[0] == "metadata" and event[2] == S.META_GAPS:
+                    survey.old_gaps = [gap_entry(g) for g in parse_gaps(src, {S.META_GAPS: event[3]})]
+                continue
+            _, ordinal, topic, cls, event = item
+            if cls is None:
+                survey.others[topic] = survey.others.get(topic, 0) + 1
+                ordinal += 1
+                continue
+            try:
+                rec = decode_message(src, event[1], topic, cls, event[6], event[5],
+                                     hint="" if skip_damaged else
+                                     "nothing from this message on is kept")
+            except RecordingError as exc:
+                if skip_damaged:
+                    survey.bad.add(ordinal)
+                    survey.damaged(event[1], None, f"{exc.reason} (on {topic})", ordinal)
+                    ordinal += 1
+                    continue
+                survey.ended = ("corrupt", event[1], str(exc), True)
+                survey.stop = ordinal
+                break
+            survey.message(ordinal, topic, rec, event[5])
+            ordinal += 1
+    except OSError as exc:
+        raise RecordingError(f"cannot read the file ({exc})", path=src) from None
+    return survey
+
+
+@dataclass
+class _Plan:
+    """What pass 2 keeps, from the survey."""
+
+    complete: set  # ordinals of complete step records
+    complete_keys: set  # their (episode, step)
+    referenced_frames: set  # their next frame sequences
+    settled: int  # what follows this ordinal is the step in flight
+    dropped_frames: set  # skip_damaged: ordinals of frames of dropped steps
+    dropped_frame_seqs: set  # skip_damaged: next frame sequences of dropped step records
+
+
+def _plan(survey: _Survey) -> _Plan:
+    """The complete steps, and what pass 2 drops besides the incomplete ones (module doc)."""
+    complete = {o for o, key, nxt, _ in survey.steps
+                if key in survey.push_keys and nxt in survey.frame_seqs}
+    complete_keys = {key for o, key, _, _ in survey.steps if o in complete}
+    referenced = {nxt for o, _, nxt, _ in survey.steps if o in complete}
+    # What follows both the last complete step and the last episode end is the step in flight.
+    settled = max(max(complete) if complete else -1, survey.last_episode_end)
+    dropped_frames, dropped_seqs = set(), set()
+    if survey.skip_damaged:
+        dropped_frames = {frame for key, frame in survey.step_push_frames.values()
+                          if key not in complete_keys}
+        dropped_seqs = {nxt for o, _, nxt, _ in survey.steps if o not in complete} - referenced
+    return _Plan(complete, complete_keys, referenced, settled, dropped_frames, dropped_seqs)
+
+
+def _infer_step(g: int, before: tuple, after: tuple, episode_steps: dict) -> tuple:
+    """(episode, step) of the lost global step `g` between the kept steps `before` and
+    `after` ((episode, step, global step) each), or (None, None) where it cannot be told: the
+    steps just before `after` in its episode are its own; those after `before` are its
+    episode's while it lasts (its record's step count, or the next episode is `after`'s)."""
+    be, bs, bg = before
+    ae, as_, ag = after
+    if g >= ag - as_:
+        return (ae, as_ - (ag - g))
+    n = episode_steps.get(be)
+    if (n is not None and bs + g - bg < n) or (n is None and ae == be + 1):
+        return (be, bs + g - bg)
+    return (None, None)
+
+
+def _lost_steps(before, after, dropped: list, episode_steps: dict) -> tuple[list, int]:
+    """The steps lost between the kept steps `before` and `after` ((episode, step, global
+    step) or None), and how many: by their global step numbers when both are known (named
+    from the dropped step records `dropped`, (ordinal, (episode, step), global step), or
+    inferred), else the dropped step records alone."""
+    if before is not None and after is not None and after[2] > before[2]:
+        named = {g: key for _, key, g in dropped}
+        gs = range(before[2] + 1, after[2])
+        lost = [(*(named.get(g) or _infer_step(g, before, after, episode_steps)), g)
+                for g in gs[:MAX_NAMED_LOST_STEPS]]
+        return lost, len(gs)
+    lost = [(*key, g) for _, key, g in dropped]
+    return lost[:MAX_NAMED_LOST_STEPS], len(lost)
+
+
+def _gap_entries(src: Path, survey: _Survey, plan: _Plan) -> list[dict]:
+    """The `microbench.gaps` entries of the records this recovery skipped (module doc)."""
+    kept = sorted((o, (*key, g)) for o, key, _, g in survey.steps if o in plan.complete)
+    kept_ordinals = [o for o, _ in kept]
+    dropped = sorted((o, key, g) for o, key, _, g in survey.steps
+                     if o not in plan.complete and o < plan.settled)
+    entries, listed = [], set()
+    for offset, length, reason, at in survey.gaps:
+        i = bisect_left(kept_ordinals, at)
+        before = kept[i - 1] if i > 0 else None
+        after = kept[i] if i < len(kept) else None
+        lost, count = [], 0
+        if i not in listed:  # the first gap between these two kept steps lists their loss
+            listed.add(i)
+            lo = before[0] if before else -1
+            hi = after[0] if after else plan.settled
+            lost, count = _lost_steps(before and before[1], after and after[1],
+                                      [d for d in dropped if lo < d[0] < hi],
+                                      survey.episode_steps)
+        entries.append(gap_entry(Gap(
+            path="", source=str(src), offset=offset, length=length, reason=reason,
+            last_step_before=before and before[1], first_step_after=after and after[1],
+            lost_steps=tuple(lost), steps_lost=count)))
+    return entries
+
+
+def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False,
+            skip_damaged: bool = False) -> RecoveryReport:
+    """Rewrite `src` into a valid, indexed `dst` keeping every complete step; with
+    `skip_damaged`, past the damaged records whose framing is intact too (module doc)."""
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
         raise ValueError(f"recover needs another destination than its source {src}")
@@ -102,66 +337,52 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
     check_recording_path(src)
     _read_head(src)  # identity and schema version, RecordingError if not ours
 
-    # Pass 1: which steps are complete, and where the file stops being readable: its end, or
-    # the first message of ours that does not decode (pass 2 copies nothing from there on).
-    steps = []  # (ordinal, (episode, step), next_frame_sequence)
-    push_keys: set[tuple[int, int]] = set()
-    stepless_pushes: set[int] = set()  # ordinals of reset and lost pushes
-    frame_seqs: set[int] = set()
-    ended = ("complete", None, "")
-    stop = None  # the ordinal of the message that does not decode
-    last_episode_end = -1  # the ordinal of the last episode end or snapshot
-    ours: set[str] = set()  # our topics that have a channel
-    others: dict[str, int] = {}  # messages on topics we do not read
-    try:
-        for item in _messages(src):
-            if item[0] == "end":
-                ended = item[1:]
-                break
-            if item[0] == "other" and item[1][0] == "channel" and item[1][2].topic in S.TOPICS:
-                ours.add(item[1][2].topic)
-            if item[0] != "message":
-                continue
-            _, ordinal, topic, cls, event = item
-            if cls is None:
-                others[topic] = others.get(topic, 0) + 1
-                continue
-            try:
-                rec = decode_message(src, event[1], topic, cls, event[6], event[5],
-                                     hint="nothing from this message on is kept")
-            except RecordingError as exc:
-                ended = ("corrupt", event[1], str(exc))
-                stop = ordinal
-                break
-            if topic == S.TOPIC_FRAME:
-                frame_seqs.add(event[5])
-            elif topic in (S.TOPIC_EPISODE, S.TOPIC_SNAPSHOT):
-                last_episode_end = ordinal
-            elif topic in (S.TOPIC_PUSH, S.TOPIC_STEP):
-                if topic == S.TOPIC_PUSH:
-                    push_keys.add((rec.episode, rec.step))
-                    if rec.step < 0 or rec.lost:
-                        stepless_pushes.add(ordinal)
-                else:
-                    steps.append((ordinal, (rec.episode, rec.step), rec.next_frame_sequence))
-    except OSError as exc:
-        raise RecordingError(f"cannot read the file ({exc})", path=src) from None
+    survey = _survey(src, skip_damaged)
+    ended = survey.ended
     if ended[0] == "foreign":
         raise RecordingError(f"{ended[2]}; not a microbench recording", path=src, offset=ended[1])
-    missing = [t for t in S.TOPICS if t not in ours]
-    if missing and others:
-        listed = ", ".join(f"{t} ({n} messages)" for t, n in sorted(others.items()))
+    missing = [t for t in S.TOPICS if t not in survey.ours]
+    if missing and survey.others:
+        listed = ", ".join(f"{t} ({n} messages)" for t, n in sorted(survey.others.items()))
         raise damaged_channel_error(src, missing, listed,
                                     "recovering would drop them: nothing was written")
-    complete = {
-        ordinal for ordinal, key, nxt in steps if key in push_keys and nxt in frame_seqs
-    }
-    complete_keys = {key for ordinal, key, _ in steps if ordinal in complete}
-    referenced_frames = {nxt for ordinal, _, nxt in steps if ordinal in complete}
-    # What follows both the last complete step and the last episode end is the step in flight.
-    settled = max(max(complete) if complete else -1, last_episode_end)
+    plan = _plan(survey)
+    gaps = survey.old_gaps + _gap_entries(src, survey, plan)
+    kept, dropped, attachments = _write(src, dst, survey, plan, gaps)
+    return RecoveryReport(
+        src=str(src), dst=str(dst), ended=ended[0], offset=ended[1], reason=ended[2],
+        steps_kept=len(plan.complete), steps_dropped=len(survey.steps) - len(plan.complete),
+        kept=kept, dropped=dropped, attachments_kept=attachments,
+        skippable=ended[0] == "corrupt" and bool(ended[3]), gaps=gaps,
+    )
 
-    # Pass 2: copy what is kept.
+
+def _keep(survey: _Survey, plan: _Plan, src: Path, ordinal: int, topic: str, cls, event) -> bool:
+    """Whether pass 2 copies message `ordinal` (module doc)."""
+    if ordinal in survey.bad:
+        return False  # skipped: it does not decode
+    if ordinal > plan.settled and topic in (S.TOPIC_FRAME, S.TOPIC_PUSH, S.TOPIC_STEP):
+        return False  # the step in flight
+    if cls is None:
+        return True  # a topic we do not read: copied as it is
+    if topic == S.TOPIC_STEP:
+        return ordinal in plan.complete
+    if topic == S.TOPIC_PUSH:
+        return (ordinal in survey.stepless_pushes
+                or _push_key(src, event, cls) in plan.complete_keys)
+    if topic == S.TOPIC_FRAME:
+        if event[5] in plan.referenced_frames:
+            return True
+        if ordinal in plan.dropped_frames or event[5] in plan.dropped_frame_seqs:
+            return False  # the frame of a step dropped next to a gap
+        return ordinal < plan.settled
+    return True
+
+
+def _write(src: Path, dst: Path, survey: _Survey, plan: _Plan,
+           gaps: list[dict]) -> tuple[dict, dict, int]:
+    """Pass 2: copy what is kept to `dst` (through a temporary file, synced and renamed) and
+    the gaps' record after the header; (kept, dropped) messages per topic, attachments."""
     kept = {t: 0 for t in S.TOPICS}
     dropped = {t: 0 for t in S.TOPICS}
     attachments = 0
@@ -173,17 +394,22 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
         schemas: dict[int, object] = {}
         started = False
         try:
-            for item in _messages(src):
+            for item in _messages(src, survey.skip_damaged):
                 if item[0] == "end":
                     break
+                if item[0] == "damaged":
+                    continue
                 if item[0] == "other":
                     event = item[1]
                     kind = event[0]
                     if kind == "header":
                         writer.start(profile=event[2].profile, library=event[2].library)
                         started = True
+                        if gaps:
+                            writer.add_metadata(S.META_GAPS, {"json": json.dumps(gaps)})
                     elif kind == "metadata":
-                        writer.add_metadata(event[2], event[3])
+                        if event[2] != S.META_GAPS:  # src's own: merged into the one above
+                            writer.add_metadata(event[2], event[3])
                     elif kind == "attachment":
                         a = event[2]
                         writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
@@ -203,20 +429,9 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
                         )
                     continue
                 _, ordinal, topic, cls, event = item
-                if stop is not None and ordinal >= stop:
+                if survey.stop is not None and ordinal >= survey.stop:
                     break  # the message that does not decode: pass 1 read no further
-                if ordinal > settled and topic in (S.TOPIC_FRAME, S.TOPIC_PUSH, S.TOPIC_STEP):
-                    keep = False  # the step in flight
-                elif cls is None:
-                    keep = True  # a topic we do not read: copied as it is
-                elif topic == S.TOPIC_STEP:
-                    keep = ordinal in complete
-                elif topic == S.TOPIC_PUSH:
-                    keep = ordinal in stepless_pushes or _push_key(src, event, cls) in complete_keys
-                elif topic == S.TOPIC_FRAME:
-                    keep = ordinal < settled or event[5] in referenced_frames
-                else:
-                    keep = True
+                keep = _keep(survey, plan, src, ordinal, topic, cls, event)
                 counts = kept if keep else dropped
                 counts[topic] = counts.get(topic, 0) + 1
                 if keep:
@@ -233,11 +448,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False) -> Rec
             raise
     os.replace(tmp, dst)
     fsync_folder(Path(dst).parent)  # the rename too: a power cut finds the recovered file
-    return RecoveryReport(
-        src=str(src), dst=str(dst), ended=ended[0], offset=ended[1], reason=ended[2],
-        steps_kept=len(complete), steps_dropped=len(steps) - len(complete),
-        kept=kept, dropped=dropped, attachments_kept=attachments,
-    )
+    return kept, dropped, attachments
 
 
 def _push_key(path, event, cls):

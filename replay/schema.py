@@ -58,6 +58,8 @@ META_SESSION = "microbench.session"  # session_id, segment, schema_version, lear
 META_CONFIG = "microbench.config"  # {"toml": configuration text}
 META_VERSIONS = "microbench.versions"  # {package: version}
 META_GEOMETRY = "microbench.geometry"  # {"json": the bench's BenchGeometry.to_dict() as JSON}
+# {"json": the damaged records `recover --skip-damaged` skipped, a JSON list (replay/recover.py)}
+META_GAPS = "microbench.gaps"
 RESERVED_PREFIX = "microbench."
 
 MESSAGE_CLASSES = {
