@@ -132,15 +132,45 @@ def info(paths, as_json):
     for key, value in summary.items():
         if key == "configuration":
             continue
+        if key == "gaps":
+            for line in _gap_lines(value):
+                click.echo(line)
+            continue
         click.echo(f"{key}: {value}")
+
+
+def _gap_lines(gaps: list[dict]) -> list[str]:
+    """`info`'s lines for a recording's gaps: 'gaps: none', or their number and one line each
+    (where in the damaged file, why, the steps lost)."""
+    if not gaps:
+        return ["gaps: none"]
+    lost = sum(g["steps_lost"] for g in gaps)
+    lines = [f"gaps: {len(gaps)} damaged record(s) skipped by `recover --skip-damaged`, "
+             f"{counted(lost, 'step')} lost (strict replay and --resume refuse this recording; "
+             "counterfactual and open-loop replay read across the gaps)"]
+    for g in gaps:
+        named = [f"episode {s['episode']} step {s['step']}" for s in g["lost_steps"]
+                 if s["episode"] is not None]
+        what = (f"lost {', '.join(named[:5])}" + (f" and {len(named) - 5} more" if len(named) > 5
+                                                  else "")
+                if named else f"{counted(g['steps_lost'], 'step')} lost")
+        lines.append(f"  {g['path']}: offset {g['offset']} of {g['source']} ({g['reason']}): "
+                     f"{what}")
+    return lines
 
 
 @main.command()
 @click.argument("src", type=click.Path())
 @click.option("-o", "--out", "dst", required=True, type=click.Path(dir_okay=False), help="Repaired file.")
 @click.option("-f", "--force", is_flag=True, help="Replace OUT if it exists.")
-def recover(src, dst, force):
-    """Rewrite a truncated recording (a crash) into a valid, indexed one with every complete step."""
+@click.option("--skip-damaged", is_flag=True,
+              help="Skip a damaged record whose framing is intact (a chunk failing its CRC, a "
+                   "message that does not decode) and keep the steps after it; OUT lists the "
+                   "gaps (strict replay and --resume refuse it, counterfactual and open-loop "
+                   "replay read across them). A broken length still stops there.")
+def recover(src, dst, force, skip_damaged):
+    """Rewrite a truncated recording (a crash) into a valid, indexed one with every complete
+    step; with --skip-damaged, past damaged records too."""
     from replay import RecordingError
     from replay import recover as do_recover
     if Path(src).resolve() == Path(dst).resolve():
@@ -150,7 +180,7 @@ def recover(src, dst, force):
         _fail(f"{dst} exists; pass -f to replace it, or give another -o")
     _checked(check_output_file, dst, "-o")
     try:
-        report = do_recover(src, dst, overwrite=force)
+        report = do_recover(src, dst, overwrite=force, skip_damaged=skip_damaged)
     except (RecordingError, ValueError, FileExistsError) as exc:
         _fail(str(exc))
     except OSError as exc:
@@ -167,6 +197,13 @@ def _recovery_text(report) -> str:
             f"({counted(kept.get(S.TOPIC_FRAME, 0), 'frame')}, "
             f"{counted(kept.get(S.TOPIC_EPISODE, 0), 'episode')}), "
             f"dropped {report.steps_dropped}")
+    new_gaps = [g for g in report.gaps if g["source"] == report.src]
+    if new_gaps:
+        lost = sum(g["steps_lost"] for g in new_gaps)
+        text += (f"; skipped {counted(len(new_gaps), 'damaged record')} "
+                 f"({counted(lost, 'step')} lost), listed in {report.dst} as gaps: "
+                 + "; ".join(f"offset {g['offset']} ({g['reason']})" for g in new_gaps[:3])
+                 + (f"; and {len(new_gaps) - 3} more" if len(new_gaps) > 3 else ""))
     if report.ended == "complete":
         return text + f"; {report.src} ended properly"
     text += f"; {report.src} {report.ended} at offset {report.offset}: {report.reason}"
@@ -176,6 +213,10 @@ def _recovery_text(report) -> str:
         unread = 0
     if unread > 0:  # past a corrupt chunk there may be many steps, which nothing can read
         text += f"; its last {unread:,} bytes, from there on, are not read (what they hold is lost)"
+        if report.skippable:
+            text += (f"; that damaged record's framing is intact: `microbench recover "
+                     f"{report.src} -o {report.dst} -f --skip-damaged` skips it and keeps the "
+                     "complete steps after it")
     return text
 
 

@@ -24,7 +24,10 @@
 accepted there; `"sim"` is refused.
 
 Every result holds `steps`, `divergences`, `states_match`, `q_sha256` (and `coverage` for
-counterfactual runs). `ok` is what the command's exit status reports: 0 if ok, 1 if not
+counterfactual runs). A recording with gaps (`recover --skip-damaged` skipped damaged records
+in it) is refused by strict replay (`RecordingError` naming the first gap); open-loop and
+counterfactual replay read across them (a step after a gap is not compared with the frame
+before it) and list them under `gaps` (`Gap.to_dict()` each). `ok` is what the command's exit status reports: 0 if ok, 1 if not
 (a divergence, a state or Q mismatch), 2 for unusable input (a `RecordingError`, an unrecorded
 pair without fallback, a bad option).
 """
@@ -51,6 +54,7 @@ from replay.errors import RecordingError, ReplayDivergence, ReplayError
 from replay.records import q_sha256
 from replay.script import ResetFrame, ResetPush, Step, iter_script
 from replay.schema import TOPIC_STEP
+from replay.strict import refuse_gaps
 
 from .config import ConfigError, config_from_dict
 from .events import EpisodeEnded, StatelessSink, StepDone
@@ -172,6 +176,7 @@ def _strict_one(recording, *, learner=None, episodes=None, progress=False) -> di
     session was stopped in (Ctrl-C, a crash), to the last recorded one. The Q is compared
     with the snapshot of the last complete episode, and the final Q with the checkpoint the
     session attached when it ended, if it ended there."""
+    refuse_gaps(recording)  # before reading it through
     counts, _, _ = recording.count_messages()
     snapshots = {snap.episode: snap.q_sha256 for snap in recording.snapshots()}
     ends = [e.steps for e in recording.episodes()]
@@ -249,6 +254,12 @@ def _truncated(recordings, *, read: bool = True) -> list[dict]:
         cuts += [{"path": t.path, "offset": t.offset, "reason": t.reason}
                  for t in recording.truncations]
     return cuts
+
+
+def _gaps(recordings) -> list[dict]:
+    """The gaps of `recordings` (damaged records `recover --skip-damaged` skipped), each as
+    `Gap.to_dict()`: the replay read across them (a missing step is data it did not have)."""
+    return [gap.to_dict() for recording in recordings for gap in recording.gaps]
 
 
 def _attached_checkpoint_q(recording, task, steps: int) -> str | None:
@@ -329,6 +340,9 @@ def _open_loop(paths, *, learner=None, seed=None, progress=False) -> dict:
                 "them together, with the first one's goal)", path=recording.paths[0])
         locator = PartLocator(task.geometry, rconfig.locator)
         unseen = before_state = object()  # no frame before the first push of a bench
+        # the first step kept after a gap starts where no frame of this file shows the part
+        after_gap = {gap.first_step_after[:2] for gap in recording.gaps
+                     if gap.first_step_after is not None}
         def state_in(frame):
             try:
                 return task.state_of(locator.locate(frame))
@@ -343,6 +357,8 @@ def _open_loop(paths, *, learner=None, seed=None, progress=False) -> dict:
             if not isinstance(item, Step):
                 continue
             rec = item.record
+            if (rec.episode, rec.step) in after_gap:
+                before_state = unseen
             after_state = state_in(item.frame)
             located += 1
             bad = {}
@@ -370,7 +386,8 @@ def _open_loop(paths, *, learner=None, seed=None, progress=False) -> dict:
             "agreement": round(agree / steps, 4) if steps else None,
             "q_sha256": q_sha256(lrn.values()), "wall_s": round(wall, 3),
             "steps_per_s": round(steps / wall, 1) if wall > 0 else None,
-            "truncated": _truncated(recordings), "ok": mismatches == 0}
+            "truncated": _truncated(recordings), "gaps": _gaps(recordings),
+            "ok": mismatches == 0}
 
 
 def _counterfactual(paths, *, learner=None, fallback=None, seed=None, episodes=None,
@@ -393,7 +410,7 @@ def _counterfactual(paths, *, learner=None, fallback=None, seed=None, episodes=N
             "model_pushes": bench.model_pushes, "fallback_pushes": bench.fallback_pushes,
             "coverage": bench.model.coverage(), "q_sha256": result.q_sha256,
             "wall_s": round(wall, 3), "steps_per_s": round(steps / wall, 1) if wall > 0 else None,
-            "truncated": _truncated(recordings, read=False),
+            "truncated": _truncated(recordings, read=False), "gaps": _gaps(recordings),
             "ok": bench.state_mismatches == 0}
 
 
@@ -465,6 +482,10 @@ def _summary(out: dict) -> list[str]:
                          "checkpoint the session attached when it ended)")
         if "recorded_q_sha256" not in r:
             lines.append(f"  final Q sha256 {r['q_sha256']}")
+        if r.get("gaps"):
+            lost = sum(g["steps_lost"] for g in r["gaps"])
+            lines.append(f"  read across {len(r['gaps'])} gap(s) where recover --skip-damaged "
+                         f"skipped damaged records ({lost} steps missing)")
         if "agreement" in r:
             lines.append(f"  greedy agreement with the recorded actions: {r['agreement']}")
         if "coverage" in r:

@@ -15,7 +15,8 @@ Contracts (`learn` applies them before the bench opens, so a mistake costs nothi
 - A resumed session needs its first file where the checkpoint expects it, and writes the next
   segment file; neither it nor any later segment may exist (they hold steps the checkpoint
   has not seen), unless `force`, which removes them all once the bench is open:
-  `CheckpointError` / `SessionFileError` otherwise.
+  `CheckpointError` / `SessionFileError` otherwise. A segment it continues that has gaps (a
+  file `recover --skip-damaged` wrote, put in its place) is refused with `RecordingError`.
 """
 
 from __future__ import annotations
@@ -163,6 +164,7 @@ def check_resumed_recording(state: dict, checkpoint: str, session_id: str,
     _check_recording_session(first, session_id, checkpoint)
     segment = RecorderPosition.from_dict(state["position"]).segment + 1
     _check_segments_before(first, segment - 1, checkpoint, session_id)
+    _refuse_gaps(first, segment - 1, checkpoint)
     following = segment_path(first, segment)
     # Any segment from `segment` on belongs to a run this checkpoint has not seen (resumed
     # from it before, or from a later checkpoint written elsewhere): the reader would chain
@@ -238,6 +240,35 @@ def _check_segments_before(first: Path, current: int, checkpoint: str,
         except RecordingError:
             return  # unreadable: reported by the replay that reads it, not a reason to stop
         _refuse_other_session(path, head.session["session_id"], session_id, checkpoint)
+        resumes = head.resumes_segment
+        current = current - 1 if resumes is None else min(int(resumes), current - 1)
+
+
+def _refuse_gaps(first: Path, current: int, checkpoint: str) -> None:
+    """`RecordingError` if a segment the resumed run continues (`current`, the one the
+    checkpoint was written in, and those it continues back to `first`) has gaps: a file
+    `microbench recover --skip-damaged` wrote, put in the recording's place. The next segment
+    would resume from the checkpoint's message counts, which count what the gaps lost: the
+    session would not read any more. (`_check_segments_before` has checked that they are
+    there.)"""
+    from replay import RecordingError
+    from replay.reader import _read_head, gaps_error
+    from replay.writer import segment_path
+    while True:
+        path = segment_path(first, current)
+        try:
+            head = _read_head(path)
+        except RecordingError:
+            return  # unreadable: reported by the replay that reads it
+        if head.gaps:
+            raise gaps_error(head.gaps, f"{checkpoint} cannot be resumed onto it: a resumed run "
+                             "continues the recorded steps from the checkpoint's count of the "
+                             "messages written, which includes what the gaps lost; start a new "
+                             "session (`microbench learn --backend replay:FILE` learns on the "
+                             "recording's transitions), or put back the recording the "
+                             "checkpoint was made with")
+        if current == 0:
+            return
         resumes = head.resumes_segment
         current = current - 1 if resumes is None else min(int(resumes), current - 1)
 

@@ -18,7 +18,9 @@ def describe(paths: str | Path | Sequence[str | Path]) -> dict:
     clock may start again in a resumed segment, and the time the bench was down is not
     counted), episodes, steps, frames, pushes, snapshots, topics
     ({topic: message count}), attachments ([{name, media_type, bytes}]), truncated ([{path,
-    offset, reason}] for files cut by a crash). Raises RecordingError as open_recording does.
+    offset, reason}] for files cut by a crash), gaps ([`Gap.to_dict()`] for the damaged records
+    `recover --skip-damaged` skipped: the steps around them are counted, those lost are not).
+    Raises RecordingError as open_recording does.
     Decodes no message; reads every file once (a cut one twice: without a summary, its
     attachments are found by a second scan).
     """
@@ -47,4 +49,5 @@ def describe(paths: str | Path | Sequence[str | Path]) -> dict:
         "truncated": [
             {"path": t.path, "offset": t.offset, "reason": t.reason} for t in rec.truncations
         ],
+        "gaps": [gap.to_dict() for gap in rec.gaps],
     }

@@ -28,6 +28,10 @@ session; only the devices are replaced by the recording:
   was resumed on a physical bench), `observation_stale` is True and `observe()` hands out that
   frame, so that the loop takes the state the resumed session took.
 
+A recording with gaps (damaged records `microbench recover --skip-damaged` skipped) is
+refused with `RecordingError` naming the file and the first gap: the recorded learner cannot be
+re-run across a missing step (counterfactual and open-loop replay read across it).
+
 The recording is streamed (one frame decoded at a time), so a day-long session replays in
 constant memory. Recordings of schema version 1 hold no lost push (the loop of that version
 recorded nothing of them): such a recording diverges at the step after one.
@@ -44,17 +48,30 @@ from drivers.locator import PartLocator
 from drivers.types import Action, Frame, Location, Observation, PushReport
 
 from .errors import ReplayDivergence
-from .reader import Recording
+from .reader import Recording, gaps_error
 from .script import EpisodeEnd, LostPush, Reobserved, ResetFrame, ResetPush, Step, iter_script
 from .settings import bench_settings_from_toml, recording_geometry
 
 
+def refuse_gaps(recording: Recording) -> None:
+    """RecordingError if `recording` has gaps (`recover --skip-damaged` skipped damaged
+    records in it): strict replay re-runs the recorded learner through every recorded step in
+    turn, and cannot cross a missing one. The error names the file and the first gap."""
+    if recording.gaps:
+        raise gaps_error(recording.gaps, "strict replay re-runs the recorded learner through "
+                         "the recorded steps one after the other and cannot cross a missing "
+                         "one: `microbench replay --mode counterfactual` or `--mode open-loop` "
+                         "(with `--learner` for another learner) read it across the gaps")
+
+
 class StrictReplayBench:
-    """The bench of a recorded session, answering only the recorded pushes (module doc)."""
+    """The bench of a recorded session, answering only the recorded pushes (module doc).
+    A recording with gaps is refused (`refuse_gaps`)."""
 
     virtual_time = True
 
     def __init__(self, recording: Recording, *, locator_config=None, name: str | None = None) -> None:
+        refuse_gaps(recording)
         self.recording = recording
         self.path = str(recording.paths[0])
         self.settings = bench_settings_from_toml(recording.config_toml, self.path)
