@@ -24,12 +24,14 @@
 accepted there; `"sim"` is refused.
 
 Every result holds `steps`, `divergences`, `states_match`, `q_sha256` (and `coverage` for
-counterfactual runs). A recording with gaps (`recover --skip-damaged` skipped damaged records
-in it) is refused by strict replay (`RecordingError` naming the first gap); open-loop and
-counterfactual replay read across them (a step after a gap is not compared with the frame
-before it) and list them under `gaps` (`Gap.to_dict()` each). `ok` is what the command's exit status reports: 0 if ok, 1 if not
+counterfactual runs). `ok` is what the command's exit status reports: 0 if ok, 1 if not
 (a divergence, a state or Q mismatch), 2 for unusable input (a `RecordingError`, an unrecorded
 pair without fallback, a bad option).
+
+A recording with gaps (damaged records `recover --skip-damaged` skipped) is refused by strict
+replay (`RecordingError` naming the first gap); open-loop and counterfactual replay read across
+them and list them under `gaps` (`Gap.to_dict()` each); open-loop does not compare the first
+step after a gap with the frame before it (the lost step moved the part in between).
 """
 
 from __future__ import annotations

@@ -50,7 +50,8 @@ Contract
   temporary file beside it, synced, and renamed (the folder synced after), so it never holds
   half a file and survives a power cut once `recover` returns; `dst` may not be `src`.
   Existing `dst` is replaced only with `overwrite=True` (FileExistsError otherwise).
-- Memory stays small: two passes over `src`, keeping only step keys and frame sequences.
+- Memory stays small: two passes over `src`, keeping only step keys and frame sequences (and,
+  with `skip_damaged`, where each step push's frame lies).
 """
 
 from __future__ import annotations
@@ -159,10 +160,10 @@ class _Survey:
     def damaged(self, offset: int, length: int | None, reason: str, ordinal: int) -> None:
         """A skipped record (or message) before message `ordinal`: what waited for a frame
         across it has lost it."""
+        self._pending_stepless = self._pending_step_push = None
         if length is None and self.gaps and self.gaps[-1][0] == offset:
             return  # another message of the same chunk: one gap
         self.gaps.append([offset, length, reason, ordinal])
-        self._pending_stepless = self._pending_step_push = None
 
     def message(self, ordinal: int, topic: str, rec, sequence: int) -> None:
         """Note one decoded message of ours."""
@@ -214,7 +215,8 @@ def _survey(src: Path, skip_damaged: bool) -> _Survey:
                 if event[0] == "channel" and event[2].topic in S.TOPICS:
                     survey.ours.add(event[2].topic)
                 elif event[0] == "metadata" and event[2] == S.META_GAPS:
-                    survey.old_gaps = [gap_entry(g) for g in parse_gaps(src, {S.META_GAPS: event[3]})]
+                    survey.old_gaps = [gap_entry(g)
+                                       for g in parse_gaps(src, {S.META_GAPS: event[3]})]
                 continue
             _, ordinal, topic, cls, event = item
             if cls is None:
