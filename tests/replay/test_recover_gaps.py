@@ -1,0 +1,352 @@
+"""`recover --skip-damaged`: past a damaged record whose framing holds, the steps after it are
+kept, the output lists the gap, and every reader either reads across it or refuses it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import struct
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from mcap.reader import make_reader
+
+from replay import EmpiricalModel, RecordingError, describe, open_recording, recover
+from replay import _scan
+from replay import schema as S
+from replay.script import ResetPush, Step, iter_script
+from replay_fixtures import tiny_config
+from replay_helpers import assert_same_records, write_session
+from test_recover import _garble_message
+from test_roundtrip import plain_mcap_records
+
+from microbench.cli import main
+from microbench.replay_cmd import run_replay
+
+
+def chunks_with_steps(path) -> list[tuple[int, list]]:
+    """(offset, [StepRecord, ...]) of every top-level Chunk of `path` in file order, with the
+    step records it holds, as our scan reads them."""
+    topics, chunks = {}, []
+    for event in _scan.scan(path):
+        if event[0] == "channel":
+            topics[event[2].id] = event[2].topic
+        elif event[0] == "message":
+            if not chunks or chunks[-1][0] != event[1]:
+                chunks.append((event[1], []))
+            if topics[event[2]] == S.TOPIC_STEP:
+                chunks[-1][1].append(
+                    S.message_to_step(S.MESSAGE_CLASSES[S.TOPIC_STEP].FromString(event[6])))
+    return chunks
+
+
+def chunk_data_range(data: bytes, offset: int) -> tuple[int, int]:
+    """(start, length) of the (compressed) records data of the Chunk record at `offset`."""
+    opcode, _ = struct.unpack_from("<BQ", data, offset)
+    assert opcode == 0x06
+    body = offset + 9
+    (clen,) = struct.unpack_from("<I", data, body + 28)
+    (dlen,) = struct.unpack_from("<Q", data, body + 32 + clen)
+    return body + 40 + clen, dlen
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A real sim session (3 episodes of 40 steps on the tiny bench) and its checkpoint."""
+    from microbench.learn import learn
+    d = tmp_path_factory.mktemp("gaps")
+    path = d / "run.mcap"
+    learn(tiny_config(seed=3, session_episodes=3, session_max_steps_per_episode=40),
+          record=str(path), checkpoint=str(d / "run.ckpt.npz"), progress=False)
+    return path, list(open_recording(path).steps())
+
+
+@pytest.fixture(scope="module")
+def damaged(recorded, tmp_path_factory):
+    """The recording with one byte flipped in the data of a chunk in its middle, holding one
+    step that moved the part (its state differs from its next one): (file, that step, the
+    chunk's offset, the steps before it)."""
+    path, steps = recorded
+    chunks = chunks_with_steps(path)
+    middle = len(chunks) // 2
+    index = next(i for i in range(middle, len(chunks) - 1) if len(chunks[i][1]) == 1
+                 and chunks[i][1][0].state != chunks[i][1][0].next_state
+                 and chunks[i][1][0].step > 0)
+    offset, (lost,) = chunks[index]
+    data = bytearray(path.read_bytes())
+    start, length = chunk_data_range(data, offset)
+    data[start + length // 2] ^= 0x01
+    src = tmp_path_factory.mktemp("damaged") / "bad.mcap"
+    src.write_bytes(bytes(data))
+    before = [s for s in steps if s.global_step < lost.global_step]
+    assert 0 < len(before) < len(steps) - 1
+    return src, lost, offset, before
+
+
+@pytest.fixture(scope="module")
+def skipped(damaged, tmp_path_factory):
+    """`damaged` recovered with skip_damaged, and the report."""
+    src = damaged[0]
+    dst = tmp_path_factory.mktemp("skipped") / "fixed.mcap"
+    return dst, recover(src, dst, skip_damaged=True)
+
+
+def test_plain_recover_keeps_the_steps_before_the_damage_and_names_skip_damaged(damaged,
+                                                                                tmp_path):
+    src, lost, offset, before = damaged
+    with pytest.raises(RecordingError, match=r"bad.mcap, offset \d+: corrupted: chunk fails "
+                       r"its CRC.*microbench recover.*--skip-damaged"):
+        list(open_recording(src))
+    report = recover(src, tmp_path / "plain.mcap")
+    assert (report.ended, report.offset, report.skippable) == ("corrupt", offset, True)
+    assert report.gaps == []
+    assert_same_records(open_recording(tmp_path / "plain.mcap").steps(), before)
+    result = CliRunner().invoke(main, ["recover", str(src), "-o", str(tmp_path / "cli.mcap")])
+    assert result.exit_code == 0, result.output
+    assert f"kept {len(before)} steps" in result.stdout
+    assert f"-o {tmp_path / 'cli.mcap'} -f --skip-damaged` skips it" in result.stdout
+
+
+def test_skip_damaged_keeps_the_steps_after_the_damage_and_lists_the_gap(recorded, damaged,
+                                                                         skipped):
+    path, steps = recorded
+    src, lost, offset, before = damaged
+    dst, report = skipped
+    kept = [s for s in steps if s.global_step != lost.global_step]
+    assert report.ended == "complete" and report.steps_kept == len(steps) - 1
+    fixed = open_recording(dst, allow_truncated=False)
+    assert_same_records(fixed.steps(), kept)  # exactly the damaged step is missing
+    assert len(list(fixed.episodes())) == len(list(open_recording(path).episodes()))
+    # the plain mcap reader opens it (summary, indexes) and reads what we read
+    assert_same_records(plain_mcap_records(dst), list(fixed))
+    with open(dst, "rb") as f:
+        metadata = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    entries = json.loads(metadata[S.META_GAPS]["json"])
+    assert entries == report.gaps and len(entries) == 1
+    (gap,) = fixed.gaps
+    assert (gap.path, gap.source, gap.offset, gap.reason) == (str(dst), str(src), offset,
+                                                              "chunk fails its CRC")
+    assert gap.lost_steps == ((lost.episode, lost.step, lost.global_step),)
+    assert gap.steps_lost == 1
+    assert gap.last_step_before == (before[-1].episode, before[-1].step, before[-1].global_step)
+    after = kept[len(before)]
+    assert gap.first_step_after == (after.episode, after.step, after.global_step)
+    # every step kept is whole: its push and its frames are there, nothing else of the lost one
+    items = list(iter_script(fixed))
+    assert sum(isinstance(i, Step) for i in items) == len(kept)
+    pushes = [p for p in fixed.pushes()]
+    assert (lost.episode, lost.step) not in {(p.episode, p.step) for p in pushes}
+    assert lost.next_frame_sequence not in {f.sequence for f in fixed.frames()}
+
+
+def test_the_cli_skips_the_damaged_record_and_says_so(damaged, tmp_path):
+    src, lost, offset, before = damaged
+    out = tmp_path / "fixed.mcap"
+    result = CliRunner().invoke(main, ["recover", str(src), "-o", str(out), "--skip-damaged"])
+    assert result.exit_code == 0, result.output
+    assert (f"skipped 1 damaged record (1 step lost), listed in {out} as gaps: offset "
+            f"{offset} (chunk fails its CRC)") in result.stdout
+    assert f"{src} ended properly" in result.stdout
+
+
+def test_strict_replay_refuses_a_recording_with_gaps_naming_the_first(damaged, skipped):
+    from drivers.backends import open_bench
+    from replay.backend import make_spec
+    _, lost, _, _ = damaged
+    dst, _ = skipped
+    expected = (rf"{dst}: 1 gap where `microbench recover --skip-damaged` skipped damaged "
+                rf"records, the first at episode {lost.episode} step {lost.step} .*"
+                r"--mode counterfactual.*--learner")
+    with pytest.raises(RecordingError, match=expected):
+        run_replay([str(dst)], mode="strict")
+    with pytest.raises(RecordingError, match=expected):  # learn --backend replay:...?mode=strict
+        open_bench(make_spec([dst], mode="strict"), tiny_config().bench, seed=0)
+    result = CliRunner().invoke(main, ["replay", str(dst)])
+    assert result.exit_code == 2 and "--mode counterfactual" in result.stderr
+
+
+def test_counterfactual_and_open_loop_replay_and_the_model_read_across_the_gap(recorded, damaged,
+                                                                               skipped):
+    _, steps = recorded
+    dst, report = skipped
+    model = EmpiricalModel.from_recordings([open_recording(dst)])
+    assert model.steps == len(steps) - 1
+    model.close()
+    out = run_replay([str(dst)], mode="counterfactual", episodes=2, seed=1, fallback="sim")
+    assert out["ok"] and out["steps"] > 0 and out["model_pushes"] > 0
+    assert [{k: v for k, v in g.items() if k != "path"} for g in out["gaps"]] == report.gaps
+    # open-loop does not take the step after the gap for one that starts where the last
+    # frame before it left the part (the lost step moved it)
+    out = run_replay([str(dst)], mode="open-loop")
+    assert out["ok"] and out["states_match"], out["first_state_mismatch"]
+    assert out["steps"] == len(steps) - 1 and len(out["gaps"]) == 1
+
+
+def test_info_shows_the_gap(damaged, skipped):
+    src, lost, offset, _ = damaged
+    dst, _ = skipped
+    summary = describe(dst)
+    assert [g["offset"] for g in summary["gaps"]] == [offset]
+    result = CliRunner().invoke(main, ["info", str(dst)])
+    assert result.exit_code == 0, result.output
+    assert "gaps: 1 damaged record(s) skipped by `recover --skip-damaged`, 1 step lost" in result.stdout
+    assert (f"{dst}: offset {offset} of {src} (chunk fails its CRC): lost episode "
+            f"{lost.episode} step {lost.step}") in result.stdout
+    result = CliRunner().invoke(main, ["info", str(dst), "--json"])
+    assert json.loads(result.stdout.splitlines()[-1])["gaps"][0]["steps_lost"] == 1
+
+
+def test_view_reads_across_the_gap(recorded, skipped, tmp_path):
+    from microbench.view import view
+    _, steps = recorded
+    dst, _ = skipped
+    summary = view(dst, tmp_path / "v.rrd")
+    assert summary.steps == len(steps) - 1 and (tmp_path / "v.rrd").stat().st_size > 0
+
+
+def test_resume_refuses_a_recording_with_gaps(recorded, skipped, tmp_path):
+    from microbench.learn import learn
+    path, _ = recorded
+    dst, _ = skipped
+    shutil.copy(path.with_name("run.ckpt.npz"), tmp_path / "run.ckpt.npz")
+    shutil.copy(dst, tmp_path / "run.mcap")  # the recovered file put in the recording's place
+    with pytest.raises(RecordingError, match=rf"{tmp_path / 'run.mcap'}: 1 gap .*the first at "
+                       r"episode \d+ step \d+.*run.ckpt.npz cannot be resumed onto it"):
+        learn(None, resume=str(tmp_path / "run.ckpt.npz"), episodes=4, progress=False)
+    assert not (tmp_path / "run.seg1.mcap").exists()
+
+
+@pytest.mark.parametrize("bit", ["lowest set", "40", "lowest clear, data damaged too"])
+def test_a_damaged_length_still_stops_at_the_damage(damaged, recorded, tmp_path, bit):
+    """A flipped bit in a chunk's length breaks the framing (shorter, or longer with its
+    content damaged: the length disagrees with the chunk's own data length; much longer: it
+    runs past the end of the file): where the next record starts is not known, so recover
+    stops there with or without --skip-damaged."""
+    path, _ = recorded
+    _, _, offset, before = damaged
+    data = bytearray(path.read_bytes())
+    (length,) = struct.unpack_from("<Q", data, offset + 1)
+    if bit == "lowest set":
+        flip = length & -length
+    elif bit == "40":
+        flip = 1 << 40
+    else:
+        flip = ~length & (length + 1)
+        start, size = chunk_data_range(data, offset)
+        data[start + size // 2] ^= 0x01
+    struct.pack_into("<Q", data, offset + 1, length ^ flip)
+    src = tmp_path / "bad.mcap"
+    src.write_bytes(bytes(data))
+    report = recover(src, tmp_path / "fixed.mcap", skip_damaged=True)
+    assert (report.ended, report.offset, report.skippable) == ("corrupt", offset, False)
+    assert report.gaps == [] and open_recording(tmp_path / "fixed.mcap").gaps == []
+    assert_same_records(open_recording(tmp_path / "fixed.mcap").steps(), before)
+    plain = recover(src, tmp_path / "plain.mcap")
+    assert not plain.skippable
+    result = CliRunner().invoke(main, ["recover", str(src), "-o", str(tmp_path / "cli.mcap")])
+    assert result.exit_code == 0 and "--skip-damaged" not in result.stdout
+
+
+def test_a_damaged_zstd_chunk_is_skipped(tmp_path):
+    s = write_session(tmp_path / "run.mcap", episodes=(3, 4, 3), compression="zstd")
+    chunks = chunks_with_steps(s.path)
+    offset, (lost,) = next(c for c in chunks[3:] if len(c[1]) == 1)
+    data = bytearray(s.path.read_bytes())
+    start, length = chunk_data_range(data, offset)
+    data[start + length // 2] ^= 0xFF
+    src = tmp_path / "bad.mcap"
+    src.write_bytes(bytes(data))
+    report = recover(src, tmp_path / "fixed.mcap", skip_damaged=True)
+    assert report.ended == "complete" and report.gaps[0]["offset"] == offset
+    assert_same_records(open_recording(tmp_path / "fixed.mcap").steps(),
+                        [st for st in s.steps if st != lost])
+
+
+@pytest.mark.parametrize("topic", [S.TOPIC_STEP, S.TOPIC_FRAME, S.TOPIC_PUSH])
+def test_a_message_that_does_not_decode_is_skipped_with_its_step(tmp_path, topic):
+    """One message of a chunk whose CRC holds does not decode: the rest of the chunk is
+    kept, the step it belongs to is dropped whole (push, frame and step record)."""
+    s = write_session(tmp_path / "run.mcap", episodes=(3, 4, 3))
+    nth = {S.TOPIC_STEP: 4, S.TOPIC_FRAME: 6, S.TOPIC_PUSH: 4}[topic]  # of step 4 (episode 1)
+    chunk = _garble_message(s.path, topic, nth)
+    lost = s.steps[4]
+    plain = recover(s.path, tmp_path / "plain.mcap")
+    assert plain.skippable and plain.steps_kept == 4
+    report = recover(s.path, tmp_path / "fixed.mcap", skip_damaged=True)
+    assert report.ended == "complete"
+    assert [(g["offset"], g["length"]) for g in report.gaps] == [(chunk, None)]
+    assert "does not decode" in report.gaps[0]["reason"]
+    assert report.gaps[0]["lost_steps"] == [{"episode": lost.episode, "step": lost.step,
+                                             "global_step": lost.global_step}]
+    fixed = open_recording(tmp_path / "fixed.mcap", allow_truncated=False)
+    expected = [r for r in s.records if not (
+        r is lost or getattr(r, "sequence", None) == lost.next_frame_sequence
+        or (type(r).__name__ == "PushRecord" and (r.episode, r.step) == (lost.episode, lost.step)))]
+    assert_same_records(fixed, expected)
+
+
+def test_a_reset_push_whose_frame_is_lost_is_dropped_with_it(tmp_path):
+    """A reset push is kept with the frame after it: where that frame did not decode, the
+    push goes too (a reset push without its frame cannot be read as one)."""
+    from replay import EpisodeRecord, SessionRecorder
+    from replay_helpers import HandSession
+    path = tmp_path / "run.mcap"
+    with SessionRecorder(path, session_id="x") as rec:
+        hand = HandSession(rec, np.random.default_rng(2))
+        seq = 0
+        for episode in range(3):
+            hand.push(episode, -1)  # a reset by pushes, then two steps
+            before = hand.frame(seq)
+            for s in range(2):
+                hand.push(episode, s)
+                after = hand.frame(seq + s + 1)
+                hand.step(episode, s, before, after)
+                before = after
+            seq += 3
+            hand.time_ns += 1
+            rec.write_episode(EpisodeRecord(index=episode, steps=2, discounted_return=0.0,
+                                            gamma=0.9, start_state=1, reached_goal=False,
+                                            time_ns=hand.time_ns))
+    _garble_message(path, S.TOPIC_FRAME, 3)  # the frame after episode 1's reset push
+    report = recover(path, tmp_path / "fixed.mcap", skip_damaged=True)
+    fixed = open_recording(tmp_path / "fixed.mcap")
+    items = list(iter_script(fixed))  # reads: no reset push without its frame
+    assert [(i.push.episode, i.push.step) for i in items if isinstance(i, ResetPush)] == [
+        (0, -1), (2, -1)]
+    # the steps are whole (the first of episode 1 started from that frame: its record keeps
+    # where it found the part)
+    assert [(i.record.episode, i.record.step) for i in items if isinstance(i, Step)] == [
+        (0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
+    assert report.dropped[S.TOPIC_PUSH] == 1 and len(report.gaps) == 1
+
+
+def test_recovering_a_file_with_gaps_again_keeps_them(damaged, skipped, tmp_path):
+    dst, report = skipped
+    again = recover(dst, tmp_path / "again.mcap")
+    assert again.gaps == report.gaps and not again.skippable
+    assert [g.offset for g in open_recording(tmp_path / "again.mcap").gaps] == [damaged[2]]
+
+
+def test_a_segment_with_gaps_that_a_later_one_resumed_from_is_refused(tmp_path):
+    """The reader cuts a resumed-from segment at the checkpoint's message counts, which
+    counted what the gaps lost: it refuses rather than keep steps the resumed run made again."""
+    from replay import find_segments, segment_path
+    first = tmp_path / "run.mcap"
+    a = write_session(first, episodes=(3, 3), seed=1)
+    write_session(segment_path(first, 1), episodes=(2,), seed=2, segment=1,
+                  resume_from=a.position, start=a.end)
+    chunks = chunks_with_steps(first)
+    offset = next(o for o, st in chunks[2:] if len(st) == 1)
+    data = bytearray(first.read_bytes())
+    start, length = chunk_data_range(data, offset)
+    data[start + length // 2] ^= 0xFF
+    first.write_bytes(bytes(data))
+    recover(first, tmp_path / "FIXED.mcap", skip_damaged=True)
+    (tmp_path / "FIXED.mcap").replace(first)
+    with pytest.raises(RecordingError, match=rf"{first}: 1 gap .*segment 1 resumed from a "
+                       r"checkpoint of it.*copy it under another name"):
+        open_recording(find_segments(first))
+    alone = tmp_path / "alone.mcap"
+    shutil.copy(first, alone)
+    assert len(list(open_recording(alone).steps())) == 5
