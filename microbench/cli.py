@@ -145,8 +145,8 @@ def _gap_lines(gaps: list[dict]) -> list[str]:
     if not gaps:
         return ["gaps: none"]
     lost = sum(g["steps_lost"] for g in gaps)
-    lines = [f"gaps: {len(gaps)} damaged record(s) skipped by `recover --skip-damaged`, "
-             f"{counted(lost, 'step')} lost (strict replay and --resume refuse this recording; "
+    lines = [f"gaps: {counted(len(gaps), 'damaged record')} skipped by `recover "
+             f"--skip-damaged`, {counted(lost, 'step')} lost (strict replay and --resume refuse this recording; "
              "counterfactual and open-loop replay read across the gaps)"]
     for g in gaps:
         named = [f"episode {s['episode']} step {s['step']}" for s in g["lost_steps"]

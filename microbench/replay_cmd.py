@@ -66,6 +66,7 @@ from .learn import build_learner
 from .session import Session
 from .sinks import ProgressSink, terminal_bar
 from .task import PushTask
+from .wording import counted
 
 MODES = ("strict", "open-loop", "counterfactual")
 _COMPARED = ("episode", "step", "global_step", "state", "action", "reward", "next_state",
@@ -486,8 +487,9 @@ def _summary(out: dict) -> list[str]:
             lines.append(f"  final Q sha256 {r['q_sha256']}")
         if r.get("gaps"):
             lost = sum(g["steps_lost"] for g in r["gaps"])
-            lines.append(f"  read across {len(r['gaps'])} gap(s) where recover --skip-damaged "
-                         f"skipped damaged records ({lost} steps missing)")
+            lines.append(f"  read across {counted(len(r['gaps']), 'gap')} where recover "
+                         f"--skip-damaged skipped damaged records ({counted(lost, 'step')} "
+                         "missing)")
         if "agreement" in r:
             lines.append(f"  greedy agreement with the recorded actions: {r['agreement']}")
         if "coverage" in r:

@@ -181,6 +181,10 @@ def test_counterfactual_and_open_loop_replay_and_the_model_read_across_the_gap(r
     out = run_replay([str(dst)], mode="open-loop")
     assert out["ok"] and out["states_match"], out["first_state_mismatch"]
     assert out["steps"] == len(steps) - 1 and len(out["gaps"]) == 1
+    result = CliRunner().invoke(main, ["replay", str(dst), "--mode", "open-loop"])
+    assert result.exit_code == 0, result.output
+    assert ("read across 1 gap where recover --skip-damaged skipped damaged records (1 step "
+            "missing)") in result.stdout
 
 
 def test_info_shows_the_gap(damaged, skipped):
@@ -190,7 +194,7 @@ def test_info_shows_the_gap(damaged, skipped):
     assert [g["offset"] for g in summary["gaps"]] == [offset]
     result = CliRunner().invoke(main, ["info", str(dst)])
     assert result.exit_code == 0, result.output
-    assert "gaps: 1 damaged record(s) skipped by `recover --skip-damaged`, 1 step lost" in result.stdout
+    assert "gaps: 1 damaged record skipped by `recover --skip-damaged`, 1 step lost" in result.stdout
     assert (f"{dst}: offset {offset} of {src} (chunk fails its CRC): lost episode "
             f"{lost.episode} step {lost.step}") in result.stdout
     result = CliRunner().invoke(main, ["info", str(dst), "--json"])
