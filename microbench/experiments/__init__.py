@@ -129,7 +129,7 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
     publishing = Staged(out, interrupted)
     with publishing as staging:
         write_csv(done, staging / f"{name}.csv")
-        section = experiment.report(done, staging)
+        section = experiment.report(done, staging, world)
         if world == "model":
             heading, _, rest = section.partition("\n")
             tries = "try" if model_samples == 1 else "tries"

@@ -14,6 +14,7 @@ from typing import Callable
 
 import numpy as np
 
+from .plots import GROUP_LABELS, learner_label, plot_curves, plot_value_map, world_phrase
 from .runs import RunResult, RunSpec
 
 #: The paper's Fig. 7 table: long push length (mm) -> (first episode, 50th episode), mean steps.
@@ -35,7 +36,8 @@ class Experiment:
     name: str
     title: str
     make_specs: Callable[[int, int], list[RunSpec]]
-    report: Callable[[list[RunResult], Path], str]
+    #: (results, folder, world) -> the report section; writes the plot into the folder
+    report: Callable[[list[RunResult], Path, str], str]
 
 
 def _seeds(runs: int) -> range:
@@ -104,32 +106,59 @@ def write_csv(results: list[RunResult], path: Path) -> None:
                             steps, int(reached)])
 
 
-def _plot_curves(groups: dict[str, np.ndarray], path: Path, title: str, legend: str) -> None:
-    _plot_panels({title: groups}, path, legend)
+def _long_push_mm(results: list[RunResult]) -> float | None:
+    """The long push every run made (mm), or None if they differ."""
+    from ..config import Config
+    default = Config().push.long_push_mm
+    lengths = {float(r.spec.overrides.get("push_long_push_mm", default)) for r in results}
+    return lengths.pop() if len(lengths) == 1 else None
 
 
-def _plot_panels(panels: dict[str, dict[str, np.ndarray]], path: Path, legend: str) -> None:
-    """One log-scale panel of mean steps per episode for each title, side by side, each with
-    its legend below it (inside, it hid the curves that run high)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(panels), figsize=(7 * len(panels), 4.5), dpi=110,
-                             sharey=True, squeeze=False)
-    for ax, (title, groups) in zip(axes[0], panels.items()):
-        for name, steps in groups.items():
-            episodes = np.arange(1, steps.shape[1] + 1)
-            ax.plot(episodes, steps.mean(axis=0), label=f"{legend} {name}".strip())
-        ax.set_yscale("log")
-        ax.set_xlabel("episode")
-        ax.set_ylabel(f"steps (mean of {next(iter(groups.values())).shape[0]} runs)")
-        ax.set_title(title)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=min(4, len(groups)),
-                  frameon=False)
-    fig.tight_layout()
-    fig.savefig(path, bbox_inches="tight")
-    plt.close(fig)
+def _paper_at(results: list[RunResult], group: str) -> dict[str, tuple[float, float]]:
+    """The paper's STM-Q figures (Fig. 7) to draw beside `group`'s curve, where the runs
+    pushed as the paper did at one of its lengths (the default, 1 mm); none otherwise."""
+    length = _long_push_mm(results)
+    return {group: PAPER_PUSH_LENGTH[length]} if length in PAPER_PUSH_LENGTH else {}
+
+
+def plot_epsilon(results: list[RunResult], path: Path, world: str) -> None:
+    """Fig. 6: STM-Q's steps per episode for each epsilon, the paper's at its 0.1."""
+    plot_curves({"": group_steps(results)}, path, label=GROUP_LABELS["epsilon"],
+                title="STM-Q's steps per episode by exploration rate ε (paper Fig. 6)",
+                subtitle=f"learnt {world_phrase(world)}",
+                paper={"": _paper_at(results, "0.1")},
+                paper_label="paper's STM-Q (Fig. 7, ε = 0.1, L = 1 mm)")
+
+
+def plot_memory(results: list[RunResult], path: Path, world: str) -> None:
+    """STM-Q's steps per episode for each memory size (the paper does not give its own)."""
+    plot_curves({"": group_steps(results)}, path, label=GROUP_LABELS["memory"],
+                title="STM-Q's steps per episode by memory size M_max (not in the paper)",
+                subtitle=f"learnt {world_phrase(world)}")
+
+
+def plot_push_length(results: list[RunResult], path: Path, world: str) -> None:
+    """Fig. 7: one panel per learner, a curve per long push length, the paper's figures at
+    each length in its colour."""
+    by_learner = {learner: group_steps([r for r in results if r.spec.learner == learner])
+                  for learner in dict.fromkeys(r.spec.learner for r in results)}
+    paper = {name: PAPER_PUSH_LENGTH[float(name)] for groups in by_learner.values()
+             for name in groups if float(name) in PAPER_PUSH_LENGTH}
+    plot_curves({learner_label(learner): groups for learner, groups in by_learner.items()}, path,
+                label=GROUP_LABELS["push-length"],
+                title="Steps per episode by long push length L (paper Fig. 7)",
+                subtitle=f"learnt {world_phrase(world)}",
+                paper={learner_label(learner): paper for learner in by_learner},
+                paper_label="paper's STM-Q (Fig. 7) at each L")
+
+
+def plot_compare(results: list[RunResult], path: Path, world: str) -> None:
+    """Fig. 8: each learner's steps per episode, the paper's STM-Q beside ours."""
+    plot_curves({"": group_steps(results)}, path, label=GROUP_LABELS["compare"],
+                title="Steps per episode of each learner (paper Fig. 8)",
+                subtitle=f"learnt {world_phrase(world)}",
+                paper={"": _paper_at(results, "stmq")},
+                paper_label="paper's STM-Q (Fig. 7, L = 1 mm)")
 
 
 #: How many of the last episodes the tables average ("mean of episodes 41-50").
@@ -163,16 +192,16 @@ def _episode_table(groups: dict[str, np.ndarray], label: str) -> list[str]:
     return lines
 
 
-def report_epsilon(results: list[RunResult], out: Path) -> str:
+def report_epsilon(results: list[RunResult], out: Path, world: str = "sim") -> str:
     groups = group_steps(results)
-    _plot_curves(groups, out / "epsilon.png", "STM-Q, steps per episode (paper Fig. 6)", "epsilon")
+    plot_epsilon(results, out / "epsilon.png", world)
     return "\n".join(["## epsilon: steps per episode for several epsilon (paper Fig. 6)", "",
                       *_episode_table(groups, "epsilon"), "", "![epsilon](epsilon.png)", ""])
 
 
-def report_memory(results: list[RunResult], out: Path) -> str:
+def report_memory(results: list[RunResult], out: Path, world: str = "sim") -> str:
     groups = group_steps(results)
-    _plot_curves(groups, out / "memory.png", "STM-Q, steps per episode by memory size", "M_max =")
+    plot_memory(results, out / "memory.png", world)
     worst = {g: steps[:, max(0, steps.shape[1] - TAIL_EPISODES):].mean(axis=1).max()
              for g, steps in groups.items()}
     lines = ["## memory: STM-Q's memory size M_max (not given by the paper)", "",
@@ -183,11 +212,10 @@ def report_memory(results: list[RunResult], out: Path) -> str:
     return "\n".join(lines)
 
 
-def report_push_length(results: list[RunResult], out: Path) -> str:
+def report_push_length(results: list[RunResult], out: Path, world: str = "sim") -> str:
     by_learner = {learner: group_steps([r for r in results if r.spec.learner == learner])
                   for learner in dict.fromkeys(r.spec.learner for r in results)}
-    _plot_panels({f"{learner}, steps per episode by long push length": groups
-                  for learner, groups in by_learner.items()}, out / "push-length.png", "L (mm) =")
+    plot_push_length(results, out / "push-length.png", world)
     header = ["L (mm)", "runs"]
     for learner in by_learner:
         paper = ["paper"] if learner == "stmq" else []  # the paper's figures are its learner's
@@ -207,9 +235,9 @@ def report_push_length(results: list[RunResult], out: Path) -> str:
     return "\n".join([*lines, "", "![push length](push-length.png)", ""])
 
 
-def report_compare(results: list[RunResult], out: Path) -> str:
+def report_compare(results: list[RunResult], out: Path, world: str = "sim") -> str:
     groups = group_steps(results)
-    _plot_curves(groups, out / "compare.png", "Learners compared (paper Fig. 8)", "")
+    plot_compare(results, out / "compare.png", world)
     lines = ["## compare: every learner (paper Fig. 8)", "",
              f"Pushes to a good policy: real pushes until the mean of {GOOD_POLICY_WINDOW} "
              "consecutive episodes is "
@@ -238,11 +266,7 @@ def report_compare(results: list[RunResult], out: Path) -> str:
     return "\n".join([*lines, "", "![compare](compare.png)", ""])
 
 
-def report_value_map(results: list[RunResult], out: Path) -> str:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def report_value_map(results: list[RunResult], out: Path, world: str = "sim") -> str:
     from drivers.geometry import BenchGeometry
 
     from ..config import Config
@@ -255,30 +279,30 @@ def report_value_map(results: list[RunResult], out: Path) -> str:
     image = np.full((geometry.frame_height_px, geometry.frame_width_px), np.nan)
     image[task.state_pixels[:, 1], task.state_pixels[:, 0]] = v
     np.save(out / "value-map.npy", image, allow_pickle=False)
-    from matplotlib.colors import LogNorm
-    fig, ax = plt.subplots(figsize=(6, 5.4), dpi=110)
-    positive = v[v > 0]
-    low = max(float(positive.min()), 1e-12) if positive.size else 1e-12
-    shown = ax.imshow(np.where(image > 0, image, np.nan), cmap="viridis", origin="upper",
-                      norm=LogNorm(vmin=low, vmax=1.0))
-    for axis, colour in zip(geometry.pushers, ("tab:red", "tab:green", "tab:blue")):
-        a = axis.tip_px(0.0, geometry.px_per_mm)
-        b = axis.tip_px(config.geometry.travel_mm, geometry.px_per_mm)
-        ax.plot([a[0], b[0]], [a[1], b[1]], color=colour, lw=1)
-    ax.plot(*task.goal_px, marker="s", color="yellow", markersize=5, markeredgecolor="k")
-    ax.set_xlim(0, geometry.frame_width_px - 1)
-    ax.set_ylim(geometry.frame_height_px - 1, 0)
-    ax.set_title(f"V(x) = max_u Q(x,u) after {len(result.steps_per_episode)} episodes (paper Fig. 10)")
-    fig.colorbar(shown, ax=ax, fraction=0.046)
-    fig.tight_layout()
-    fig.savefig(out / "value-map.png")
-    plt.close(fig)
+    draw_value_map(image, config, out / "value-map.png",
+                   episodes=len(result.steps_per_episode), learner=result.spec.learner,
+                   seed=result.spec.seed, world=world)
     return "\n".join(["## value-map: the learnt V(x) over the camera's pixels (paper Fig. 10)", "",
                       f"One STM-Q learning (seed 1, {len(result.steps_per_episode)} episodes), "
                       "log colour scale (white: V = 0 or unreachable); pusher axes in red, green, "
                       "blue, the goal in yellow. Data: value-map.npy.", "",
                       *_value_map_table(task, geometry, v),
                       "", "![value map](value-map.png)", ""])
+
+
+def draw_value_map(image: np.ndarray, config, path: Path, *, episodes: int, learner: str,
+                   seed: int, world: str) -> None:
+    """Fig. 10's picture of `image` (V over the frame, NaN where no state), with the pusher
+    axes and goal of `config` (a `Config`, the one the values were learnt in)."""
+    from drivers.geometry import BenchGeometry
+
+    from ..task import PushTask
+    geometry = BenchGeometry.from_design(config.geometry)
+    plot_value_map(image, geometry, PushTask(geometry, config.task).goal_px,
+                   config.geometry.travel_mm, path,
+                   title=r"Learnt values $V(x) = \mathrm{max}_u\, Q(x,u)$ over the camera's pixels (paper Fig. 10)",
+                   subtitle=f"{learner_label(learner)}, seed {seed}, after {episodes} "
+                            f"episode{'s' if episodes != 1 else ''}, learnt {world_phrase(world)}")
 
 
 #: Pixels whose centre lies within this many px of the edge of the part's reachable disc.
@@ -307,3 +331,7 @@ EXPERIMENTS = {e.name: e for e in (
     Experiment("compare", "every learner", specs_compare, report_compare),
     Experiment("value-map", "V(x) of a learnt policy", specs_value_map, report_value_map),
 )}
+
+#: Each curve experiment's picture from its runs: (results, PNG path, world).
+CURVE_PLOTS = {"epsilon": plot_epsilon, "memory": plot_memory, "push-length": plot_push_length,
+               "compare": plot_compare}

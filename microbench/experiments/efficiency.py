@@ -28,6 +28,7 @@ from ..events import StatelessSink
 from .executor import RunFailed, RunsStopped
 from .journal import (ExperimentInterrupted, RunJournal, journal_file, journal_key,
                       runs_stopped, source_digest)
+from .plots import plot_efficiency
 from .publish import Staged
 
 INFINITE = math.inf
@@ -511,7 +512,7 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
             for r in results:
                 w.writerow([r["learner"], r["seed"], r["first_episode"], r["pushes"],
                             r["pushes_to_near_optimal"] or ""])
-        _plot_efficiency(results, optimum, staging / "efficiency.png")
+        plot_efficiency(results, optimum, staging / "efficiency.png")
         lines = ["## efficiency: real pushes until the greedy policy is within 10 % of the optimum", "",
                  f"Dense empirical model of the simulator: every state x action tried {samples} times "
                  f"({next_states.shape[0]} states). Optimum (policy iteration on it): "
@@ -561,36 +562,3 @@ def _efficiency_key(spec: EfficiencySpec) -> dict:
     return {"learner": spec.learner, "seed": spec.seed, "optimum_mean": spec.optimum_mean,
             "tolerance": spec.tolerance, "eval_every": spec.eval_every,
             "max_pushes": spec.max_pushes, "overrides": spec.overrides}
-
-
-def _plot_efficiency(results: list[dict], optimum: float, path: Path) -> None:
-    """Each learner's mean over its runs. A run stops once it is within tolerance; its policy
-    then stays as it was, so its last value is carried to the end of the longest run, and a
-    dot marks where each run got within tolerance."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(8.5, 4.5), dpi=110)
-    learners = sorted({r["learner"] for r in results})
-    for learner in learners:
-        curves = [r["curve"] for r in results if r["learner"] == learner and r["curve"]]
-        if not curves:
-            continue
-        longest = max(curves, key=len)
-        pushes = [p for p, _ in longest]
-        values = [[m for _, m in c] + [c[-1][1]] * (len(longest) - len(c)) for c in curves]
-        (line,) = ax.plot(pushes, np.mean(values, axis=0), label=learner)
-        reached = [(r["pushes_to_near_optimal"], r["curve"][-1][1]) for r in results
-                   if r["learner"] == learner and r["pushes_to_near_optimal"]]
-        if reached:
-            ax.plot(*zip(*reached), "o", ms=4, color=line.get_color())
-    ax.axhline(optimum, color="k", lw=1, ls="--", label="optimum")
-    ax.axhline(1.1 * optimum, color="k", lw=0.8, ls=":", label="optimum + 10 %")
-    ax.set_yscale("log")
-    ax.set_xlabel("real pushes")
-    ax.set_ylabel("greedy policy: mean pushes to the goal")
-    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the curves, not over them
-    ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)

@@ -619,7 +619,7 @@ def test_ctrl_c_while_the_outputs_are_written_leaves_the_last_ones_whole(tmp_pat
         before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
         experiment = definitions.EXPERIMENTS["epsilon"]
 
-        def plotting_interrupted(results, out):
+        def plotting_interrupted(results, out, world):
             (out / "epsilon.png").write_bytes(b"half a plot")
             raise KeyboardInterrupt
         import dataclasses
