@@ -121,20 +121,27 @@ def _paper_at(results: list[RunResult], group: str) -> dict[str, tuple[float, fl
     return {group: PAPER_PUSH_LENGTH[length]} if length in PAPER_PUSH_LENGTH else {}
 
 
+def _plot_one_panel(experiment: str, results: list[RunResult], path: Path, world: str,
+                    title: str, paper_group: str | None = None, paper_label: str = "") -> None:
+    """One panel of mean steps per episode, a curve per group, the paper's STM-Q beside
+    `paper_group`'s curve if given (`_paper_at`)."""
+    plot_curves({"": group_steps(results)}, path, label=GROUP_LABELS[experiment], title=title,
+                subtitle=f"learnt {world_phrase(world)}",
+                paper={"": _paper_at(results, paper_group)} if paper_group else None,
+                paper_label=paper_label)
+
+
 def plot_epsilon(results: list[RunResult], path: Path, world: str) -> None:
     """Fig. 6: STM-Q's steps per episode for each epsilon, the paper's at its 0.1."""
-    plot_curves({"": group_steps(results)}, path, label=GROUP_LABELS["epsilon"],
-                title="STM-Q's steps per episode by exploration rate ε (paper Fig. 6)",
-                subtitle=f"learnt {world_phrase(world)}",
-                paper={"": _paper_at(results, "0.1")},
-                paper_label="paper's STM-Q (Fig. 7, ε = 0.1, L = 1 mm)")
+    _plot_one_panel("epsilon", results, path, world,
+                    "STM-Q's steps per episode by exploration rate ε (paper Fig. 6)",
+                    "0.1", "paper's STM-Q (Fig. 7, ε = 0.1, L = 1 mm)")
 
 
 def plot_memory(results: list[RunResult], path: Path, world: str) -> None:
     """STM-Q's steps per episode for each memory size (the paper does not give its own)."""
-    plot_curves({"": group_steps(results)}, path, label=GROUP_LABELS["memory"],
-                title="STM-Q's steps per episode by memory size M_max (not in the paper)",
-                subtitle=f"learnt {world_phrase(world)}")
+    _plot_one_panel("memory", results, path, world,
+                    "STM-Q's steps per episode by memory size M_max (not in the paper)")
 
 
 def plot_push_length(results: list[RunResult], path: Path, world: str) -> None:
@@ -154,11 +161,9 @@ def plot_push_length(results: list[RunResult], path: Path, world: str) -> None:
 
 def plot_compare(results: list[RunResult], path: Path, world: str) -> None:
     """Fig. 8: each learner's steps per episode, the paper's STM-Q beside ours."""
-    plot_curves({"": group_steps(results)}, path, label=GROUP_LABELS["compare"],
-                title="Steps per episode of each learner (paper Fig. 8)",
-                subtitle=f"learnt {world_phrase(world)}",
-                paper={"": _paper_at(results, "stmq")},
-                paper_label="paper's STM-Q (Fig. 7, L = 1 mm)")
+    _plot_one_panel("compare", results, path, world,
+                    "Steps per episode of each learner (paper Fig. 8)",
+                    "stmq", "paper's STM-Q (Fig. 7, L = 1 mm)")
 
 
 #: How many of the last episodes the tables average ("mean of episodes 41-50").
