@@ -23,11 +23,15 @@ def _pt(x: float, y: float, zoom: int) -> tuple[int, int]:
             int(round((y + 0.5) * zoom * _SCALE - 0.5 * _SCALE)))
 
 
-def _label(out: np.ndarray, text: str, origin: tuple[int, int], colour) -> None:
-    """`text` in `colour` on a dark outline, readable on the grey frame and the dark part."""
-    for thickness, ink in ((3, (20, 20, 20)), (1, colour)):
-        cv2.putText(out, text, origin, cv2.FONT_HERSHEY_SIMPLEX, LABEL_SCALE, ink, thickness,
-                    cv2.LINE_AA)
+def draw_label(out: np.ndarray, text: str, origin: tuple[int, int], ink, box,
+               scale: float = LABEL_SCALE) -> None:
+    """`text` in `ink` at `origin` (its baseline's left end) on a filled `box` colour, readable
+    on the grey frame, the dark part and a black value map alike (OpenCV 5 draws a thicker
+    text wider, so an outline of the same text would not line up)."""
+    (width, height), baseline = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x, y = origin
+    cv2.rectangle(out, (x - 2, y - height - 3), (x + width + 2, y + baseline), box, -1)
+    cv2.putText(out, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, ink, 1, cv2.LINE_AA)
 
 
 def draw_overlay(image: np.ndarray, geometry: BenchGeometry, location: Location | None,
@@ -49,7 +53,8 @@ def draw_overlay(image: np.ndarray, geometry: BenchGeometry, location: Location 
         end = axis.tip_px(travel_mm, ppm)
         cv2.line(out, _pt(*home, zoom), _pt(*end, zoom), colour, 1, cv2.LINE_AA, _SHIFT)
         cv2.circle(out, _pt(*home, zoom), 3 * _SCALE, colour, -1, cv2.LINE_AA, _SHIFT)
-        _label(out, str(i), (int((home[0] + 2) * zoom), int((home[1] + 2) * zoom)), colour)
+        draw_label(out, str(i), (int((home[0] + 2) * zoom), int((home[1] + 2) * zoom)),
+                   (20, 20, 20), colour)  # dark on the pusher's colour
         if tips_mm is not None:
             tip = axis.tip_px(tips_mm[i], ppm)
             r_tip = int(round(geometry.tip_radius_mm * ppm * zoom * _SCALE))
