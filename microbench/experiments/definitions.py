@@ -305,7 +305,8 @@ def draw_value_map(image: np.ndarray, config, path: Path, *, episodes: int, lear
     geometry = BenchGeometry.from_design(config.geometry)
     plot_value_map(image, geometry, PushTask(geometry, config.task).goal_px,
                    config.geometry.travel_mm, path,
-                   title=r"Learnt values $V(x) = \mathrm{max}_u\, Q(x,u)$ over the camera's pixels (paper Fig. 10)",
+                   title=r"Learnt values $V(x) = \mathrm{max}_u\, Q(x,u)$ over the camera's "
+                         "pixels (paper Fig. 10)",
                    subtitle=f"{learner_label(learner)}, seed {seed}, after {episodes} "
                             f"episode{'s' if episodes != 1 else ''}, learnt {world_phrase(world)}")
 

@@ -280,8 +280,8 @@ def _efficiency_panel(ax, learner: str, index: int, runs: list[dict], optimum: f
     colour = _style(learner, index)[0]
     longest = max((r["curve"] for r in runs), key=len)
     pushes = [p for p, _ in longest]
-    values = np.array([[m for _, m in r["curve"]] + [r["curve"][-1][1]] * (len(longest) - len(r["curve"]))
-                       for r in runs])
+    values = np.array([[m for _, m in r["curve"]]
+                       + [r["curve"][-1][1]] * (len(longest) - len(r["curve"])) for r in runs])
     for run in values:
         ax.plot(pushes, run, color=colour, lw=0.7, alpha=0.45)
     ax.plot(pushes, values.mean(axis=0), color=colour, lw=2.0)
