@@ -468,8 +468,8 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
                          if summary.get("model_wall_s", 0) >= 1 else "")
                 reused = (f" ({summary['reused_runs']} of them finished earlier)"
                           if summary.get("reused_runs") else "")
-                click.echo(f"{each}{where}: {summary['runs']} runs{reused} in {summary['wall_s']} s"
-                           f"{model} on {summary['executor']}; {summary['csv']}, "
+                click.echo(f"{each}{where}: {counted(summary['runs'], 'run')}{reused} in "
+                           f"{summary['wall_s']} s{model} on {summary['executor']}; {summary['csv']}, "
                            f"{summary['plot']}")
     for journal, used in deferred:  # all written: the journals are done with
         journal.finish(used)

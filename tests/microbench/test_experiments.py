@@ -1810,9 +1810,9 @@ def test_runs_of_other_settings_in_a_journal_are_kept_for_the_command_that_asks_
     out = tmp_path / "out"
     journal = out / "memory.runs.jsonl"
 
-    def command(episodes):
-        return ["experiment", "memory", "--runs", "3", "--episodes", str(episodes),
-                "--workers", "1", "--out", str(out), "--json"]
+    def command(episodes, runs=3):
+        return ["experiment", "memory", "--runs", str(runs), "--episodes", str(episodes),
+                "--workers", "1", "--out", str(out)]
     assert CliRunner().invoke(main, command(2)).exit_code == 130
     calls.clear()
     with caplog.at_level(logging.WARNING):
@@ -1826,7 +1826,10 @@ def test_runs_of_other_settings_in_a_journal_are_kept_for_the_command_that_asks_
     again = CliRunner().invoke(main, command(2))
     assert again.exit_code == 0, (again.output, again.exception)
     assert calls == [(2, 2), (3, 2)]  # seed 1's 2-episode run came from the journal
+    assert "memory (sim): 3 runs (1 of them finished earlier) in " in again.stdout, again.stdout
     assert not journal.exists()  # every run it held was used
+    one = CliRunner().invoke(main, command(1, runs=1))
+    assert "memory (sim): 1 run in " in one.stdout, one.output
 
 
 def test_a_journal_set_aside_never_replaces_one_set_aside_before(tmp_path):
