@@ -1640,6 +1640,26 @@ def _all_of_memory_and_compare(monkeypatch):
                         lambda **kwargs: {"optimum": 1.0, "results": []})
 
 
+def _quick_runs_cut_once(monkeypatch, calls: list, note, cut_when) -> None:
+    """`experiment all` as `_all_of_memory_and_compare` makes it, its runs instant fakes that
+    append `note(spec)` to `calls`; the first run for which `cut_when(calls)` holds raises
+    KeyboardInterrupt as it starts (a Ctrl-C), the later ones finish."""
+    import microbench.experiments as experiments
+    from microbench.experiments import RunResult
+    cut = [True]
+
+    def fake_run(spec):
+        calls.append(note(spec))
+        if cut and cut_when(calls):
+            cut.clear()
+            raise KeyboardInterrupt
+        return RunResult(spec=spec, steps_per_episode=[3 + spec.seed] * spec.episodes,
+                         reached_goal=[True] * spec.episodes, q_sha256="q", wall_s=0.0)
+
+    monkeypatch.setattr(experiments, "run_learning", fake_run)
+    _all_of_memory_and_compare(monkeypatch)
+
+
 def test_all_stopped_in_a_later_experiment_reuses_the_runs_of_those_it_wrote(tmp_path,
                                                                             monkeypatch):
     """`all` stopped by Ctrl-C in its second experiment: the same command ran the first one's
@@ -1648,23 +1668,11 @@ def test_all_stopped_in_a_later_experiment_reuses_the_runs_of_those_it_wrote(tmp
     until the whole of `all` is written, then removed."""
     from click.testing import CliRunner
 
-    import microbench.experiments as experiments
     from microbench.cli import main
-    from microbench.experiments import RunResult
     calls: list = []
-    cut = {"compare": 2}  # the first invocation: Ctrl-C when compare's second run starts
-
-    def fake_run(spec):
-        calls.append((spec.experiment, spec.seed))
-        if spec.experiment == "compare" and cut and len(
-                [c for c in calls if c[0] == "compare"]) == cut["compare"]:
-            cut.clear()
-            raise KeyboardInterrupt
-        return RunResult(spec=spec, steps_per_episode=[3 + spec.seed] * spec.episodes,
-                         reached_goal=[True] * spec.episodes, q_sha256="q", wall_s=0.0)
-
-    monkeypatch.setattr(experiments, "run_learning", fake_run)
-    _all_of_memory_and_compare(monkeypatch)
+    # the first invocation: Ctrl-C when compare's second run starts
+    _quick_runs_cut_once(monkeypatch, calls, lambda spec: (spec.experiment, spec.seed),
+                         lambda calls: [c[0] for c in calls].count("compare") == 2)
     out = tmp_path / "out"
     command = ["experiment", "all", "--runs", "3", "--episodes", "2", "--workers", "1",
                "--out", str(out), "--json"]
@@ -1791,22 +1799,11 @@ def test_runs_of_other_settings_in_a_journal_are_kept_for_the_command_that_asks_
 
     from click.testing import CliRunner
 
-    import microbench.experiments as experiments
     from microbench.cli import main
-    from microbench.experiments import RunResult
     calls: list = []
-    cut = [2]  # the first invocation: Ctrl-C when its second run starts
-
-    def fake_run(spec):
-        calls.append((spec.seed, spec.episodes))
-        if cut and len(calls) == cut[0]:
-            cut.clear()
-            raise KeyboardInterrupt
-        return RunResult(spec=spec, steps_per_episode=[3 + spec.seed] * spec.episodes,
-                         reached_goal=[True] * spec.episodes, q_sha256="q", wall_s=0.0)
-
-    monkeypatch.setattr(experiments, "run_learning", fake_run)
-    _all_of_memory_and_compare(monkeypatch)
+    # the first invocation: Ctrl-C when its second run starts
+    _quick_runs_cut_once(monkeypatch, calls, lambda spec: (spec.seed, spec.episodes),
+                         lambda calls: len(calls) == 2)
     out = tmp_path / "out"
     journal = out / "memory.runs.jsonl"
 
