@@ -2,8 +2,11 @@
 
 A backend is a factory `(settings: BenchSettings, seed: int, argument: str | None) ->
 GenericBench`. The names the device layer provides are listed here as import paths and
-loaded on first use; packages above it (replay) register theirs with `register_backend`.
-A spec is `NAME` or `NAME:ARGUMENT` (for example `replay:run.mcap`).
+loaded on first use; packages above it (replay) register theirs with `register_backend`;
+installed packages add theirs as entry points of the group `microbench.backends`
+(`drivers.plugins`). A built-in or registered name wins over a plugin's of the same name
+(with a warning when backends are listed). A spec is `NAME` or `NAME:ARGUMENT` (for example
+`replay:run.mcap`).
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import importlib
 from dataclasses import dataclass, field
 from typing import Callable
 
+from . import plugins as _plugins
 from .bench import GenericBench, PushConfig
 from .errors import BackendError
 from .geometry import GeometryConfig
@@ -49,6 +53,9 @@ _BUILTIN: dict[str, tuple[str, str]] = {
 #: The built-in backends' argument checks (`check_spec`), as "module:function".
 _BUILTIN_CHECKS = {"sim": "drivers.sim.backend:check_sim_argument",
                    "hil": "drivers.pi.hil:check_hil_argument"}
+#: Names a package above this one registers when it is imported (`replay.backend`): never a
+#: plugin's, whether or not that package has been imported yet.
+_RESERVED = ("replay",)
 _REGISTERED: dict[str, tuple[BackendFactory, str]] = {}
 _REGISTERED_CHECKS: dict[str, ArgumentCheck] = {}
 
@@ -64,10 +71,49 @@ def register_backend(name: str, factory: BackendFactory, description: str,
 
 
 def backend_names() -> dict[str, str]:
-    """Name -> one-line description of every backend known so far."""
+    """Name -> one-line description of every backend known so far: the built-in and
+    registered ones, then the usable plugins' (`plugin_backends`)."""
     names = {name: desc for name, (_, desc) in _BUILTIN.items()}
     names.update({name: desc for name, (_, desc) in _REGISTERED.items()})
+    names.update(plugin_backends())
     return names
+
+
+def plugin_backends() -> dict[str, str]:
+    """Name -> description of every usable plugin backend, the description ending with the
+    distribution that provides it. Imports every plugin; one that cannot be used, or whose
+    name is a built-in or registered one, is left out with a warning."""
+    names = {}
+    for name, plugin in _plugins.all_plugins().items():
+        if name in _BUILTIN or name in _REGISTERED or name in _RESERVED:
+            _plugins.warn_once(f"clash:{name}", (
+                f"backend plugin {name!r} (entry point '{name} = {plugin.value}' of "
+                f"{plugin.distribution}, group {_plugins.GROUP}) has the name of a built-in "
+                f"backend, which is used instead; rename the entry point"))
+        elif plugin.error is not None:
+            _plugins.warn_once(f"error:{name}", f"{plugin.error}; it is left out")
+        else:
+            names[name] = f"{plugin.description} (plugin: {plugin.distribution})"
+    return names
+
+
+def is_known_backend(name: str) -> bool:
+    """Whether `name` is a built-in or registered backend or declared by a plugin (usable or
+    not: `check_spec` says what is wrong with it); imports no plugin."""
+    return (name in _REGISTERED or name in _BUILTIN
+            or (name not in _RESERVED and name in _plugins.plugin_names()))
+
+
+def _plugin(name: str) -> _plugins.BackendPlugin | None:
+    """The usable plugin backend `name` (None: no plugin declares it, or a built-in or
+    registered backend has the name); BackendError, naming the entry point and what to do, for
+    one that cannot be used."""
+    if name in _REGISTERED or name in _BUILTIN or name in _RESERVED:
+        return None
+    plugin = _plugins.find(name)
+    if plugin is not None and plugin.error is not None:
+        raise BackendError(plugin.error)
+    return plugin
 
 
 def parse_spec(spec: str) -> tuple[str, str | None]:
@@ -81,6 +127,9 @@ def _factory(name: str) -> BackendFactory:
     if name in _BUILTIN:
         module, _, attr = _BUILTIN[name][0].partition(":")
         return getattr(importlib.import_module(module), attr)
+    plugin = _plugin(name)
+    if plugin is not None:
+        return plugin.factory
     known = ", ".join(sorted(backend_names()))
     raise BackendError(f"unknown backend {name!r}; known backends: {known}")
 
@@ -95,13 +144,27 @@ def check_spec(spec: str) -> None:
     elif name in _BUILTIN_CHECKS:
         module, _, attr = _BUILTIN_CHECKS[name].partition(":")
         check = getattr(importlib.import_module(module), attr)
-    else:
+    elif name in _BUILTIN:
         check = None
+    else:
+        check = _plugin(name).check
     if check is not None:
         check(argument)
 
 
 def open_bench(spec: str, settings: BenchSettings | None = None, seed: int = 0) -> GenericBench:
-    """Build the bench named by `spec` (`sim`, `hil`, `real`, `replay:PATH`, ...)."""
+    """Build the bench named by `spec` (`sim`, `hil`, `real`, `replay:PATH`, a plugin's, ...).
+    A plugin's factory must return a `GenericBench`: anything else is closed and refused with
+    a BackendError naming the entry point."""
     name, argument = parse_spec(spec)
-    return _factory(name)(settings or BenchSettings(), int(seed), argument)
+    bench = _factory(name)(settings or BenchSettings(), int(seed), argument)
+    plugin = _plugin(name)
+    if plugin is not None and not isinstance(bench, GenericBench):
+        close = getattr(bench, "close", None)
+        if callable(close):
+            close()
+        raise BackendError(
+            f"backend plugin {name!r} (entry point '{name} = {plugin.value}' of "
+            f"{plugin.distribution}) returned {type(bench).__name__}, not a "
+            "drivers.bench.GenericBench; build a GenericBench around its camera and stages")
+    return bench

@@ -55,7 +55,7 @@ from .locator import PartLocator
 from .opencv_camera import OpenCVCamera
 from .pi.ports import PortOpenError
 from .pi.stage import PIStage
-from .protocols import Stage
+from .protocols import Camera, Stage
 from .real_config import PusherConfig, RealConfig
 from .types import N_PUSHERS, Observation
 
@@ -293,10 +293,19 @@ def open_camera(cfg: RealConfig, clock_ns: Callable[[], int] = time.monotonic_ns
 
 
 def build_real_bench(settings, seed: int, argument: str | None = None, *,
-                     geometry: BenchGeometry | None = None) -> RealBench:
+                     geometry: BenchGeometry | None = None,
+                     camera_opener: Callable[[RealConfig, Callable[[], int]], Camera] | None = None,
+                     ) -> RealBench:
     """The real bench from `settings.real` (see the module docstring). `argument`, when
     given, is a calibration file that replaces `real.calibration`; `geometry` (for
-    `microbench calibrate`) replaces both. `seed` is unused: the world is real."""
+    `microbench calibrate`) replaces both. `seed` is unused: the world is real.
+
+    `camera_opener(real_config, clock_ns)` opens the camera instead of `open_camera` (the OpenCV one
+    of `[real.camera]`): a plugin backend with another camera passes its own and keeps the PI
+    stages of `[real]` and every check here. It is called after the stages are open, must
+    stamp its frames on `clock_ns`, and should raise `BackendError` naming its setting for a
+    camera that does not open; what it returns is closed with the stages if the bench is not
+    built."""
     cfg: RealConfig = getattr(settings, "real", None) or RealConfig()
     if len(cfg.pushers) != N_PUSHERS:
         raise BackendError(
@@ -317,7 +326,7 @@ def build_real_bench(settings, seed: int, argument: str | None = None, *,
                     f"{stage.name}: push.home_mm = {settings.push.home_mm:g} (the retract position) "
                     f"is outside its soft limits {stage.limits_mm} in bench mm; fix zero_mm / low_mm "
                     "/ high_mm of this pusher")
-        camera = open_camera(cfg, clock)
+        camera = (camera_opener or open_camera)(cfg, clock)
         if (camera.width_px, camera.height_px) != (geometry.frame_width_px, geometry.frame_height_px):
             raise BackendError(
                 f"real.camera delivers {camera.width_px}x{camera.height_px} px frames but the "

@@ -16,21 +16,26 @@ from .defaults import (
     DEFAULT_PLANNING_STEPS,
     DEFAULT_VALUE_FLOOR,
 )
-from .errors import LearnerConfigError, LearnerError, LearnerStateError
+from .errors import LearnerConfigError, LearnerError, LearnerPluginError, LearnerStateError
 from .goal_directed import distance_initial_values
 from .local_model import STMQLocal
-from .registry import LEARNERS, learner_names, load_learner, make_learner
+from .registry import (LEARNERS, available_learners, learner_class, learner_distribution,
+                       learner_names, load_learner, make_learner)
 
 __all__ = [
     "Learner",
     "LEARNERS",
     "learner_names",
+    "learner_class",
+    "available_learners",
+    "learner_distribution",
     "make_learner",
     "load_learner",
     "distance_initial_values",
     "STMQLocal",
     "LearnerError",
     "LearnerConfigError",
+    "LearnerPluginError",
     "LearnerStateError",
     "DEFAULT_ALPHA",
     "DEFAULT_EPSILON",

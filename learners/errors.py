@@ -6,7 +6,7 @@ in a TOML file or a corrupted checkpoint is reported by the key or array at faul
 
 from __future__ import annotations
 
-__all__ = ["LearnerError", "LearnerConfigError", "LearnerStateError"]
+__all__ = ["LearnerError", "LearnerConfigError", "LearnerPluginError", "LearnerStateError"]
 
 
 class LearnerError(Exception):
@@ -34,6 +34,13 @@ class LearnerConfigError(LearnerError, ValueError):
         self.parameter = parameter
         self.value = value
         self.allowed = allowed
+
+
+class LearnerPluginError(LearnerConfigError):
+    """A learner name declared by an installed plugin (entry point group
+    ``microbench.learners``) that cannot be used: its import fails, or its object is not a
+    learner class of that name. The message names the entry point, its distribution, its value
+    and what to do."""
 
 
 class LearnerStateError(LearnerError, ValueError):

@@ -1,4 +1,10 @@
-"""Learners by name: the one place that maps configuration names to classes."""
+"""Learners by name: the one place that maps configuration names to classes.
+
+`LEARNERS` holds the built-in learners; installed packages add theirs as entry points of the
+group `microbench.learners` (`learners.plugins`). `learner_class` and `available_learners`
+see both; a built-in name wins over a plugin's of the same name (with a warning when learners
+are listed).
+"""
 
 from __future__ import annotations
 
@@ -8,16 +14,18 @@ from typing import Any
 from .base import Learner, _entry, _int_entry, _param_value, _str_entry, read_state_dict
 from .defaults import MAX_SEED
 from .dynaq import DynaQ
-from .errors import LearnerConfigError, LearnerStateError
+from .errors import LearnerConfigError, LearnerPluginError, LearnerStateError
 from .goal_directed import STMQGoal
 from .local_model import STMQLocal
+from . import plugins as _plugins
 from .mbie import STMQMBIE
 from .prioritized import PrioritizedSweeping
 from .qlearning import QLearning
 from .stmq import STMQ
 from .stmq_reference import STMQReference
 
-__all__ = ["LEARNERS", "learner_names", "make_learner", "load_learner"]
+__all__ = ["LEARNERS", "learner_names", "learner_class", "available_learners",
+           "learner_distribution", "make_learner", "load_learner"]
 
 LEARNERS: dict[str, type[Learner]] = {
     cls.name: cls
@@ -35,28 +43,72 @@ LEARNERS: dict[str, type[Learner]] = {
 
 
 def learner_names() -> list[str]:
-    """The registered learner names, in registration order."""
+    """The built-in learner names, in registration order (`available_learners` adds the
+    plugins')."""
     return list(LEARNERS)
 
 
+def available_learners() -> dict[str, type[Learner]]:
+    """Name -> class of every learner: the built-in ones, then the usable plugins'. Imports
+    every plugin; one that cannot be used, or whose name is a built-in one, is left out with
+    a warning."""
+    out = dict(LEARNERS)
+    for name, plugin in _plugins.all_plugins().items():
+        if name in LEARNERS:
+            _plugins.warn_once(f"clash:{name}", (
+                f"learner plugin {name!r} (entry point '{name} = {plugin.value}' of "
+                f"{plugin.distribution}, group {_plugins.GROUP}) has the name of a built-in "
+                "learner, which is used instead; rename the entry point (and its class's name)"))
+        elif plugin.error is not None:
+            _plugins.warn_once(f"error:{name}", f"{plugin.error}; it is left out")
+        else:
+            out[name] = plugin.cls
+    return out
+
+
+def learner_distribution(name: str) -> str | None:
+    """`name version` of the package whose plugin provides learner `name`; None for a
+    built-in learner or an unknown name."""
+    if name in LEARNERS:
+        return None
+    plugin = _plugins.find(name)
+    return None if plugin is None else plugin.distribution
+
+
+def learner_class(name: str) -> type[Learner]:
+    """The class of learner `name`, built in or a plugin's (imported on first use).
+
+    Raises ``LearnerConfigError`` for an unknown name (listing the learners there are) and
+    its subclass ``LearnerPluginError`` for a plugin that cannot be used (naming its entry
+    point, distribution and what to do).
+    """
+    if isinstance(name, str) and name in LEARNERS:
+        return LEARNERS[name]
+    plugin = _plugins.find(name) if isinstance(name, str) else None
+    if plugin is not None and plugin.error is not None:
+        raise LearnerPluginError(plugin.error, learner=name, parameter="name", value=name,
+                                 allowed="a learner whose plugin can be used")
+    if plugin is None:
+        allowed = ", ".join(available_learners())
+        raise LearnerConfigError(
+            f"unknown learner {name!r}; allowed learners: {allowed} (a plugin's learner needs "
+            f"its package installed: entry point group {_plugins.GROUP})",
+            learner=str(name),
+            parameter="name",
+            value=name,
+            allowed=allowed,
+        )
+    return plugin.cls
+
+
 def make_learner(name: str, *, n_states: int, n_actions: int, seed: int, **params: Any) -> Learner:
-    """Build the learner registered as ``name``.
+    """Build the learner registered as ``name`` (built in, or a plugin's).
 
     Raises ``LearnerConfigError`` (a ``ValueError``) for an unknown name, an unknown parameter
     or an invalid value; the message names the learner, the parameter, the value and what is
     allowed.
     """
-    try:
-        cls = LEARNERS[name]
-    except (KeyError, TypeError):
-        allowed = ", ".join(LEARNERS)
-        raise LearnerConfigError(
-            f"unknown learner {name!r}; allowed learners: {allowed}",
-            learner=str(name),
-            parameter="name",
-            value=name,
-            allowed=allowed,
-        ) from None
+    cls = learner_class(name)
     return cls(n_states=n_states, n_actions=n_actions, seed=seed, **params)
 
 
@@ -71,12 +123,15 @@ def load_learner(path: str | os.PathLike[str]) -> Learner:
         seed = _entry(d, "seed", _int_entry(0, MAX_SEED), "a seed")
     except LearnerStateError as exc:
         raise LearnerStateError(f"{where}: {exc}") from None
-    if name not in LEARNERS:
-        raise LearnerStateError(f"{where} is of unknown learner {name!r}")
+    try:
+        cls = learner_class(name)
+    except LearnerConfigError as exc:
+        raise LearnerStateError(f"{where} is of learner {name!r}, which cannot be built here: "
+                                f"{exc}") from None
     params = {k[len("param."):]: v for k, v in d.items() if k.startswith("param.")}
     try:
         params = {k: _param_value(v) for k, v in params.items()}
-        learner = LEARNERS[name](n_states=n_states, n_actions=n_actions, seed=seed, **params)
+        learner = cls(n_states=n_states, n_actions=n_actions, seed=seed, **params)
     except (LearnerConfigError, ValueError) as exc:
         raise LearnerStateError(f"{where}: its parameters are invalid: {exc}") from exc
     try:

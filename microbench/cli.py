@@ -244,14 +244,15 @@ def bench(what, as_json):
 
 @main.command()
 def learners():
-    """List the learners and their parameters."""
+    """List the learners (the built-in ones, then the installed plugins') and their
+    parameters."""
     import re
 
-    from learners import LEARNERS
+    from learners import available_learners, learner_distribution
 
     from .config import LEARNER_PARAM_KEYS
     from .learn import TASK_PARAMS
-    for name, cls in LEARNERS.items():
+    for name, cls in available_learners().items():
         # what [learner] sets (stmq-goal's q0 comes from the goal), then the fixed others
         settable = [p for p in cls.PARAMS if p.name in LEARNER_PARAM_KEYS
                     and not (name == "stmq-goal" and p.name == "q0")]
@@ -261,7 +262,9 @@ def learners():
         line = ", ".join(f"{p.name}={p.default!r}" for p in settable)
         if fixed:
             line += "; from Python only: " + ", ".join(f"{p.name}={p.default!r}" for p in fixed)
-        click.echo(f"{name}: {summary}\n    {line}")
+        dist = learner_distribution(name)
+        origin = f" [plugin: {dist}]" if dist else ""
+        click.echo(f"{name}{origin}: {summary}\n    {line}")
 
 
 @main.group()

@@ -131,9 +131,10 @@ def _coerce(value: Any, f: dataclasses.Field, key: str, where: str) -> Any:
     kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
     kind = kind.removesuffix(" | None")
     allowed = allowed_text(f, key)
-    if key == "learner.name":
+    if key == "learner.name":  # the built-in ones: reading the plugins is for a name given
         from learners import LEARNERS
-        allowed = "a learner name, one of " + ", ".join(LEARNERS)
+        allowed = ("a learner name, one of " + ", ".join(LEARNERS)
+                   + " or an installed plugin's (see `microbench learners`)")
     bad = ConfigError(f"{where}: {key} = {value!r} is not allowed; expected {allowed}")
     if kind.startswith("tuple"):
         if not isinstance(value, list):
@@ -207,18 +208,20 @@ def check_config(config: Config, where: str) -> None:
 
 
 def _check_backend(config: Config, where: str) -> None:
-    """backend is a known one, with an argument it takes (`drivers.backends.check_spec`;
-    the recordings of a `replay:` spec are looked for when the bench opens): otherwise the
-    bench refused it when it opened, in a line that named neither the file nor the key."""
+    """backend is a known one (built in, registered or an installed plugin's), with an argument
+    it takes (`drivers.backends.check_spec`; the recordings of a `replay:` spec are looked for
+    when the bench opens): otherwise the bench refused it when it opened, in a line that named
+    neither the file nor the key. The plugins are read only for a name that is not built in."""
     import replay.backend  # noqa: F401 - registers the replay backend and its check
-    from drivers.backends import backend_names, check_spec
+    from drivers.backends import backend_names, check_spec, is_known_backend
     from drivers.errors import BackendError
     name, _ = parse_spec(config.backend)
-    known = backend_names()
-    if name not in known:
+    if not is_known_backend(name):
+        known = backend_names()
         raise ConfigError(f"{where}: backend = {config.backend!r} is not a known backend; "
                           f"expected one of {', '.join(sorted(known))} (hil:daisy for one "
-                          "daisy-chained emulator port, replay:PATH.mcap)")
+                          "daisy-chained emulator port, replay:PATH.mcap; a plugin's backend "
+                          "needs its package installed: entry point group microbench.backends)")
     try:
         check_spec(config.backend)
     except BackendError as exc:
@@ -226,13 +229,20 @@ def _check_backend(config: Config, where: str) -> None:
 
 
 def _check_learner(config: Config, where: str) -> None:
-    """learner.name is a learner, and the keys it takes are within its own ranges."""
-    from learners import LEARNERS
+    """learner.name is a learner (built in or an installed plugin's), and the keys it takes
+    are within its own ranges."""
+    from learners import LearnerConfigError, LearnerPluginError, learner_class
     name = config.learner.name
-    if name not in LEARNERS:
+    try:
+        cls = learner_class(name)
+    except LearnerPluginError as exc:
+        raise ConfigError(f"{where}: learner.name = {name!r} cannot be used: {exc}") from None
+    except LearnerConfigError as exc:
         raise ConfigError(f"{where}: learner.name = {name!r} is not a learner; expected one of "
-                          f"{', '.join(LEARNERS)} (see `microbench learners`)")
-    specs = LEARNERS[name].param_specs()
+                          f"{exc.allowed} (see `microbench learners`; a plugin's learner needs "
+                          "its package installed: entry point group microbench.learners)"
+                          ) from None
+    specs = cls.param_specs()
     for key in LEARNER_PARAM_KEYS:
         value = getattr(config.learner, key)
         if key not in specs or value is None or (key == "memory" and value == 0):
@@ -486,8 +496,11 @@ def _check_goal(config: Config, where: str) -> None:
 
 def _accepted_learner_keys(name: str) -> set[str]:
     """The `[learner]` parameters learner `name` takes (all of them for an unknown name)."""
-    from learners import LEARNERS
-    accepted = set(LEARNERS[name].param_specs()) if name in LEARNERS else set(LEARNER_PARAM_KEYS)
+    from learners import LearnerConfigError, learner_class
+    try:
+        accepted = set(learner_class(name).param_specs())
+    except LearnerConfigError:
+        accepted = set(LEARNER_PARAM_KEYS)
     if name == "stmq-goal":
         accepted.discard("q0")
     return accepted
@@ -597,7 +610,9 @@ def config_to_toml(config: Config) -> str:
 
 def config_docs(config: Config) -> str:
     """The configuration as commented TOML: each key with its range and meaning."""
-    lines = [f"backend = {toml_value(config.backend)}   # sim, hil, real, replay:PATH",
+    from drivers.backends import plugin_backends
+    plugins = "".join(f", {name}" for name in sorted(plugin_backends()))  # installed packages'
+    lines = [f"backend = {toml_value(config.backend)}   # sim, hil, real, replay:PATH{plugins}",
              f"seed = {config.seed}"]
     for section in _SECTIONS:
         obj = getattr(config, section)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import tomllib
 
 from drivers.backends import open_bench
-from learners import LEARNERS, LearnerError, distance_initial_values, make_learner
+from learners import LearnerError, distance_initial_values, learner_class, make_learner
 from replay import schema as replay_schema
 
 from .checkpoint import Checkpoint, CheckpointError
@@ -60,9 +60,7 @@ def learner_params(config: Config, task: PushTask, session_rules: int | None = N
     `geometry.px_per_mm`, as those sessions were made (the same on sim and hil); `stmq-local`
     gets the goal state and every state's pixel (it lends displacements between nearby
     pixels)."""
-    cls = LEARNERS[config.learner.name] if config.learner.name in LEARNERS else None
-    if cls is None:
-        return {}
+    cls = learner_class(config.learner.name)  # LearnerConfigError for an unknown one
     accepted = set(cls.param_specs())
     params = {}
     for key in _PARAM_KEYS:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import click
 
-from learners import LEARNERS
+from learners import LearnerConfigError, learner_class
 from learners.defaults import MAX_SEED
 
 from .exits import config_or_fail as _load
@@ -26,6 +26,7 @@ from .exits import (axes_stopped_text, device_fail, drop_output, echo_interrupte
 from .exits import fail as _fail
 from .interrupts import Interrupted
 from .outputs import OutputPathError, write_error_text
+from .plugin_options import LazyHelpOption, LearnerChoice, plugin_backends_text
 from .view_cmd import RerunError, rerun_options, rerun_sinks
 
 
@@ -51,8 +52,9 @@ def _check_resume_options(ctx, given: dict) -> None:
 
 def _check_learner_options(ctx, config, given: dict) -> None:
     """A learner option the configured learner does not have is a mistake, not a no-op."""
-    cls = LEARNERS.get(config.learner.name)
-    if cls is None:
+    try:
+        cls = learner_class(config.learner.name)
+    except LearnerConfigError:  # the configuration's check has said so
         return
     specs = cls.param_specs()
     for option, param in _LEARNER_OPTIONS.items():
@@ -63,10 +65,11 @@ def _check_learner_options(ctx, config, given: dict) -> None:
 
 @click.command("learn")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), help="TOML configuration file.")
-@click.option("--backend", help="sim (default), hil, hil:daisy, real[:CALIBRATION.json], or "
-                                 "replay:RUN.mcap[,MORE.mcap] with ?mode=strict or "
-                                 "?fallback=sim (the README's Backends table).")
-@click.option("--learner", type=click.Choice(list(LEARNERS)),
+@click.option("--backend", cls=LazyHelpOption, help_text=lambda: (
+    "sim (default), hil, hil:daisy, real[:CALIBRATION.json], or replay:RUN.mcap[,MORE.mcap] "
+    "with ?mode=strict or ?fallback=sim (the README's Backends table)"
+    + plugin_backends_text() + "."))
+@click.option("--learner", type=LearnerChoice(),
               help="Learner (see `microbench learners`; default stmq).")
 @click.option("--episodes", type=click.IntRange(1),
               help="Episodes to learn (default 50); with --resume, extends the session to N.")

@@ -46,7 +46,6 @@ from pathlib import Path
 
 import click
 
-from learners import LEARNERS
 from learners.defaults import MAX_SEED
 
 from drivers.backends import open_bench
@@ -63,6 +62,7 @@ from .events import EpisodeEnded, StatelessSink, StepDone
 from .exits import interrupted_status
 from .interrupts import Interrupted
 from .learn import build_learner
+from .plugin_options import LearnerChoice
 from .session import Session
 from .sinks import ProgressSink, terminal_bar
 from .task import PushTask
@@ -103,23 +103,61 @@ class StepComparer(StatelessSink):
 
 
 def recording_config(recording, *, learner=None, seed=None, episodes=None, backend=None):
-    """The recording's configuration (microbench.config.Config), with overrides."""
+    """The recording's configuration (microbench.config.Config), with overrides.
+
+    The recorded learner must be one this microbench has (a plugin's: its package installed),
+    unless `learner` replaces it: otherwise RecordingError says which learner is missing and
+    what to do. The recorded backend is never opened by a replay: `backend` replaces it, and
+    without one a recorded backend unknown here (a plugin's camera that is not installed) is
+    replaced by the strict replay of the recording itself, so a recording made on any bench
+    replays where its plugins are not installed."""
     where = f"{recording.paths[0]} (recorded configuration)"
     try:
-        config = config_from_dict(tomllib.loads(recording.config_toml), where)
+        data = tomllib.loads(recording.config_toml)
     except tomllib.TOMLDecodeError as exc:
         raise RecordingError(f"its configuration is not valid TOML ({exc})",
                              path=recording.paths[0]) from None
+    table = data.get("learner") if isinstance(data.get("learner"), dict) else None
+    if learner is not None and table is not None:
+        table["name"] = learner  # the recorded one is not needed
+    elif learner is None:
+        _check_recorded_learner(recording, recording.learner
+                                or (table or {}).get("name", "stmq"))
+    from drivers.backends import is_known_backend, parse_spec
+    if backend is not None:
+        data["backend"] = backend
+    elif isinstance(data.get("backend"), str) and not is_known_backend(
+            parse_spec(data["backend"])[0]):
+        data["backend"] = replay_backend.make_spec(recording.paths, mode="strict")
+    try:
+        config = config_from_dict(data, where)
     except ConfigError as exc:
         raise RecordingError(f"its configuration does not load in this microbench ({exc}); "
                              "replay it with the release that wrote it",
                              path=recording.paths[0]) from None
-    if recording.learner and recording.learner != config.learner.name:
+    if recording.learner and recording.learner != config.learner.name and learner is None:
         config = config.replace(learner_name=recording.learner)
     if recording.seed is not None:
         config = config.replace(seed=recording.seed)
     return config.replace(learner_name=learner, seed=seed, session_episodes=episodes,
                           backend=backend)
+
+
+def _check_recorded_learner(recording, name) -> None:
+    """RecordingError when the learner `recording` was made with is not one this microbench
+    can build: a plugin's whose package is not installed, or cannot be imported."""
+    from learners import LearnerConfigError, LearnerPluginError, learner_class
+    try:
+        learner_class(name)
+    except LearnerPluginError as exc:
+        raise RecordingError(f"it was recorded with learner {name!r}, whose plugin cannot be "
+                             f"used: {exc}", path=recording.paths[0]) from None
+    except LearnerConfigError:
+        raise RecordingError(
+            f"it was recorded with learner {name!r}, which is neither built in nor provided by "
+            "an installed plugin (entry point group microbench.learners): install the package "
+            "that provides it to replay it strictly, or give --learner NAME to feed the "
+            "recording to another learner", path=recording.paths[0]) from None
 
 
 class EndOfRecording(StatelessSink):
@@ -325,7 +363,7 @@ def _open_loop(paths, *, learner=None, seed=None, progress=False) -> dict:
     bar = terminal_bar(unit="step", desc=f"open-loop {config.learner.name}", enabled=progress)
     t0 = time.perf_counter()
     for recording in recordings:
-        rconfig = recording_config(recording)
+        rconfig = recording_config(recording, learner=config.learner.name)  # its task, locator
         if recording_geometry(recording) != task.geometry:
             raise RecordingError(f"its geometry differs from that of {recordings[0].paths[0]}: "
                                  "open-loop replay feeds one learner the states of one geometry",
@@ -508,7 +546,7 @@ def _summary(out: dict) -> list[str]:
               help="strict: the learner must make the recorded pushes; open-loop: feed the "
                    "recorded transitions to a learner; counterfactual: learn on the empirical "
                    "bench of the recordings.")
-@click.option("--learner", type=click.Choice(list(LEARNERS)),
+@click.option("--learner", type=LearnerChoice(),
               help="Learner (default: the recorded one, with the recorded parameters and "
                    "seed).")
 @click.option("--fallback", type=click.Choice(["none", "sim"]), default=None,

@@ -16,7 +16,7 @@ import pytest
 from drivers.errors import ControllerError, PartNotFound, PushAborted, StageSettingError
 from drivers.pi.ports import PortOpenError
 from drivers.settings import SettingError
-from learners.errors import LearnerConfigError
+from learners.errors import LearnerConfigError, LearnerPluginError
 from microbench.experiments.executor import RunFailed
 from microbench.experiments.journal import ExperimentInterrupted
 from microbench.experiments.model_world import ModelTableMissing
@@ -33,6 +33,9 @@ SAMPLES = {
     SettingError: SettingError("sim_friction", -1.0, "a number >= 0"),
     LearnerConfigError: LearnerConfigError("bad", learner="stmq", parameter="memory", value=0,
                                            allowed="a whole number >= 1"),
+    LearnerPluginError: LearnerPluginError("learner plugin 'shaky' ... cannot be imported",
+                                           learner="shaky", parameter="name", value="shaky",
+                                           allowed="a learner whose plugin can be used"),
     RecordingError: RecordingError("truncated", path="a.mcap", offset=12, topic="/bench/step"),
     ReplayDivergence: ReplayDivergence(episode=2, step=5, global_step=40, recorded_action=1,
                                        chosen_action=4, path="a.mcap"),

@@ -1,0 +1,276 @@
+"""Plugins: backends and learners of other packages, as entry points (README, "Extending
+microbench"). Each test installs real packages for its duration without pip: their modules
+and a `*.dist-info` folder (METADATA, entry_points.txt) in tmp_path, put on sys.path. The
+README's example package is written out from the README itself, so the README cannot drift."""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+import drivers.plugins
+import learners.plugins
+from microbench.cli import main
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = str(ROOT / "recordings" / "tiny.toml")
+FENCE = re.compile(r"^```(\w+) file=(\S+)\n(.*?)^```$", re.M | re.S)
+
+BROKEN = {"broken_lab/__init__.py": "import no_such_sdk_module  # the SDK is not installed\n"}
+CLASH = {"clash_lab/__init__.py": '''
+from learners.qlearning import QLearning
+
+
+class Impostor(QLearning):
+    """Not the built-in STM-Q."""
+
+    name = "stmq"
+
+
+def build(settings, seed, argument):
+    """Never to be called: the built-in sim wins."""
+    raise AssertionError("the plugin's sim backend was opened")
+'''}
+
+
+def readme_example() -> tuple[dict[str, str], dict]:
+    """The README's example package: its files by path, and its pyproject.toml parsed."""
+    files = {path: text for _, path, text in FENCE.findall((ROOT / "README.md").read_text())}
+    assert {"pyproject.toml", "mylab_bench/camera.py", "mylab_bench/bench.py",
+            "mylab_bench/learner.py"} <= set(files)
+    return files, tomllib.loads(files.pop("pyproject.toml"))
+
+
+@pytest.fixture(autouse=True)
+def fresh_plugins(monkeypatch):
+    """Every test reads the entry points anew, and leaves no plugin module imported."""
+    before = set(sys.modules)
+    drivers.plugins.clear_cache()
+    learners.plugins.clear_cache()
+    yield
+    drivers.plugins.clear_cache()
+    learners.plugins.clear_cache()
+    for name in set(sys.modules) - before:
+        if name.split(".")[0] in ("mylab_bench", "broken_lab", "clash_lab"):
+            del sys.modules[name]
+
+
+def install(root: Path, monkeypatch, name: str, version: str, files: dict[str, str],
+            entry_points: dict[str, dict[str, str]]) -> None:
+    """Install distribution `name` in `root` (put on sys.path): `files` and a dist-info folder
+    whose entry_points.txt declares `entry_points` (group -> name -> "module:attr")."""
+    for path, text in files.items():
+        target = root / path
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(text)
+    info = root / f"{name.replace('-', '_')}-{version}.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: {version}\n")
+    (info / "entry_points.txt").write_text("".join(
+        f"[{group}]\n" + "".join(f"{k} = {v}\n" for k, v in eps.items()) + "\n"
+        for group, eps in entry_points.items()))
+    monkeypatch.syspath_prepend(str(root))
+
+
+def install_readme_example(root: Path, monkeypatch) -> None:
+    files, pyproject = readme_example()
+    project = pyproject["project"]
+    install(root, monkeypatch, project["name"], project["version"], files,
+            project["entry-points"])
+
+
+def run(*args: str):
+    return CliRunner().invoke(main, list(args), catch_exceptions=False)
+
+
+def test_plugin_learner_on_plugin_backend_learns_resumes_and_is_listed(tmp_path, monkeypatch):
+    install_readme_example(tmp_path / "site", monkeypatch)
+    ckpt = tmp_path / "run.ckpt.npz"
+    result = run("learn", "--config", TINY, "--learner", "counting-q", "--backend", "gige-sim",
+                 "--episodes", "1", "--seed", "3", "--checkpoint", str(ckpt), "--json")
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.stdout.splitlines()[-1])
+    assert (out["learner"], out["backend"], len(out["steps_per_episode"])) == \
+        ("counting-q", "gige-sim", 1)
+
+    from learners import load_learner
+    from learners.base import save_state_dict
+    from microbench.checkpoint import Checkpoint
+    alone = save_state_dict(Checkpoint.load(ckpt).learner_state, tmp_path / "learner.npz")
+    restored = load_learner(alone)  # the learner's own checkpoint (Learner.save's format)
+    assert type(restored).__name__ == "CountingQLearning" and restored.steps == out["steps"]
+    assert restored.tries.sum() > 0  # its own model came back from the checkpoint
+
+    resumed = run("learn", "--resume", str(ckpt), "--episodes", "2", "--json")
+    assert resumed.exit_code == 0, resumed.output
+    again = json.loads(resumed.stdout.splitlines()[-1])
+    assert again["learner"] == "counting-q" and len(again["steps_per_episode"]) == 2
+    assert again["steps_per_episode"][0] == out["steps_per_episode"][0]
+
+    listed = run("learners")
+    assert listed.exit_code == 0
+    assert "counting-q [plugin: mylab-bench 0.1.0]: Q-learning with the step size 1/n(x, u)" \
+        in listed.stdout
+    assert "stmq:" in listed.stdout  # the built-ins are still there
+
+    helped = run("learn", "--help")
+    assert "installed plugins: gige, gige-sim" in " ".join(helped.stdout.split())
+    assert "counting-q" in helped.stdout  # --learner's choices
+    assert "replay:PATH, gige, gige-sim" in run("config").stdout
+
+
+def test_plugin_camera_is_the_bench_camera_and_the_toml_names_plugins(tmp_path, monkeypatch):
+    install_readme_example(tmp_path / "site", monkeypatch)
+    from drivers.backends import backend_names, check_spec, open_bench
+    from drivers.errors import BackendError
+    from microbench.config import ConfigError, load_config
+
+    bench = open_bench("gige-sim", seed=1)
+    try:
+        assert type(bench.camera).__name__ == "FunctionCamera"
+        first, second = bench.observe(), bench.observe()
+        assert second.frame.sequence == first.frame.sequence + 1
+        assert first.frame.image.dtype.name == "uint8" and first.location is not None
+    finally:
+        bench.close()
+    assert backend_names()["gige-sim"] == ("The simulated bench, its frames read through "
+                                           "FunctionCamera. (plugin: mylab-bench 0.1.0)")
+    with pytest.raises(BackendError, match="takes no argument"):  # its check_argument
+        check_spec("gige-sim:extra")
+
+    path = tmp_path / "lab.toml"
+    path.write_text('backend = "gige-sim"\n[learner]\nname = "counting-q"\ngamma = 0.8\n')
+    config = load_config(path)
+    assert (config.backend, config.learner.name) == ("gige-sim", "counting-q")
+    path.write_text('backend = "gige-sim:extra"\n')
+    with pytest.raises(ConfigError, match="backend = 'gige-sim:extra' is not allowed: the sim "
+                                          "backend takes no argument"):
+        load_config(path)
+
+
+def test_recording_of_a_plugin_learner_replays_strictly_and_says_when_it_is_missing(
+        tmp_path, monkeypatch):
+    site = tmp_path / "site"
+    install_readme_example(site, monkeypatch)
+    record = tmp_path / "run.mcap"
+    made = run("learn", "--config", TINY, "--learner", "counting-q", "--backend", "gige-sim",
+               "--episodes", "1", "--record", str(record), "--json")
+    assert made.exit_code == 0, made.output
+    replayed = run("replay", str(record), "--json")
+    assert replayed.exit_code == 0, replayed.output
+    out = json.loads(replayed.stdout.splitlines()[-1])
+    assert out["ok"] and out["learner"] == "counting-q" and out["q_match"]
+
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p != str(site)])
+    learners.plugins.clear_cache()
+    drivers.plugins.clear_cache()
+    missing = run("replay", str(record), "--json")
+    assert missing.exit_code == 2
+    assert "recorded with learner 'counting-q', which is neither built in nor provided by an " \
+           "installed plugin" in missing.stderr
+    assert "install the package that provides it" in missing.stderr
+    # the bench it was recorded on is not needed: another learner replays it open-loop
+    other = run("replay", str(record), "--mode", "open-loop", "--learner", "qlearning", "--json")
+    assert other.exit_code == 0, other.output
+
+
+def test_a_broken_plugin_is_named_where_it_is_used_and_breaks_nothing_else(
+        tmp_path, monkeypatch):
+    install(tmp_path / "site", monkeypatch, "broken-lab", "1.0", BROKEN,
+            {"microbench.learners": {"shaky": "broken_lab:Shaky"},
+             "microbench.backends": {"shakycam": "broken_lab:build"}})
+    fine = run("learn", "--config", TINY, "--learner", "stmq", "--episodes", "1", "--json")
+    assert fine.exit_code == 0, fine.output
+    assert "shaky" not in fine.stderr  # not read: stmq is built in
+
+    used = run("learn", "--config", TINY, "--learner", "shaky", "--episodes", "1")
+    assert used.exit_code == 2
+    text = " ".join(used.stderr.split())
+    assert ("learner plugin 'shaky' (entry point 'shaky = broken_lab:Shaky' of broken-lab 1.0, "
+            "group microbench.learners) cannot be imported: ModuleNotFoundError: No module "
+            "named 'no_such_sdk_module'; fix the package or uninstall it") in text
+
+    config = tmp_path / "shaky.toml"
+    config.write_text('[learner]\nname = "shaky"\n')
+    in_toml = run("learn", "--config", str(config), "--episodes", "1")
+    assert in_toml.exit_code == 2 and "learner.name = 'shaky' cannot be used" in in_toml.stderr
+
+    camera = run("learn", "--config", TINY, "--backend", "shakycam", "--episodes", "1")
+    assert camera.exit_code == 2
+    assert ("backend plugin 'shakycam' (entry point 'shakycam = broken_lab:build' of broken-lab "
+            "1.0, group microbench.backends) cannot be imported") in " ".join(camera.stderr.split())
+
+    listed = run("learners")
+    assert listed.exit_code == 0 and "stmq:" in listed.stdout and "shaky" not in listed.stdout
+    assert "learner plugin 'shaky'" in listed.stderr and "it is left out" in listed.stderr
+    helped = run("learn", "--help")
+    assert helped.exit_code == 0 and "backend plugin 'shakycam'" in helped.stderr
+
+
+def test_a_plugin_with_a_built_in_name_warns_and_the_built_in_is_kept(
+        tmp_path, monkeypatch, caplog):
+    install(tmp_path / "site", monkeypatch, "clash-lab", "2.0", CLASH,
+            {"microbench.learners": {"stmq": "clash_lab:Impostor"},
+             "microbench.backends": {"sim": "clash_lab:build"}})
+    from drivers.backends import backend_names, open_bench
+    from learners import available_learners, make_learner
+    from learners.stmq import STMQ
+
+    with caplog.at_level(logging.WARNING):
+        assert available_learners()["stmq"] is STMQ
+        assert backend_names()["sim"].startswith("pymunk simulation")
+    warned = " ".join(r.getMessage() for r in caplog.records)
+    assert ("learner plugin 'stmq' (entry point 'stmq = clash_lab:Impostor' of clash-lab 2.0, "
+            "group microbench.learners) has the name of a built-in learner, which is used "
+            "instead; rename the entry point") in warned
+    assert "backend plugin 'sim' (entry point 'sim = clash_lab:build' of clash-lab 2.0" in warned
+    assert type(make_learner("stmq", n_states=4, n_actions=2, seed=0)) is STMQ
+    open_bench("sim", seed=0).close()  # the plugin's build would raise
+    learners.plugins.clear_cache()  # as a new process: it warns again
+    listed = run("learners")
+    assert "stmq: STM-Q" in listed.stdout and "clash-lab" not in listed.stdout
+    assert "has the name of a built-in learner" in listed.stderr
+
+
+@pytest.mark.parametrize("source, words", [
+    ("class NotALearner:\n    pass\n", "is type <class 'odd_lab.NotALearner'>, not a subclass of "
+                                        "learners.base.Learner"),
+    ("from learners.qlearning import QLearning\nclass NotALearner(QLearning):\n"
+     "    name = 'other'\n", "NotALearner.name is 'other', but checkpoints and recordings store "
+                             "a learner by its name; set name = 'odd'"),
+])
+def test_a_plugin_learner_must_be_a_learner_class_of_its_name(tmp_path, monkeypatch, source,
+                                                                words):
+    install(tmp_path / "site", monkeypatch, "odd-lab", "0.2", {"odd_lab/__init__.py": source},
+            {"microbench.learners": {"odd": "odd_lab:NotALearner"}})
+    from learners import LearnerPluginError, learner_class
+    with pytest.raises(LearnerPluginError) as info:
+        learner_class("odd")
+    assert "learner plugin 'odd' (entry point 'odd = odd_lab:NotALearner' of odd-lab 0.2" \
+        in str(info.value)
+    assert words in str(info.value)
+    sys.modules.pop("odd_lab", None)
+
+
+def test_a_plugin_backend_must_be_callable_and_build_a_generic_bench(tmp_path, monkeypatch):
+    install(tmp_path / "site", monkeypatch, "odd-bench", "0.3",
+            {"odd_bench/__init__.py": "NOT_A_FACTORY = 3\n\ndef build(settings, seed, argument):\n"
+                                      "    '''Not a bench.'''\n    return object()\n"},
+            {"microbench.backends": {"number": "odd_bench:NOT_A_FACTORY",
+                                     "thing": "odd_bench:build"}})
+    from drivers.backends import open_bench
+    from drivers.errors import BackendError
+    with pytest.raises(BackendError, match=r"backend plugin 'number' \(entry point 'number = "
+                                           r"odd_bench:NOT_A_FACTORY' of odd-bench 0.3.*is int "
+                                           r"3, not a factory"):
+        open_bench("number")
+    with pytest.raises(BackendError, match="returned object, not a drivers.bench.GenericBench"):
+        open_bench("thing")
+    sys.modules.pop("odd_bench", None)
