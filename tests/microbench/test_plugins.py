@@ -145,6 +145,10 @@ def test_plugin_camera_is_the_bench_camera_and_the_toml_names_plugins(tmp_path, 
     with pytest.raises(BackendError, match="takes no argument"):  # its check_argument
         check_spec("gige-sim:extra")
 
+    # gige builds on drivers.real.build_real_bench (camera_opener=): its [real] checks hold
+    with pytest.raises(BackendError, match=r"the real backend needs 3 \[\[real.pushers\]\]"):
+        open_bench("gige")
+
     path = tmp_path / "lab.toml"
     path.write_text('backend = "gige-sim"\n[learner]\nname = "counting-q"\ngamma = 0.8\n')
     config = load_config(path)
