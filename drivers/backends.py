@@ -84,14 +84,13 @@ def plugin_backends() -> dict[str, str]:
     distribution that provides it. Imports every plugin; one that cannot be used, or whose
     name is a built-in or registered one, is left out with a warning."""
     names = {}
-    for name, plugin in _plugins.all_plugins().items():
+    for name, plugin in _plugins.BACKENDS.all().items():
         if name in _BUILTIN or name in _REGISTERED or name in _RESERVED:
-            _plugins.warn_once(f"clash:{name}", (
-                f"backend plugin {name!r} (entry point '{name} = {plugin.value}' of "
-                f"{plugin.distribution}, group {_plugins.GROUP}) has the name of a built-in "
-                f"backend, which is used instead; rename the entry point"))
+            _plugins.BACKENDS.warn_once(f"clash:{name}", (
+                f"{plugin.where()} has the name of a built-in backend, which is used instead; "
+                "rename the entry point"))
         elif plugin.error is not None:
-            _plugins.warn_once(f"error:{name}", f"{plugin.error}; it is left out")
+            _plugins.BACKENDS.warn_once(f"error:{name}", f"{plugin.error}; it is left out")
         else:
             names[name] = f"{plugin.description} (plugin: {plugin.distribution})"
     return names
@@ -101,16 +100,16 @@ def is_known_backend(name: str) -> bool:
     """Whether `name` is a built-in or registered backend or declared by a plugin (usable or
     not: `check_spec` says what is wrong with it); imports no plugin."""
     return (name in _REGISTERED or name in _BUILTIN
-            or (name not in _RESERVED and name in _plugins.plugin_names()))
+            or (name not in _RESERVED and name in _plugins.BACKENDS.names()))
 
 
-def _plugin(name: str) -> _plugins.BackendPlugin | None:
+def _plugin(name: str) -> _plugins.Plugin | None:
     """The usable plugin backend `name` (None: no plugin declares it, or a built-in or
     registered backend has the name); BackendError, naming the entry point and what to do, for
     one that cannot be used."""
     if name in _REGISTERED or name in _BUILTIN or name in _RESERVED:
         return None
-    plugin = _plugins.find(name)
+    plugin = _plugins.BACKENDS.find(name)
     if plugin is not None and plugin.error is not None:
         raise BackendError(plugin.error)
     return plugin
@@ -129,7 +128,7 @@ def _factory(name: str) -> BackendFactory:
         return getattr(importlib.import_module(module), attr)
     plugin = _plugin(name)
     if plugin is not None:
-        return plugin.factory
+        return plugin.obj
     known = ", ".join(sorted(backend_names()))
     raise BackendError(f"unknown backend {name!r}; known backends: {known}")
 
@@ -147,7 +146,7 @@ def check_spec(spec: str) -> None:
     elif name in _BUILTIN:
         check = None
     else:
-        check = _plugin(name).check
+        check = getattr(_plugin(name).obj, "check_argument", None)
     if check is not None:
         check(argument)
 
@@ -164,7 +163,6 @@ def open_bench(spec: str, settings: BenchSettings | None = None, seed: int = 0) 
         if callable(close):
             close()
         raise BackendError(
-            f"backend plugin {name!r} (entry point '{name} = {plugin.value}' of "
-            f"{plugin.distribution}) returned {type(bench).__name__}, not a "
+            f"{plugin.where()} returned {type(bench).__name__}, not a "
             "drivers.bench.GenericBench; build a GenericBench around its camera and stages")
     return bench

@@ -1,24 +1,27 @@
-"""Backends from other packages: the entry-point group `microbench.backends`.
+"""Objects of other packages by name: one entry-point group (`importlib.metadata`), read lazily.
 
-A package that provides a bench (another camera, other stages) declares in its pyproject.toml
+`EntryPointGroup(group, kind, problem)` is the one loader of plugins: this layer's backends
+(`BACKENDS`, the group `microbench.backends`, used by `drivers.backends`) and the learners'
+(the group `microbench.learners`: `learners.plugins`, given its loader by `microbench`, since
+`learners` imports nothing of ours) are each one.
+
+A package declares a plugin in its pyproject.toml, e.g.
 
     [project.entry-points."microbench.backends"]
     mycam = "mylab.bench:build_mycam_bench"
 
-and, once installed (`pip install -e .`), `mycam` and `mycam:ARGUMENT` are backend specs
-everywhere a built-in one is (`learn --backend`, `backend =` in the configuration). The object
-is a factory `(settings: BenchSettings, seed: int, argument: str | None) -> GenericBench`, as
-the built-ins (`drivers.sim.backend.build_sim_bench`); the first paragraph of its docstring is
-its description in listings. It may carry an attribute `check_argument`, a callable that raises
-`BackendError` for an argument the backend does not take, without opening anything
-(`check_spec` calls it when the configuration is checked).
+The group is read on first use, and each entry point is imported at most once per process,
+when its name is looked up (`find`) or every plugin is listed (`all`); `clear_cache` forgets
+them all (for tests, and for a package installed since). A plugin that cannot be used (it fails
+to import, `problem` refuses its object, two distributions declare its name) is a `Plugin` with
+an `error` that names the entry point, its distribution, its value and what to do: naming it is
+an error, and listings leave it out with that warning (`warn_once`).
 
-The group is read when a name is not a built-in one, or when every backend is listed, and each
-entry point is imported at most once per process (`clear_cache` forgets them: for tests, and
-for a package installed since). A plugin that cannot be used (it fails to import, its object
-is not callable, two distributions declare its name) is a `BackendPlugin` with an `error` that
-names the entry point, its distribution, its value and what to do; naming it is an error, and
-listings leave it out with that warning.
+A backend's object is a factory `(settings: BenchSettings, seed: int, argument: str | None) ->
+GenericBench`, as the built-ins (`drivers.sim.backend.build_sim_bench`); the first paragraph of
+its docstring is its description in listings. It may carry an attribute `check_argument`, a
+callable that raises `BackendError` for an argument the backend does not take, without opening
+anything (`check_spec` calls it when the configuration is checked).
 """
 
 from __future__ import annotations
@@ -31,33 +34,29 @@ from typing import Any, Callable
 
 log = logging.getLogger(__name__)
 
-GROUP = "microbench.backends"
-
 
 @dataclass(frozen=True)
-class BackendPlugin:
-    """One entry point of the group: `factory` (and its `check`) when usable, else `error`."""
+class Plugin:
+    """One entry point of a group: its `obj` when usable, else `error` (what is wrong and what
+    to do). `description` is the first paragraph of the object's docstring."""
 
     name: str
     value: str  # "module:attr", as the entry point declares it
     distribution: str  # "name version" of the package that declares it
-    factory: Callable[..., Any] | None = None
-    check: Callable[[str | None], object] | None = None
+    group: str
+    obj: Any = None
     description: str = ""
     error: str | None = None
 
+    def label(self) -> str:
+        """"backend plugin 'NAME'": the kind is the group's last word, less its plural."""
+        return f"{self.group.rsplit('.', 1)[-1].removesuffix('s')} plugin {self.name!r}"
 
-_discovered: dict[str, list[metadata.EntryPoint]] | None = None
-_loaded: dict[str, BackendPlugin] = {}
-_warned: set[str] = set()
-
-
-def clear_cache() -> None:
-    """Forget the entry points read and the plugins imported (they are read again next time)."""
-    global _discovered
-    _discovered = None
-    _loaded.clear()
-    _warned.clear()
+    def where(self) -> str:
+        """"backend plugin 'NAME' (entry point 'NAME = VALUE' of DIST, group GROUP)", as
+        errors name it."""
+        return (f"{self.label()} (entry point '{self.name} = {self.value}' of "
+                f"{self.distribution}, group {self.group})")
 
 
 def distribution_text(entry_point: metadata.EntryPoint) -> str:
@@ -68,68 +67,101 @@ def distribution_text(entry_point: metadata.EntryPoint) -> str:
     return f"{dist.metadata['Name'] or dist.name} {dist.version}"
 
 
-def _entry_points() -> dict[str, list[metadata.EntryPoint]]:
-    """The group's entry points by name, read once."""
-    global _discovered
-    if _discovered is None:
-        found: dict[str, list[metadata.EntryPoint]] = {}
-        for ep in metadata.entry_points(group=GROUP):
-            found.setdefault(ep.name, []).append(ep)
-        _discovered = found
-    return _discovered
+_GROUPS: list[EntryPointGroup] = []
 
 
-def plugin_names() -> list[str]:
-    """The names the group declares (nothing is imported), sorted."""
-    return sorted(_entry_points())
+def clear_cache() -> None:
+    """Forget what every group has read and imported, and the warnings given."""
+    for group in _GROUPS:
+        group.clear_cache()
 
 
-def find(name: str) -> BackendPlugin | None:
-    """The plugin declared as `name` (imported on first use), or None when none is."""
-    if name not in _loaded:
-        eps = _entry_points().get(name)
-        if not eps:
-            return None
-        _loaded[name] = _load(name, eps)
-    return _loaded[name]
+class EntryPointGroup:
+    """The plugins of the entry-point group `group`. `problem(name, obj)` says what is wrong
+    with the object imported for `name` (the rest of a sentence that begins with the plugin's
+    `where()`, saying what to do), or None when it can be used."""
+
+    def __init__(self, group: str, problem: Callable[[str, Any], str | None]) -> None:
+        self.group = group
+        self._problem = problem
+        self._discovered: dict[str, list[metadata.EntryPoint]] | None = None
+        self._loaded: dict[str, Plugin] = {}
+        self._warned: set[str] = set()
+        _GROUPS.append(self)
+
+    def clear_cache(self) -> None:
+        """Forget the entry points read, the plugins imported and the warnings given."""
+        self._discovered = None
+        self._loaded.clear()
+        self._warned.clear()
+
+    def _entry_points(self) -> dict[str, list[metadata.EntryPoint]]:
+        if self._discovered is None:
+            found: dict[str, list[metadata.EntryPoint]] = {}
+            for ep in metadata.entry_points(group=self.group):
+                found.setdefault(ep.name, []).append(ep)
+            self._discovered = found
+        return self._discovered
+
+    def names(self) -> list[str]:
+        """The names the group declares (nothing is imported), sorted."""
+        return sorted(self._entry_points())
+
+    def find(self, name: str) -> Plugin | None:
+        """The plugin declared as `name` (imported on first use), or None when none is."""
+        if name not in self._loaded:
+            eps = self._entry_points().get(name)
+            if not eps:
+                return None
+            self._loaded[name] = self._load(name, eps)
+        return self._loaded[name]
+
+    def all(self) -> dict[str, Plugin]:
+        """Every plugin of the group, by name (each imported on first use)."""
+        return {name: self.find(name) for name in self.names()}
+
+    def warn_once(self, key: str, message: str) -> None:
+        """Log `message` as a warning, once per `key` until `clear_cache`."""
+        if key not in self._warned:
+            self._warned.add(key)
+            log.warning("%s", message)
+
+    def _load(self, name: str, eps: list[metadata.EntryPoint]) -> Plugin:
+        ep = eps[0]
+        plugin = Plugin(name, ep.value, distribution_text(ep), self.group)
+        if len({(distribution_text(e), e.value) for e in eps}) > 1:
+            declared = "; ".join(f"{distribution_text(e)} ({e.value})" for e in eps)
+            return _broken(plugin, f"{plugin.label()} is declared by several distributions: "
+                                   f"{declared}; uninstall all but one of them")
+        try:
+            obj = ep.load()
+        except Exception as exc:  # noqa: BLE001 - any failure of a plugin's import is reported
+            return _broken(plugin, f"{plugin.where()} cannot be imported: {type(exc).__name__}: "
+                                   f"{exc}; fix the package or uninstall it (pip uninstall "
+                                   f"{plugin.distribution.split(' ')[0]})")
+        problem = self._problem(name, obj)
+        if problem is not None:
+            return _broken(plugin, f"{plugin.where()} {problem}")
+        doc = inspect.getdoc(obj) or ""
+        return Plugin(name, ep.value, plugin.distribution, self.group, obj=obj,
+                      description=" ".join(doc.split("\n\n")[0].split()) or f"from {ep.value}")
 
 
-def all_plugins() -> dict[str, BackendPlugin]:
-    """Every plugin of the group, by name (each imported on first use)."""
-    return {name: find(name) for name in plugin_names()}
+def _broken(plugin: Plugin, error: str) -> Plugin:
+    return Plugin(plugin.name, plugin.value, plugin.distribution, plugin.group, error=error)
 
 
-def warn_once(key: str, message: str) -> None:
-    """Log `message` as a warning, once per `key` until `clear_cache`."""
-    if key not in _warned:
-        _warned.add(key)
-        log.warning("%s", message)
-
-
-def _load(name: str, eps: list[metadata.EntryPoint]) -> BackendPlugin:
-    ep = eps[0]
-    dist = distribution_text(ep)
-    where = (f"backend plugin {name!r} (entry point '{name} = {ep.value}' of {dist}, "
-             f"group {GROUP})")
-    broken = lambda error: BackendPlugin(name, ep.value, dist, error=error)  # noqa: E731
-    if len({(distribution_text(e), e.value) for e in eps}) > 1:
-        declared = "; ".join(f"{distribution_text(e)} ({e.value})" for e in eps)
-        return broken(f"backend plugin {name!r} is declared by several distributions: "
-                      f"{declared}; uninstall all but one of them")
-    try:
-        obj = ep.load()
-    except Exception as exc:  # noqa: BLE001 - any failure of a plugin's import is reported
-        return broken(f"{where} cannot be imported: {type(exc).__name__}: {exc}; fix the "
-                      f"package or uninstall it (pip uninstall {dist.split(' ')[0]})")
+def _backend_problem(name: str, obj: Any) -> str | None:
+    """What makes `obj` no backend factory (module doc), or None."""
     if not callable(obj):
-        return broken(f"{where} is {type(obj).__name__} {obj!r}, not a factory; point the entry "
-                      "point at a function (settings, seed, argument) -> GenericBench")
+        return (f"is {type(obj).__name__} {obj!r}, not a factory; point the entry point at a "
+                "function (settings, seed, argument) -> GenericBench")
     check = getattr(obj, "check_argument", None)
     if check is not None and not callable(check):
-        return broken(f"{where}: its check_argument is {type(check).__name__}, not callable; "
-                      "make it a function (argument) -> None that raises BackendError, or "
-                      "remove it")
-    doc = inspect.getdoc(obj) or ""
-    description = " ".join(doc.split("\n\n")[0].split()) or f"from {ep.value}"
-    return BackendPlugin(name, ep.value, dist, factory=obj, check=check,
-                         description=description)
+        return (f"has a check_argument that is {type(check).__name__}, not callable; make it a "
+                "function (argument) -> None that raises BackendError, or remove it")
+    return None
+
+
+#: The backends of installed packages.
+BACKENDS = EntryPointGroup("microbench.backends", _backend_problem)

@@ -56,13 +56,12 @@ def available_learners() -> dict[str, type[Learner]]:
     for name, plugin in _plugins.all_plugins().items():
         if name in LEARNERS:
             _plugins.warn_once(f"clash:{name}", (
-                f"learner plugin {name!r} (entry point '{name} = {plugin.value}' of "
-                f"{plugin.distribution}, group {_plugins.GROUP}) has the name of a built-in "
-                "learner, which is used instead; rename the entry point (and its class's name)"))
+                f"{plugin.where()} has the name of a built-in learner, which is used instead; "
+                "rename the entry point (and its class's name)"))
         elif plugin.error is not None:
             _plugins.warn_once(f"error:{name}", f"{plugin.error}; it is left out")
         else:
-            out[name] = plugin.cls
+            out[name] = plugin.obj
     return out
 
 
@@ -98,7 +97,7 @@ def learner_class(name: str) -> type[Learner]:
             value=name,
             allowed=allowed,
         )
-    return plugin.cls
+    return plugin.obj
 
 
 def make_learner(name: str, *, n_states: int, n_actions: int, seed: int, **params: Any) -> Learner:

@@ -1,6 +1,8 @@
 """microbench: reinforcement learning (STM-Q) on a micropositioning push bench.
 
-Importing the package registers the Gymnasium environment `microbench/Push-v0`.
+Importing the package registers the Gymnasium environment `microbench/Push-v0` and gives the
+learners their plugin loader (`learners.plugins.set_loader`: the entry-point group
+`microbench.learners`, read as the backends' is, by `drivers.plugins.EntryPointGroup`).
 """
 
 __version__ = "0.1.0"
@@ -15,4 +17,11 @@ def _register_gym_env() -> None:
         gymnasium.register(id="microbench/Push-v0", entry_point="microbench.gym_env:PushEnv")
 
 
+def _give_learners_their_plugins() -> None:
+    from drivers.plugins import EntryPointGroup
+    from learners import plugins
+    plugins.set_loader(EntryPointGroup(plugins.GROUP, plugins.problem))
+
+
 _register_gym_env()
+_give_learners_their_plugins()

@@ -16,7 +16,6 @@ import pytest
 from click.testing import CliRunner
 
 import drivers.plugins
-import learners.plugins
 from microbench.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -53,10 +52,8 @@ def fresh_plugins(monkeypatch):
     """Every test reads the entry points anew, and leaves no plugin module imported."""
     before = set(sys.modules)
     drivers.plugins.clear_cache()
-    learners.plugins.clear_cache()
     yield
     drivers.plugins.clear_cache()
-    learners.plugins.clear_cache()
     for name in set(sys.modules) - before:
         if name.split(".")[0] in ("mylab_bench", "broken_lab", "clash_lab"):
             del sys.modules[name]
@@ -173,7 +170,6 @@ def test_recording_of_a_plugin_learner_replays_strictly_and_says_when_it_is_miss
     assert out["ok"] and out["learner"] == "counting-q" and out["q_match"]
 
     monkeypatch.setattr(sys, "path", [p for p in sys.path if p != str(site)])
-    learners.plugins.clear_cache()
     drivers.plugins.clear_cache()
     missing = run("replay", str(record), "--json")
     assert missing.exit_code == 2
@@ -237,7 +233,7 @@ def test_a_plugin_with_a_built_in_name_warns_and_the_built_in_is_kept(
     assert "backend plugin 'sim' (entry point 'sim = clash_lab:build' of clash-lab 2.0" in warned
     assert type(make_learner("stmq", n_states=4, n_actions=2, seed=0)) is STMQ
     open_bench("sim", seed=0).close()  # the plugin's build would raise
-    learners.plugins.clear_cache()  # as a new process: it warns again
+    drivers.plugins.clear_cache()  # as a new process: it warns again
     listed = run("learners")
     assert "stmq: STM-Q" in listed.stdout and "clash-lab" not in listed.stdout
     assert "has the name of a built-in learner" in listed.stderr
@@ -247,8 +243,8 @@ def test_a_plugin_with_a_built_in_name_warns_and_the_built_in_is_kept(
     ("class NotALearner:\n    pass\n", "is type <class 'odd_lab.NotALearner'>, not a subclass of "
                                         "learners.base.Learner"),
     ("from learners.qlearning import QLearning\nclass NotALearner(QLearning):\n"
-     "    name = 'other'\n", "NotALearner.name is 'other', but checkpoints and recordings store "
-                             "a learner by its name; set name = 'odd'"),
+     "    name = 'other'\n", "names NotALearner, whose name is 'other', but checkpoints and "
+                             "recordings store a learner by its name; set name = 'odd'"),
 ])
 def test_a_plugin_learner_must_be_a_learner_class_of_its_name(tmp_path, monkeypatch, source,
                                                                 words):
