@@ -102,8 +102,9 @@ def value_panel(recording, config, geometry, task) -> np.ndarray:
 
 
 def _colour_bar(out: np.ndarray, low: float, top: float) -> None:
-    """The value panel's colour scale, bottom right: viridis from `low` to `top` (log)."""
-    height, width = 150, 14
+    """The value panel's colour scale, bottom right: viridis from `low` to `top` (log), 150 px
+    high, less on a panel too short for it (a 32 px frame is 128 px here)."""
+    height, width = min(150, out.shape[0] - 60), 14
     x0, y0 = out.shape[1] - width - 58, out.shape[0] - height - 40
     ramp = np.linspace(255, 0, height).astype(np.uint8)[:, None].repeat(width, axis=1)
     out[y0:y0 + height, x0:x0 + width] = cv2.applyColorMap(ramp, cv2.COLORMAP_VIRIDIS)

@@ -829,3 +829,20 @@ def test_views_one_after_another_leave_no_stream_behind(session, tmp_path):
     for i in range(3):
         view(mcap, rrd=tmp_path / f"v{i}.rrd")
     assert _rerun_threads() == before
+
+
+def test_the_readme_screenshot_script_draws_a_recording_of_the_smallest_frames(tmp_path):
+    """docs/rerun_screenshot.py on a shipped recording (32x32 px frames, a 128 px value panel):
+    its colour bar, 150 px high, did not fit in the panel and the script raised ValueError."""
+    import importlib.util
+
+    import cv2
+    root = Path(__file__).resolve().parents[2]
+    spec = importlib.util.spec_from_file_location("rerun_screenshot",
+                                                  root / "docs" / "rerun_screenshot.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    out = tmp_path / "view.png"
+    script.main(str(root / "recordings" / "sim-stmq-learning.mcap"), str(out))
+    picture = cv2.imread(str(out))
+    assert picture is not None and picture.shape[1] > 2 * 128
