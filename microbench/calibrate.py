@@ -85,7 +85,7 @@ def placement_prompt(pusher: int, x_px: float, y_px: float, roi=None) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def calibrate(config_path, backend, out, seed, step_mm, steps, passes, no_prompt, as_json):
     """Calibrate the bench from probe pushes and write the file the real backend loads."""
-    from drivers.backends import backend_names, parse_spec
+    from drivers.backends import is_known_backend, parse_spec
     from drivers.calibration import calibrate as run_calibration
     from drivers.calibration import save_calibration
     from drivers.errors import BackendError, DeviceError
@@ -101,7 +101,7 @@ def calibrate(config_path, backend, out, seed, step_mm, steps, passes, no_prompt
     if name == "replay":
         _fail(f"calibrate: backend {backend!r} is a recording, which has no stages to probe; "
               "give --backend real, hil or sim")
-    if name not in backend_names():
+    if not is_known_backend(name):  # a plugin's name imports no plugin (its own: on open)
         _fail(f"calibrate: backend {backend!r} is not a known backend; give --backend real, hil "
               "or sim")
     try:

@@ -274,3 +274,21 @@ def test_a_plugin_backend_must_be_callable_and_build_a_generic_bench(tmp_path, m
     with pytest.raises(BackendError, match="returned object, not a drivers.bench.GenericBench"):
         open_bench("thing")
     sys.modules.pop("odd_bench", None)
+
+
+def test_calibrate_on_a_built_in_backend_reads_no_plugin_and_names_a_broken_one(
+        tmp_path, monkeypatch):
+    """`calibrate --backend sim` checked the name against every backend listed, which imported
+    every plugin and warned of a broken one it never used; naming that one said "not a known
+    backend" instead of what is wrong with it."""
+    install(tmp_path / "site", monkeypatch, "broken-lab", "1.0", BROKEN,
+            {"microbench.backends": {"shakycam": "broken_lab:build"}})
+    fine = run("calibrate", "--config", TINY, "--backend", "sim", "--no-prompt", "--out",
+               str(tmp_path / "cal.json"))
+    assert fine.exit_code == 0, fine.output
+    assert "shakycam" not in fine.stderr and "broken_lab" not in sys.modules
+    named = run("calibrate", "--config", TINY, "--backend", "shakycam", "--no-prompt", "--out",
+                str(tmp_path / "cal2.json"))
+    assert named.exit_code == 2
+    assert "backend plugin 'shakycam' (entry point 'shakycam = broken_lab:build' of broken-lab " \
+           "1.0, group microbench.backends) cannot be imported" in " ".join(named.stderr.split())
