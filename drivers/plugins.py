@@ -135,7 +135,9 @@ class EntryPointGroup:
                                    f"{declared}; uninstall all but one of them")
         try:
             obj = ep.load()
-        except Exception as exc:  # noqa: BLE001 - any failure of a plugin's import is reported
+        # any failure of a plugin's import is reported; SystemExit too (a module that calls
+        # sys.exit when its SDK is missing would end a listing or --help, naming nothing)
+        except (Exception, SystemExit) as exc:  # noqa: BLE001
             return _broken(plugin, f"{plugin.where()} cannot be imported: {type(exc).__name__}: "
                                    f"{exc}; fix the package or uninstall it (pip uninstall "
                                    f"{plugin.distribution.split(' ')[0]})")

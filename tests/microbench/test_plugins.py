@@ -55,7 +55,7 @@ def fresh_plugins(monkeypatch):
     yield
     drivers.plugins.clear_cache()
     for name in set(sys.modules) - before:
-        if name.split(".")[0] in ("mylab_bench", "broken_lab", "clash_lab"):
+        if name.split(".")[0] in ("mylab_bench", "broken_lab", "clash_lab", "exit_lab"):
             del sys.modules[name]
 
 
@@ -292,3 +292,20 @@ def test_calibrate_on_a_built_in_backend_reads_no_plugin_and_names_a_broken_one(
     assert named.exit_code == 2
     assert "backend plugin 'shakycam' (entry point 'shakycam = broken_lab:build' of broken-lab " \
            "1.0, group microbench.backends) cannot be imported" in " ".join(named.stderr.split())
+
+
+def test_a_plugin_that_exits_as_it_is_imported_is_named_not_the_end_of_the_listing(
+        tmp_path, monkeypatch):
+    """A plugin module that calls sys.exit on import (its SDK missing) ended `microbench
+    learners` and `learn --help` with its message alone, exit 1, naming no plugin."""
+    install(tmp_path / "site", monkeypatch, "exit-lab", "1.0",
+            {"exit_lab/__init__.py": "import sys\nsys.exit('the camera SDK is not licensed')\n"},
+            {"microbench.learners": {"quits": "exit_lab:Quits"}})
+    listed = run("learners")
+    assert listed.exit_code == 0 and "stmq:" in listed.stdout and "quits" not in listed.stdout
+    assert ("learner plugin 'quits' (entry point 'quits = exit_lab:Quits' of exit-lab 1.0, "
+            "group microbench.learners) cannot be imported: SystemExit: the camera SDK is not "
+            "licensed") in " ".join(listed.stderr.split())
+    assert run("learn", "--help").exit_code == 0
+    used = run("learn", "--config", TINY, "--learner", "quits", "--episodes", "1")
+    assert used.exit_code == 2 and "SystemExit: the camera SDK" in used.stderr
