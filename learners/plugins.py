@@ -36,6 +36,11 @@ def set_loader(loader) -> None:
     _loader = loader
 
 
+def has_loader() -> bool:
+    """Whether `microbench` has given the loader (`set_loader`): plugins can be seen."""
+    return _loader is not None
+
+
 def find(name: str):
     """The plugin declared as `name` (with `obj` the learner's class, or `error`), or None
     when none is (or no loader was given)."""

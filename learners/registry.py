@@ -91,7 +91,9 @@ def learner_class(name: str) -> type[Learner]:
         allowed = ", ".join(available_learners())
         raise LearnerConfigError(
             f"unknown learner {name!r}; allowed learners: {allowed} (a plugin's learner needs "
-            f"its package installed: entry point group {_plugins.GROUP})",
+            f"its package installed: entry point group {_plugins.GROUP}"
+            + ("" if _plugins.has_loader() else
+               "; plugins are read once `microbench` is imported, and it is not") + ")",
             learner=str(name),
             parameter="name",
             value=name,

@@ -309,3 +309,18 @@ def test_a_plugin_that_exits_as_it_is_imported_is_named_not_the_end_of_the_listi
     assert run("learn", "--help").exit_code == 0
     used = run("learn", "--config", TINY, "--learner", "quits", "--episodes", "1")
     assert used.exit_code == 2 and "SystemExit: the camera SDK" in used.stderr
+
+
+def test_a_script_that_imports_learners_alone_is_told_why_it_sees_no_plugin():
+    """`learners` reads no entry point itself (it imports nothing of ours); without
+    `microbench` imported, an unknown name said only that the plugin's package must be
+    installed, though it may well be."""
+    import subprocess
+    script = ("import sys; from learners import make_learner\n"
+              "try:\n    make_learner('counting-q', n_states=4, n_actions=2, seed=0)\n"
+              "except ValueError as exc:\n    print(exc)\n"
+              "assert 'microbench' not in sys.modules\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[2]).stdout
+    assert "unknown learner 'counting-q'" in out
+    assert "plugins are read once `microbench` is imported, and it is not" in out
