@@ -31,7 +31,9 @@ content fails (its CRC, its decompression, its sizes, the records inside it) whi
 length agrees with the length of compressed data it declares inside (two fields that a
 flipped bit cannot both change), and for an Attachment whose CRC fails while its fields fill
 its length exactly. Every other malformed record, an unknown opcode where a record must start,
-and a length that runs past the end of the file break the framing: nothing after them is
+a summary-only record (an index, statistics) before DataEnd, a MessageIndex whose entries do
+not fill it (a flipped bit in an opcode, read as another record's), and a length that runs
+past the end of the file break the framing: nothing after them is
 located without guessing, and the scan stops there (`framed` False). With
 `skip_damaged=True`, a damaged record whose framing is intact yields
     ("damaged", offset, reason, length)   the record's bytes (header included), skipped
@@ -99,6 +101,11 @@ _SIMPLE = {
     Opcode.DATA_END: DataEnd,
 }
 _KNOWN = set(int(op) for op in Opcode)
+# Records the MCAP spec puts in the summary section only: one met before DataEnd is not one (a
+# flipped bit in another record's opcode, e.g. a Chunk's 0x06 read as SummaryOffset's 0x0e,
+# would otherwise be read as an index and its content silently passed over).
+_SUMMARY_ONLY = {Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX, Opcode.METADATA_INDEX,
+                 Opcode.STATISTICS, Opcode.SUMMARY_OFFSET}
 
 
 class _Bad(Exception):
@@ -118,6 +125,9 @@ def _parse_simple(opcode: int, body: bytes):
         raise _Bad(f"malformed {Opcode(opcode).name} record ({type(exc).__name__}: {exc})") from None
     if stream.count > len(body):  # pragma: no cover - ReadDataStream never over-reads
         raise _Bad(f"{Opcode(opcode).name} record overruns its length")
+    if opcode == Opcode.MESSAGE_INDEX and stream.count != len(body):
+        # the data section's only index record (after each chunk): its entries fill it
+        raise _Bad("MESSAGE_INDEX record length disagrees with its entries")
     if opcode == Opcode.MESSAGE_INDEX or opcode == Opcode.CHUNK_INDEX:
         return record
     if opcode == Opcode.ATTACHMENT:
@@ -301,6 +311,8 @@ def _scan(f: IO[bytes], skip_damaged: bool = False) -> Iterator[tuple]:
                 raise _Bad(f"unknown record opcode 0x{opcode:02x}")
             if not seen_header and opcode != Opcode.HEADER:
                 raise _Bad(f"expected the Header record first, found {Opcode(opcode).name}")
+            if opcode in _SUMMARY_ONLY and not in_summary:
+                raise _Bad(f"{Opcode(opcode).name} record in the data section (a summary record)")
             if opcode == Opcode.CHUNK:
                 if in_summary:
                     raise _Bad("chunk record in the summary section")

@@ -354,3 +354,25 @@ def test_a_segment_with_gaps_that_a_later_one_resumed_from_is_refused(tmp_path):
     alone = tmp_path / "alone.mcap"
     shutil.copy(first, alone)
     assert len(list(open_recording(alone).steps())) == 5
+
+
+@pytest.mark.parametrize("opcode", [0x0E, 0x07])
+def test_a_chunk_whose_opcode_reads_as_an_index_record_stops_the_reading(tmp_path, opcode):
+    """One flipped bit turns a Chunk's opcode 0x06 into SummaryOffset's 0x0e or MessageIndex's
+    0x07, both records a scan otherwise passes over: its steps would vanish with no error and
+    no gap (recover calling the file complete). A summary record before DataEnd, or a message
+    index its entries do not fill, breaks the framing: reading stops there, recover too, with
+    or without --skip-damaged."""
+    s = write_session(tmp_path / "run.mcap", episodes=(3, 4, 3))
+    offset, (lost,) = chunks_with_steps(s.path)[0]  # its start time is small: it parses as
+    data = bytearray(s.path.read_bytes())          # an empty message index
+    assert data[offset] == 0x06
+    data[offset] = opcode
+    src = tmp_path / "bad.mcap"
+    src.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=rf"offset {offset}: corrupted"):
+        list(open_recording(src).steps())
+    for skip in (False, True):
+        report = recover(src, tmp_path / f"fixed{skip}.mcap", skip_damaged=skip)
+        assert (report.ended, report.offset, report.skippable) == ("corrupt", offset, False)
+        assert report.steps_kept == 0 and report.gaps == []
