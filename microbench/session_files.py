@@ -16,7 +16,8 @@ Contracts (`learn` applies them before the bench opens, so a mistake costs nothi
   segment file; neither it nor any later segment may exist (they hold steps the checkpoint
   has not seen), unless `force`, which removes them all once the bench is open:
   `CheckpointError` / `SessionFileError` otherwise. A segment it continues that has gaps (a
-  file `recover --skip-damaged` wrote, put in its place) is refused with `RecordingError`.
+  file `recover --skip-damaged` wrote, put in its place) before the place it is cut at (for
+  the checkpoint's segment, where the checkpoint was taken) is refused with `RecordingError`.
 """
 
 from __future__ import annotations
@@ -162,9 +163,10 @@ def check_resumed_recording(state: dict, checkpoint: str, session_id: str,
             "put it back (a session folder moves as a whole: keep the recording and its "
             "checkpoint side by side)")
     _check_recording_session(first, session_id, checkpoint)
-    segment = RecorderPosition.from_dict(state["position"]).segment + 1
+    position = RecorderPosition.from_dict(state["position"])
+    segment = position.segment + 1
     _check_segments_before(first, segment - 1, checkpoint, session_id)
-    _refuse_gaps(first, segment - 1, checkpoint)
+    _refuse_gaps(first, segment - 1, checkpoint, position.message_counts)
     following = segment_path(first, segment)
     # Any segment from `segment` on belongs to a run this checkpoint has not seen (resumed
     # from it before, or from a later checkpoint written elsewhere): the reader would chain
@@ -244,15 +246,16 @@ def _check_segments_before(first: Path, current: int, checkpoint: str,
         current = current - 1 if resumes is None else min(int(resumes), current - 1)
 
 
-def _refuse_gaps(first: Path, current: int, checkpoint: str) -> None:
+def _refuse_gaps(first: Path, current: int, checkpoint: str, counts: dict[str, int]) -> None:
     """`RecordingError` if a segment the resumed run continues (`current`, the one the
-    checkpoint was written in, and those it continues back to `first`) has gaps: a file
-    `microbench recover --skip-damaged` wrote, put in the recording's place. The next segment
-    would resume from the checkpoint's message counts, which count what the gaps lost: the
-    session would not read any more. (`_check_segments_before` has checked that they are
-    there.)"""
+    checkpoint was written in, and those it continues back to `first`) has gaps (a file
+    `microbench recover --skip-damaged` wrote, put in the recording's place) before the place
+    it is cut at: for `current` the checkpoint's message counts `counts`, for an earlier one
+    those of the segment that resumed from it (`replay.reader.gaps_before_cut`). Those counts
+    include what the gaps lost: the session would not read any more. Gaps after it lie in
+    what the cut drops. (`_check_segments_before` has checked that they are there.)"""
     from replay import RecordingError
-    from replay.reader import _read_head, gaps_error
+    from replay.reader import _read_head, gaps_before_cut, gaps_error
     from replay.writer import segment_path
     while True:
         path = segment_path(first, current)
@@ -260,8 +263,9 @@ def _refuse_gaps(first: Path, current: int, checkpoint: str) -> None:
             head = _read_head(path)
         except RecordingError:
             return  # unreadable: reported by the replay that reads it
-        if head.gaps:
-            raise gaps_error(head.gaps, f"{checkpoint} cannot be resumed onto it: a resumed run "
+        before = gaps_before_cut(path, head.gaps, counts) if head.gaps and counts else []
+        if before:
+            raise gaps_error(before, f"{checkpoint} cannot be resumed onto it: a resumed run "
                              "continues the recorded steps from the checkpoint's count of the "
                              "messages written, which includes what the gaps lost; start a new "
                              "session (`microbench learn --backend replay:FILE` learns on the "
@@ -270,6 +274,7 @@ def _refuse_gaps(first: Path, current: int, checkpoint: str) -> None:
         if current == 0:
             return
         resumes = head.resumes_segment
+        counts = head.resume_counts  # where the segment it continues is cut
         current = current - 1 if resumes is None else min(int(resumes), current - 1)
 
 

@@ -22,8 +22,9 @@ Contract
 - A file `recover --skip-damaged` wrote lists the damaged records it skipped in its
   `microbench.gaps` metadata: `Recording.gaps` gives them (`Gap`), and its messages read as
   any file's, the lost steps missing. Strict replay and a resume refuse such a file; a segment
-  with gaps that a later segment resumed from is refused here (`RecordingError`): the
-  checkpoint's message counts, which cut it, counted what the gaps lost.
+  with gaps before the place a later segment resumed from is refused here (`RecordingError`):
+  the checkpoint's message counts, which cut it, counted what the gaps lost. Gaps after that
+  place lie in what the cut drops, and are not the recording's (`gaps_before_cut`).
 - Iterating a Recording yields, in log-time order (segment by segment; within a segment the
   writer guarantees file order is log-time order): `drivers.types.Frame`, `PushRecord`,
   `StepRecord`, `EpisodeRecord`, `SnapshotRecord`. Every iteration reads the files again; no
@@ -488,19 +489,64 @@ def open_recording(
     return rec
 
 
+def gaps_before_cut(path, gaps: list[Gap], cut: dict[str, int]) -> list[Gap]:
+    """Those of `gaps` (of the file at `path`) that lie before its cut at the message counts
+    `cut` (a checkpoint's): a gap lies after it when every count is reached by the end of the
+    step record kept just before the gap (what precedes that record is src's, whole); any
+    other, one before the first kept step included, is taken to lie before it. Reads the
+    file's messages up to the last such step record (step records decoded)."""
+    if all(cut.get(t, 0) <= 0 for t in S.TOPICS):
+        return []  # cut before its first message
+    bounds = {gap.last_step_before[2] for gap in gaps if gap.last_step_before is not None}
+    counts = {t: 0 for t in S.TOPICS}
+    reached = False
+    after: set[int] = set()  # the bounds read once every count was reached
+    channels: dict[int, tuple[str, object]] = {}
+    schemas: dict[int, object] = {}
+    try:
+        for event in _scan.scan(Path(path)):
+            if after or not bounds:
+                break
+            kind = event[0]
+            if kind == "schema":
+                schemas[event[2].id] = event[2]
+            elif kind == "channel":
+                channels[event[2].id] = check_channel(path, event[1], event[2], schemas)
+            elif kind == "message":
+                topic, msg_class = channels.get(event[2], (None, None))
+                if topic not in counts:
+                    continue
+                counts[topic] += 1
+                reached = all(counts[t] >= cut.get(t, 0) for t in S.TOPICS)
+                if topic == S.TOPIC_STEP and reached:
+                    step = decode_message(path, event[1], topic, msg_class, event[6], event[5])
+                    if step.global_step in bounds:  # this bound and the later ones
+                        after = {b for b in bounds if b >= step.global_step}
+            elif kind in ("complete", "truncated", "corrupt", "foreign"):
+                break
+    except OSError as exc:
+        raise RecordingError(f"cannot read the file ({exc})", path=path) from None
+    return [gap for gap in gaps
+            if gap.last_step_before is None or gap.last_step_before[2] not in after]
+
+
 def _check_gaps_before_cut(seg: Segment) -> None:
-    """RecordingError for a segment with gaps that a later segment resumed from: the reader
-    cuts it at the checkpoint's message counts, which counted the messages the gaps lost, so
-    past a gap they no longer find where the checkpoint was taken (they would keep steps the
-    resumed run made again)."""
+    """RecordingError for a segment with gaps before the place a later segment resumed from
+    (`gaps_before_cut`): the reader cuts it at the checkpoint's message counts, which counted
+    the messages those gaps lost, so past them they no longer find where the checkpoint was
+    taken (they would keep steps the resumed run made again). Gaps after that place lie in
+    what the cut drops: the segment reads, and its gaps are not the recording's."""
     gaps = seg.gaps
     if not gaps or seg.cut_counts is None:
         return
+    before = gaps_before_cut(seg.path, gaps, seg.cut_counts)
+    if not before:
+        return
     alone = (" copy it under another name to read it alone (a file is read with the segments "
              "named after it)" if seg.index == 0 else " its steps cannot be read with the session")
-    raise gaps_error(gaps, f"segment {seg.cut_by} resumed from a checkpoint of it, whose message "
-                           "counts include what the gaps lost: where that checkpoint was taken "
-                           f"cannot be found in this file any more;{alone}")
+    raise gaps_error(before, f"segment {seg.cut_by} resumed from a checkpoint of it, whose "
+                             "message counts include what the gaps lost: where that checkpoint "
+                             f"was taken cannot be found in this file any more;{alone}")
 
 
 _DECODERS = {
@@ -568,12 +614,14 @@ class Recording:
         self.superseded = superseded
         self.truncations: list[Truncation] = []
         self._attachments: list[Attachment] | None = None
-        self._gaps = [gap for seg in segments for gap in seg.gaps]
+        # a cut segment's gaps lie past its cut (`_check_gaps_before_cut`): not read
+        self._gaps = [gap for seg in segments if seg.cut_counts is None for gap in seg.gaps]
 
     @property
     def gaps(self) -> list[Gap]:
         """The gaps of the segments read, in order: damaged records `recover --skip-damaged`
-        skipped (their `microbench.gaps` metadata). Strict replay and a resume refuse a
+        skipped (their `microbench.gaps` metadata), but for those of a segment a later one
+        resumed from, which lie in what is not read. Strict replay and a resume refuse a
         recording with gaps; the other readers read across them."""
         return list(self._gaps)
 

@@ -376,3 +376,66 @@ def test_a_chunk_whose_opcode_reads_as_an_index_record_stops_the_reading(tmp_pat
         report = recover(src, tmp_path / f"fixed{skip}.mcap", skip_damaged=skip)
         assert (report.ended, report.offset, report.skippable) == ("corrupt", offset, False)
         assert report.steps_kept == 0 and report.gaps == []
+
+
+def test_a_segment_with_gaps_after_where_a_later_one_resumed_is_read(tmp_path):
+    """A gap in what a resumed-from segment holds past the checkpoint (the steps the resumed
+    run made again) lies in what the reader's cut drops: the session reads, without gaps
+    (the damaged file itself read so, and so does its plain recovery)."""
+    from replay import find_segments, segment_path
+    from replay.records import RecorderPosition
+    first = tmp_path / "run.mcap"
+    a = write_session(first, episodes=(3, 3), seed=1)
+    snap = next(r for r in a.records if type(r).__name__ == "SnapshotRecord")  # episode 0's
+    counts = {t: 0 for t in S.TOPICS}
+    counts.update({S.TOPIC_FRAME: 4, S.TOPIC_PUSH: 3, S.TOPIC_STEP: 3, S.TOPIC_EPISODE: 1,
+                   S.TOPIC_SNAPSHOT: 1})
+    write_session(segment_path(first, 1), episodes=(3,), seed=2, segment=1,
+                  resume_from=RecorderPosition(0, counts, snap.time_ns),
+                  start=(snap.time_ns + 1, 3, 4, 1))
+    expected = list(open_recording(find_segments(first)).steps())
+    offset = next(o for o, st in chunks_with_steps(first)
+                  if st and (st[0].episode, st[0].step) == (1, 1))
+    data = bytearray(first.read_bytes())
+    start, length = chunk_data_range(data, offset)
+    data[start + length // 2] ^= 0xFF
+    (tmp_path / "bad.mcap").write_bytes(bytes(data))
+    assert recover(tmp_path / "bad.mcap", first, overwrite=True, skip_damaged=True).gaps
+    recording = open_recording(find_segments(first))
+    assert_same_records(recording.steps(), expected)
+    assert recording.gaps == [] and describe(find_segments(first))["gaps"] == []
+
+
+def test_resume_onto_a_recording_with_gaps_after_the_checkpoint(tmp_path):
+    """A session that went on past its checkpoint (then crashed), whose file was recovered
+    past a damaged step after that checkpoint: the resumed run cuts it there, before the
+    gap, and the session replays strictly."""
+    from microbench.events import CheckpointWritten, StatelessSink
+    from microbench.learn import learn
+    from replay import find_segments
+
+    class KeepCheckpoint(StatelessSink):
+        name = "keep-checkpoint"
+        kept = None
+
+        def handle(self, event):
+            if isinstance(event, CheckpointWritten) and event.episode == 2 and not self.kept:
+                shutil.copy(event.path, tmp_path / "kept.ckpt.npz")
+                self.kept = event.global_step
+
+    path, ckpt, keep = tmp_path / "run.mcap", tmp_path / "run.ckpt.npz", KeepCheckpoint()
+    learn(tiny_config(seed=3, session_episodes=3, session_max_steps_per_episode=40),
+          record=str(path), checkpoint=str(ckpt), progress=False, extra_sinks=[keep])
+    offset = next(o for o, st in chunks_with_steps(path)[::-1]
+                  if len(st) == 1 and st[0].global_step > keep.kept + 2)
+    data = bytearray(path.read_bytes())
+    start, length = chunk_data_range(data, offset)
+    data[start + length // 2] ^= 0x01
+    (tmp_path / "bad.mcap").write_bytes(bytes(data))
+    assert recover(tmp_path / "bad.mcap", path, overwrite=True, skip_damaged=True).gaps
+    shutil.copy(tmp_path / "kept.ckpt.npz", ckpt)  # as if it had crashed after the damage
+    learn(None, resume=str(ckpt), progress=False)
+    recording = open_recording(find_segments(path))
+    assert len(find_segments(path)) == 2 and recording.gaps == []
+    out = run_replay([str(path)], mode="strict")
+    assert out["ok"], out
