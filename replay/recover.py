@@ -24,7 +24,9 @@ Contract
   `last_step_before` and `first_step_after` ({episode, step, global_step} of the steps kept
   on either side, or null), `lost_steps` (the steps missing between them, from their global
   step numbers; episode and step null where they cannot be told; the first of several gaps
-  between the same two kept steps lists them) and `steps_lost`). A src that has such a record
+  between the same two kept steps lists them; with no kept step after it, the steps its
+  episode's record counts after the last kept one, and with none before it, in a session's
+  first segment, the steps from global step 0) and `steps_lost`). A src that has such a record
   (recovered with gaps before) keeps its entries, first. `open_recording(dst).gaps` reads
   them; strict replay and `learn --resume` refuse a file with gaps, the other readers read
   across them.
@@ -301,8 +303,12 @@ def _lost_steps(before, after, dropped: list, episode_steps: dict) -> tuple[list
     return lost[:MAX_NAMED_LOST_STEPS], len(lost)
 
 
-def _gap_entries(src: Path, survey: _Survey, plan: _Plan) -> list[dict]:
-    """The `microbench.gaps` entries of the records this recovery skipped (module doc)."""
+def _gap_entries(src: Path, survey: _Survey, plan: _Plan, *,
+                 first_segment: bool = False) -> list[dict]:
+    """The `microbench.gaps` entries of the records this recovery skipped (module doc). A gap
+    with no kept step after it counts, besides the dropped step records, the steps its
+    episode's record says followed the last kept one; one with none before it, in a session's
+    first segment (`first_segment`: its steps start at global step 0), those from step 0."""
     kept = sorted((o, (*key, g)) for o, key, _, g in survey.steps if o in plan.complete)
     kept_ordinals = [o for o, _ in kept]
     dropped = sorted((o, key, g) for o, key, _, g in survey.steps
@@ -317,7 +323,15 @@ def _gap_entries(src: Path, survey: _Survey, plan: _Plan) -> list[dict]:
             listed.add(i)
             lo = before[0] if before else -1
             hi = after[0] if after else plan.settled
-            lost, count = _lost_steps(before and before[1], after and after[1],
+            below = before and before[1]
+            above = after and after[1]
+            if below is None and above is not None and first_segment:
+                below = (0, -1, -1)  # just before the session's first step
+            if above is None and below is not None:
+                n = survey.episode_steps.get(below[0])
+                if n is not None and n > below[1] + 1:  # just after its episode's last step
+                    above = (below[0] + 1, 0, below[2] + n - below[1])
+            lost, count = _lost_steps(below, above,
                                       [d for d in dropped if lo < d[0] < hi],
                                       survey.episode_steps)
         entries.append(gap_entry(Gap(
@@ -337,7 +351,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False,
     if dst.exists() and not overwrite:
         raise FileExistsError(f"{dst} exists; pass overwrite=True to replace it")
     check_recording_path(src)
-    _read_head(src)  # identity and schema version, RecordingError if not ours
+    head = _read_head(src)  # identity and schema version, RecordingError if not ours
 
     survey = _survey(src, skip_damaged)
     ended = survey.ended
@@ -349,7 +363,8 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False,
         raise damaged_channel_error(src, missing, listed,
                                     "recovering would drop them: nothing was written")
     plan = _plan(survey)
-    gaps = survey.old_gaps + _gap_entries(src, survey, plan)
+    gaps = survey.old_gaps + _gap_entries(src, survey, plan,
+                                          first_segment=head.index == 0)
     kept, dropped, attachments = _write(src, dst, survey, plan, gaps)
     return RecoveryReport(
         src=str(src), dst=str(dst), ended=ended[0], offset=ended[1], reason=ended[2],

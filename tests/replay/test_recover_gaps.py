@@ -439,3 +439,20 @@ def test_resume_onto_a_recording_with_gaps_after_the_checkpoint(tmp_path):
     assert len(find_segments(path)) == 2 and recording.gaps == []
     out = run_replay([str(path)], mode="strict")
     assert out["ok"], out
+
+
+@pytest.mark.parametrize("which", [0, -1])
+def test_a_gap_at_the_first_or_last_step_counts_the_step_it_lost(tmp_path, which):
+    """A damaged chunk holding the file's first step (segment 0: its steps start at global
+    step 0) or its last (its episode's record says how many steps it had): the gap names that
+    step, not '0 steps lost'."""
+    s = write_session(tmp_path / "run.mcap", episodes=(3, 4, 3))
+    offset, (lost,) = [c for c in chunks_with_steps(s.path) if c[1]][which]
+    data = bytearray(s.path.read_bytes())
+    start, length = chunk_data_range(data, offset)
+    data[start + length // 2] ^= 0xFF
+    (tmp_path / "bad.mcap").write_bytes(bytes(data))
+    report = recover(tmp_path / "bad.mcap", tmp_path / "fixed.mcap", skip_damaged=True)
+    (gap,) = open_recording(tmp_path / "fixed.mcap").gaps
+    assert (gap.offset, gap.steps_lost) == (offset, 1) and report.steps_kept == 9
+    assert gap.lost_steps == ((lost.episode, lost.step, lost.global_step),)
