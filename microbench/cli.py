@@ -197,7 +197,7 @@ def _recovery_text(report) -> str:
             f"({counted(kept.get(S.TOPIC_FRAME, 0), 'frame')}, "
             f"{counted(kept.get(S.TOPIC_EPISODE, 0), 'episode')}), "
             f"dropped {report.steps_dropped}")
-    new_gaps = [g for g in report.gaps if g["source"] == report.src]
+    new_gaps = report.gaps[report.earlier_gaps:]  # those src had are not this run's
     if new_gaps:
         lost = sum(g["steps_lost"] for g in new_gaps)
         text += (f"; skipped {counted(len(new_gaps), 'damaged record')} "

@@ -83,7 +83,7 @@ class RecoveryReport:
     `offset` and `reason` say where and why for the last two. `skippable`: src ended
     "corrupt" at a damaged record whose framing is intact, which `skip_damaged=True` skips.
     `gaps`: the entries of the `microbench.gaps` record written (those src had, then the
-    records skipped this time), empty without one."""
+    records skipped this time), empty without one; `earlier_gaps`: how many of them src had."""
 
     src: str
     dst: str
@@ -97,6 +97,7 @@ class RecoveryReport:
     attachments_kept: int = 0
     skippable: bool = False
     gaps: list[dict] = field(default_factory=list)
+    earlier_gaps: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -371,6 +372,7 @@ def recover(src: str | Path, dst: str | Path, *, overwrite: bool = False,
         steps_kept=len(plan.complete), steps_dropped=len(survey.steps) - len(plan.complete),
         kept=kept, dropped=dropped, attachments_kept=attachments,
         skippable=ended[0] == "corrupt" and bool(ended[3]), gaps=gaps,
+        earlier_gaps=len(survey.old_gaps),
     )
 
 

@@ -325,11 +325,22 @@ def test_a_reset_push_whose_frame_is_lost_is_dropped_with_it(tmp_path):
     assert report.dropped[S.TOPIC_PUSH] == 1 and len(report.gaps) == 1
 
 
-def test_recovering_a_file_with_gaps_again_keeps_them(damaged, skipped, tmp_path):
+def test_recovering_a_file_with_gaps_again_keeps_them(damaged, skipped, tmp_path,
+                                                       monkeypatch):
     dst, report = skipped
     again = recover(dst, tmp_path / "again.mcap")
-    assert again.gaps == report.gaps and not again.skippable
+    assert again.gaps == report.gaps and not again.skippable and again.earlier_gaps == 1
     assert [g.offset for g in open_recording(tmp_path / "again.mcap").gaps] == [damaged[2]]
+    # recovered as `bad.mcap` from its folder, put back under that name elsewhere and recovered
+    # again: it skips nothing, and the line said "skipped 1 damaged record" (it told this run's
+    # gaps by their source's name)
+    monkeypatch.chdir(damaged[0].parent)
+    (tmp_path / "first").mkdir()
+    recover("bad.mcap", tmp_path / "first" / "bad.mcap", skip_damaged=True)
+    monkeypatch.chdir(tmp_path / "first")
+    result = CliRunner().invoke(main, ["recover", "bad.mcap", "-o", "third.mcap"])
+    assert result.exit_code == 0, result.output
+    assert "skipped" not in result.stdout and "ended properly" in result.stdout
 
 
 def test_a_segment_with_gaps_that_a_later_one_resumed_from_is_refused(tmp_path):
