@@ -316,12 +316,22 @@ def _efficiency_legend(ax, fig, optimum: float) -> None:
 
 
 # --- drawing again from the written data ----------------------------------------------------
+#: The columns `results_from_csv` reads (`definitions.write_csv` writes them).
+_RUN_COLUMNS = ("experiment", "group", "learner", "seed", "episode", "steps", "reached_goal")
+
+
 def results_from_csv(path: Path) -> list[RunResult]:
     """The learning runs an experiment's CSV holds (`definitions.write_csv`), in the order the
     experiment makes them: learners as `LEARNER_STYLES`, groups by value, seeds."""
     runs: dict[tuple[str, str, str, int], list[tuple[int, int, bool]]] = {}
     with Path(path).open(newline="") as f:
-        for row in csv.DictReader(f):
+        reader = csv.DictReader(f)
+        missing = [c for c in _RUN_COLUMNS if c not in (reader.fieldnames or ())]
+        if missing:
+            raise ValueError(f"{path}: not an experiment's runs CSV (no column "
+                             f"{', '.join(missing)}); give the CSV of epsilon, memory, "
+                             "push-length or compare")
+        for row in reader:
             key = (row["experiment"], row["group"], row["learner"], int(row["seed"]))
             runs.setdefault(key, []).append((int(row["episode"]), int(row["steps"]),
                                              row["reached_goal"] == "1"))
@@ -358,7 +368,12 @@ def redraw_curves(csv_path: Path, png_path: Path, world: str = "sim") -> None:
     results = results_from_csv(csv_path)
     if not results:
         raise ValueError(f"{csv_path}: no runs in it")
-    CURVE_PLOTS[results[0].spec.experiment](results, Path(png_path), world)
+    experiment = results[0].spec.experiment
+    if experiment not in CURVE_PLOTS:
+        raise ValueError(f"{csv_path}: runs of {experiment}, which has no learning-curve "
+                         f"picture (those of {', '.join(CURVE_PLOTS)} have; the value map "
+                         "redraws from its .npy: redraw_value_map)")
+    CURVE_PLOTS[experiment](results, Path(png_path), world)
 
 
 def redraw_value_map(npy_path: Path, png_path: Path, *, episodes: int, learner: str = "stmq",

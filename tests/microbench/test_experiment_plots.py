@@ -56,3 +56,17 @@ def test_pictures_are_redrawn_from_one_short_run_within_their_width(tmp_path):
     redraw_efficiency(tmp_path / "efficiency.csv", tmp_path / "efficiency-runs.csv",
                       tmp_path / "efficiency.png")
     assert cv2.imread(str(tmp_path / "efficiency.png")) is not None
+
+
+def test_redrawing_from_a_csv_that_has_no_curves_names_the_file(tmp_path):
+    """A value-map CSV, or another table, given to redraw_curves raised a bare KeyError."""
+    import pytest
+    write_csv([_run("value-map", "stmq", "stmq", 1, [9, 4])], tmp_path / "value-map.csv")
+    with pytest.raises(ValueError, match=r"value-map.csv: runs of value-map, which has no "
+                                         r"learning-curve picture"):
+        redraw_curves(tmp_path / "value-map.csv", tmp_path / "v.png")
+    (tmp_path / "other.csv").write_text("L_mm,first_episode\n0.2,83157\n")
+    with pytest.raises(ValueError, match=r"other.csv: not an experiment's runs CSV \(no column "
+                                         r"experiment, group, learner, seed, episode, steps"):
+        redraw_curves(tmp_path / "other.csv", tmp_path / "o.png")
+    assert not list(tmp_path.glob("*.png"))
