@@ -11,7 +11,10 @@ on a bench that cannot place the part, `reset` makes `session.reset_pushes` rand
 and as many rounds more as leave the part on the goal (`session.MAX_RESET_ROUNDS` at most, as
 `learn` does).
 The `seed` seeds the bench and the start states: two envs of one seed give the same episodes;
-`reset(seed=S)` reseeds both.
+`reset(seed=S)` reseeds both. In a Gymnasium vector env (`gym.make_vec`, `SyncVectorEnv`,
+`AsyncVectorEnv` with fork or spawn workers), whose `reset(seed=S)` seeds copy i with S + i,
+copy i runs the episodes of a `PushEnv(seed=S + i)`; copies built from the same arguments
+and never reset with a seed share `seed`, and so start in the same states.
 
 Arguments are checked before the bench opens: a `render_mode` other than None or "rgb_array",
 a `max_episode_steps` that is not a positive whole number, or a `seed` outside 0 to
