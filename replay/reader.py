@@ -489,6 +489,21 @@ def open_recording(
     return rec
 
 
+def scan_with_channels(path: Path, skip_damaged: bool = False):
+    """`_scan.scan(path)`'s events as (event, channel): for a message, `channel` is the
+    (topic, message class) of its channel (`check_channel`; the class None for a topic we do not
+    read), or None when no channel of that id came before it; None for every other event."""
+    schemas: dict[int, object] = {}
+    channels: dict[int, tuple[str, object]] = {}
+    for event in _scan.scan(path, skip_damaged=skip_damaged):
+        kind = event[0]
+        if kind == "schema":
+            schemas[event[2].id] = event[2]
+        elif kind == "channel":
+            channels[event[2].id] = check_channel(path, event[1], event[2], schemas)
+        yield event, (channels.get(event[2]) if kind == "message" else None)
+
+
 def gaps_before_cut(path, gaps: list[Gap], cut: dict[str, int]) -> list[Gap]:
     """Those of `gaps` (of the file at `path`) that lie before its cut at the message counts
     `cut` (a checkpoint's): a gap lies after it when every count is reached by the end of the
@@ -501,19 +516,13 @@ def gaps_before_cut(path, gaps: list[Gap], cut: dict[str, int]) -> list[Gap]:
     counts = {t: 0 for t in S.TOPICS}
     reached = False
     after: set[int] = set()  # the bounds read once every count was reached
-    channels: dict[int, tuple[str, object]] = {}
-    schemas: dict[int, object] = {}
     try:
-        for event in _scan.scan(Path(path)):
+        for event, channel in scan_with_channels(Path(path)):
             if after or not bounds:
                 break
             kind = event[0]
-            if kind == "schema":
-                schemas[event[2].id] = event[2]
-            elif kind == "channel":
-                channels[event[2].id] = check_channel(path, event[1], event[2], schemas)
-            elif kind == "message":
-                topic, msg_class = channels.get(event[2], (None, None))
+            if kind == "message":
+                topic, msg_class = channel or (None, None)
                 if topic not in counts:
                     continue
                 counts[topic] += 1

@@ -66,12 +66,11 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
-from . import _scan
 from . import schema as S
 from .durable import fsync_folder
 from .errors import RecordingError
-from .reader import (Gap, _read_head, check_channel, check_recording_path,
-                     damaged_channel_error, decode_message, gap_entry, parse_gaps)
+from .reader import (Gap, _read_head, check_recording_path, damaged_channel_error,
+                     decode_message, gap_entry, parse_gaps, scan_with_channels)
 
 #: At most this many lost steps are named in a gap's entry (`steps_lost` counts them all).
 MAX_NAMED_LOST_STEPS = 1000
@@ -107,16 +106,10 @@ def _messages(path: Path, skip_damaged: bool = False):
     """(ordinal, topic, msg_class, event) for each message of ours, plus other events: a
     skipped damaged record as ("damaged", offset, reason, length), and last ("end", kind,
     offset, reason, framed)."""
-    schemas, channels = {}, {}
     ordinal = 0
-    for event in _scan.scan(path, skip_damaged=skip_damaged):
+    for event, entry in scan_with_channels(path, skip_damaged):
         kind = event[0]
-        if kind == "schema":
-            schemas[event[2].id] = event[2]
-        elif kind == "channel":
-            channels[event[2].id] = check_channel(path, event[1], event[2], schemas)
-        elif kind == "message":
-            entry = channels.get(event[2])
+        if kind == "message":
             if entry is None:
                 # A message on a channel never defined: treat as corruption, stop here.
                 yield ("end", "corrupt", event[1], f"message on unknown channel {event[2]}",
