@@ -1,9 +1,11 @@
 """Session checkpoints: one .npz file, written atomically, read without pickle.
 
 Layout (every entry a plain numpy array):
-- `format`: "microbench-checkpoint" and `format_version`;
-- `meta`: a JSON document (str) with the session's counters, its generator states, the bench's
-  state, each sink's state and the configuration's TOML text;
+- `format`: "microbench-checkpoint" and `format_version` (2; 1 is read too);
+- `meta`: a JSON document with the session's counters, its generator states, the bench's
+  state, each sink's state and the configuration's TOML text: UTF-8 bytes in a 1-D uint8
+  array (format 2; format 1 held it as a numpy unicode string, 4 bytes a character, which the
+  session's per-episode lists made grow by about 40 bytes an episode);
 - `learner/<key>`: the learner's `state_dict()`;
 - `last_frame`: the pixels of the last frame the bench saw (the next push aims at it).
 
@@ -30,7 +32,9 @@ from replay.durable import fsync_folder
 from .outputs import new_file_mode, remove_stale
 
 FORMAT = "microbench-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: The formats `from_bytes` reads: 1 (its meta a unicode string) and 2.
+READABLE_FORMAT_VERSIONS = (1, 2)
 _ZIP_MAGIC = b"PK\x03\x04"
 
 
@@ -46,7 +50,8 @@ class Checkpoint:
 
     def to_bytes(self) -> bytes:
         arrays = {"format": np.array(FORMAT), "format_version": np.array(FORMAT_VERSION),
-                  "meta": np.array(json.dumps(self.meta, sort_keys=True))}
+                  "meta": np.frombuffer(json.dumps(self.meta, sort_keys=True).encode(),
+                                        dtype=np.uint8)}
         for key, value in self.learner_state.items():
             array = np.asarray(value)
             if array.dtype.hasobject:  # np.savez would pickle it, and no load would read it
@@ -88,12 +93,13 @@ class Checkpoint:
                                   f"{raw_version!r}, not a whole number); use the last good "
                                   "checkpoint or start a new session")
         version = int(raw_version)
-        if version != FORMAT_VERSION:
+        if version not in READABLE_FORMAT_VERSIONS:
+            readable = " and ".join(str(v) for v in READABLE_FORMAT_VERSIONS)
             raise CheckpointError(f"{where}: checkpoint format {version}, this microbench reads "
-                                  f"{FORMAT_VERSION}; resume it with the version that wrote it")
+                                  f"{readable}; resume it with the version that wrote it")
         try:
-            meta = json.loads(str(arrays["meta"]))
-        except (KeyError, json.JSONDecodeError) as exc:
+            meta = json.loads(_meta_text(arrays["meta"], version))
+        except (KeyError, ValueError) as exc:  # JSONDecodeError and UnicodeDecodeError too
             raise CheckpointError(f"{where}: damaged session data ({exc})") from None
         if not isinstance(meta, dict):
             raise CheckpointError(f"{where}: damaged session data (a JSON {type(meta).__name__}, "
@@ -119,6 +125,17 @@ def _plain(value: np.ndarray):
         item = value.item()
         return str(item) if value.dtype.kind in "US" else item
     return value
+
+
+def _meta_text(meta: np.ndarray, version: int) -> str:
+    """The JSON text of a checkpoint's `meta` entry in format `version`; ValueError if the
+    entry is not what that format holds."""
+    if version == 1:
+        return str(meta)
+    if meta.dtype != np.uint8 or meta.ndim != 1:
+        raise ValueError(f"meta is a {meta.dtype} array of shape {meta.shape}, not the UTF-8 "
+                         "bytes of a JSON document")
+    return meta.tobytes().decode("utf-8")
 
 
 #: A temporary file of an atomic write this much older than now was left by a killed writer.

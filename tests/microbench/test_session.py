@@ -241,13 +241,40 @@ def test_checkpoint_is_plain_npz_and_bad_files_are_clear_errors(tmp_path):
     for name, value, words in [("format_version", np.array([1, 2]), "format version"),
                                ("format_version", np.str_("1"), "format version"),
                                # another format, newer or older, is refused, naming both
-                               ("format_version", np.array(2), "checkpoint format 2, this "
-                                "microbench reads 1; resume it with the version that wrote it"),
+                               ("format_version", np.array(3), "checkpoint format 3, this "
+                                "microbench reads 1 and 2; resume it with the version that "
+                                "wrote it"),
                                ("format_version", np.array(0), "checkpoint format 0, this "
-                                "microbench reads 1"),
-                               ("meta", np.str_("[1, 2]"), "a JSON list, not an object")]:
+                                "microbench reads 1 and 2"),
+                               ("meta", np.frombuffer(b"[1, 2]", dtype=np.uint8),
+                                "a JSON list, not an object"),
+                               ("meta", np.frombuffer(b"\xff{}", dtype=np.uint8),
+                                "damaged session data .*utf-8"),
+                               ("meta", np.str_("{}"), "damaged session data .*not the UTF-8 "
+                                "bytes of a JSON document")]:
         with pytest.raises(CheckpointError, match=words):  # not a TypeError or AttributeError
             Checkpoint.from_bytes(replaced(name, value), "crafted.npz")
+
+
+def test_a_checkpoint_holds_its_session_data_as_utf8_and_format_1_still_reads(tmp_path):
+    """Format 1 held the session data as a numpy unicode string, 4 bytes a character: the
+    per-episode lists made a checkpoint grow by about 40 bytes an episode. Format 2 holds UTF-8
+    bytes; a format-1 checkpoint (written before) still resumes."""
+    import io
+    import json
+
+    meta = {"progress": {"steps_per_episode": [1234] * 1000}, "note": "µ-bench"}
+    written = Checkpoint(meta=meta, learner_state={"q": np.zeros((2, 2))}, last_frame=None)
+    with np.load(io.BytesIO(written.to_bytes()), allow_pickle=False) as npz:
+        assert int(npz["format_version"]) == 2 and npz["meta"].dtype == np.uint8
+        assert npz["meta"].nbytes == len(json.dumps(meta, sort_keys=True).encode())
+    assert Checkpoint.from_bytes(written.to_bytes()).meta == meta
+    old = io.BytesIO()
+    np.savez(old, format=np.array("microbench-checkpoint"), format_version=np.array(1),
+             meta=np.array(json.dumps(meta)), **{"learner/q": np.ones((2, 2))})
+    assert np.load(io.BytesIO(old.getvalue()))["meta"].nbytes > 3.9 * len(json.dumps(meta))
+    read = Checkpoint.from_bytes(old.getvalue(), "old.npz")
+    assert read.meta == meta and read.learner_state["q"].tolist() == [[1, 1], [1, 1]]
 
 
 def test_a_seed_a_checkpoint_cannot_hold_is_refused_before_the_session():
