@@ -18,16 +18,13 @@ class LearnerChoice(click.Choice):
     entry point, distribution and what to do), not as an unknown name."""
 
     def __init__(self) -> None:
-        super().__init__(())
+        # not click.Choice.__init__, which would assign `choices`: here they are computed
+        self.case_sensitive = True
 
     @property
     def choices(self) -> tuple[str, ...]:
         from learners import available_learners
         return tuple(available_learners())
-
-    @choices.setter
-    def choices(self, _value) -> None:  # click.Choice.__init__ sets it; the property rules
-        pass
 
     def convert(self, value: Any, param, ctx) -> Any:
         from learners import LEARNERS, LearnerConfigError, learner_class
