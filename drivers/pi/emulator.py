@@ -11,9 +11,10 @@ daemon thread per pty, with fault injection for tests.
 What it does emulate:
 
 - motion in time (no acceleration), `ONT?`, `#5`, `#7` (busy while referencing);
-- referencing by `FRF` (to the reference switch), `FNL` / `FPL` (to a limit switch);
-  before referencing `POS?` counts from the power-on position (0), afterwards it is
-  absolute; moving requires servo on and a referenced axis (error 5);
+- referencing by `FRF` (to the reference switch), `FNL` / `FPL` (to a limit switch), each
+  refused (error 31 / 32) on a stage configured without that switch (`AxisConfig`); before
+  referencing `POS?` counts from the power-on position (0), afterwards it is absolute;
+  moving requires servo on and a referenced axis (error 5);
 - `TMN?` / `TMX?` and targets outside them (error 7), `VEL` beyond the maximum (error 8);
 - `STP`, `HLT`, `#24` (error 10; after a stop the target is the position where it stopped);
 - the error register: the last error, returned and cleared by `ERR?`; a line with any invalid
@@ -88,6 +89,11 @@ class AxisConfig:
     #: How long (emulated s) after a reference move ends `FRF?` still answers 0 while the
     #: controller is ready (`#7`): PI's own library polls `FRF?` after ready for this reason.
     reference_result_delay_s: float = 0.0
+    #: Whether the stage has a reference switch (`FRF` is refused with error 31 without one)
+    #: and limit switches (`FNL` / `FPL` are refused with error 32 without them), as a real
+    #: controller refuses a referencing mode its stage lacks the switch for.
+    has_reference_switch: bool = True
+    has_limit_switches: bool = True
 
     def __post_init__(self) -> None:
         if not self.min_mm < self.max_mm:
@@ -461,6 +467,10 @@ class PIControllerEmulator:
 
     def _reference(self, args: list[str], now: int, where: str) -> None:
         axes = self._query_axes(args)
+        if where == "ref" and any(not a.cfg.has_reference_switch for a in axes):
+            raise _GCSFault(codes.AXIS_HAS_NO_REFERENCE)
+        if where != "ref" and any(not a.cfg.has_limit_switches for a in axes):
+            raise _GCSFault(codes.STAGE_HAS_NO_LIMIT_SWITCH)
         if any(not a.servo for a in axes):
             raise _GCSFault(codes.MOVE_WITHOUT_REF_OR_NO_SERVO)
         for axis in axes:

@@ -81,3 +81,12 @@ def test_unknown_codes_still_have_a_meaning():
     err = controller_error(999, "ctx")
     assert err.code == 999 and "999" in err.meaning and "ctx" in str(err)
     assert "reference" in str(controller_error(5))  # advice is attached
+
+
+def test_meanings_are_pi_s_texts_for_their_codes():
+    """53 is PI's "MOV! motion still in progress" (PIPython's E53_PI_CNTR_DYNAMIC_MOVE_IN_PROCESS),
+    not "not allowed while in motion", which is 93 (E93_..._CMD_NOT_ALLOWED_WHILE_AXIS_IN_MOTION)."""
+    assert meaning(53) == "MOV! motion still in progress"
+    assert meaning(93).startswith("This command is not allowed while the affected axis")
+    assert meaning(32) == "Axis has no limit switch"
+    assert meaning(215) == "The connection between controller and stage may be broken"

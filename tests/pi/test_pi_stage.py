@@ -88,6 +88,30 @@ def test_reference_to_a_limit_switch(conn, mode, expected_mm):
     assert stage.is_referenced and stage.position_mm == pytest.approx(expected_mm)
 
 
+@pytest.mark.parametrize(("mode", "switches", "code", "advice"), [
+    ("FNL", dict(has_limit_switches=False), 32, 'reference_mode = "FRF"'),
+    ("FPL", dict(has_limit_switches=False), 32, 'reference_mode = "FRF"'),
+    ("FRF", dict(has_reference_switch=False), 31, 'reference_mode = "FNL"'),
+])
+def test_a_reference_mode_the_stage_has_no_switch_for_is_refused_saying_which_to_use(
+        mode, switches, code, advice):
+    """A real controller refuses a referencing to a switch its stage lacks (31: no reference
+    switch, 32: no limit switches); the error names the code's meaning and the reference
+    mode to configure instead, and nothing moved."""
+    from drivers.errors import ControllerError
+    with EmulatorServer.create(1, axis_config=AxisConfig(**switches),
+                               clock_ns=scaled_clock(TIME_SCALE)) as server:
+        with GCSConnection(server.port(), timeout_s=LINE_TIMEOUT_S) as connection:
+            stage = PIStage(connection, "1", reference_mode=mode)
+            with pytest.raises(ControllerError) as info:
+                stage.reference()
+            assert info.value.code == code
+            assert info.value.meaning == {31: "Axis has no reference sensor",
+                                          32: "Axis has no limit switch"}[code]
+            assert f"'{mode} 1'" in str(info.value) and advice in str(info.value)
+            assert not server.any_moving() and not stage.is_referenced
+
+
 def test_moves_absolute_and_relative_with_on_target(server, conn):
     stage = PIStage(conn, "1")
     stage.reference()

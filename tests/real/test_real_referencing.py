@@ -123,3 +123,28 @@ def test_close_halts_each_configured_axis_and_sends_no_stop_all(chain, video):
     for controller, mark in zip(chain.controllers, marks):
         sent = controller.received[mark:]
         assert "HLT 1" in sent and set(sent) <= {"HLT 1", "ERR?"}, sent
+
+
+def test_a_limit_switch_the_stages_lack_is_refused_naming_the_pusher_and_what_to_set(video):
+    """Stages without limit switches and reference_mode = "FNL" (what the example sets): the
+    controller refuses FNL (error 32); the error names the pusher and says to use FRF, and no
+    stage moved."""
+    from drivers.errors import ControllerError
+    from drivers.pi.emulator import AxisConfig, EmulatorServer, scaled_clock
+    from real_helpers import TIME_SCALE
+    axis = AxisConfig(min_mm=0.0, max_mm=15.0, reference_mm=7.5, power_on_mm=3.0,
+                      velocity_mm_s=2.0, max_velocity_mm_s=5.0, reference_velocity_mm_s=5.0,
+                      has_limit_switches=False)
+    with EmulatorServer.create(3, daisy_chain=True, clock_ns=scaled_clock(TIME_SCALE),
+                               axis_config=axis) as server:
+        events = record_motions(server)
+        bench = open_bench("real", BenchSettings(push=PUSH, real=real_config(
+            server.port(1), video, reference_mode="FNL")))
+        try:
+            with pytest.raises(ControllerError) as info:
+                reference_bench(bench)
+        finally:
+            bench.close()
+    assert info.value.code == 32
+    assert str(info.value).count("pusher 0 ") == 1 and 'reference_mode = "FRF"' in str(info.value)
+    assert not [m for _, m in events if m.target_mm != m.start_mm]
