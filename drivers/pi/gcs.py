@@ -87,6 +87,14 @@ _HALF_SENT = ("a write timed out, and the controller may hold half a command lin
 _BARE_READY = re.compile(rb"(?:(?:0 \d+ )?[\xb0\xb1])+")
 
 
+_SINGLE_BYTES = (STATUS_REGISTER, MOVING_MASK, CONTROLLER_READY, STOP_ALL)
+
+
+def _who(target: int | None) -> str:
+    """How messages name the controller at daisy-chain address `target` (None: alone)."""
+    return "the controller" if target is None else f"controller {int(target)}"
+
+
 def _marker_line(buf: bytes, marker: bytes) -> int | None:
     """Where in `buf` the complete line `marker` starts (after any late bare `#7` bytes that
     ran into it), or None."""
@@ -291,7 +299,10 @@ class GCSConnection:
             lines = self.query(cmd, target, timeout_s)
             if len(lines) != 1:
                 self._fault_stop()
-                raise GCSProtocolError(f"{cmd!r} expected one answer line, got {lines!r}")
+                raise GCSProtocolError(
+                    f"{self.port}: {_who(target)} answered {cmd!r} with {len(lines)} lines "
+                    f"{lines!r}, not one; every axis was sent a stop. Check that the port is the "
+                    "PI controller's (`microbench devices`) and the daisy-chain addresses")
         return lines[0]
 
     def single_byte(
@@ -347,7 +358,10 @@ class GCSConnection:
                 return int(answer.strip())
             except ValueError:
                 self._fault_stop()
-                raise GCSProtocolError(f"ERR? answered {answer!r}, not an error code") from None
+                raise GCSProtocolError(
+                    f"{self.port}: {_who(target)} answered ERR? with {answer!r}, not an error "
+                    "code; every axis was sent a stop. Check that the port is the PI "
+                    "controller's (`microbench devices`) and the daisy-chain addresses") from None
 
     def command(self, cmd: str, target: int | None = None, context: str = "") -> None:
         """Send a command and check `ERR?` after it, atomically.
@@ -543,6 +557,9 @@ class GCSConnection:
                     f"{self.port}: no complete answer to {data!r} within {timeout:g} s "
                     f"(got {bytes(buf)!r}); every axis was sent a stop. Check that the controller "
                     "is powered, the baud rate and the daisy-chain address"
+                    + ("" if len(data) <= 1 or data[-2] in _SINGLE_BYTES else
+                       ", and that it knows this command and axis (a controller does not answer "
+                       "a query it refuses: it only sets an error code)")
                 )
             chunk = self._ser.read(max(1, self._ser.in_waiting))
             if chunk:
@@ -567,9 +584,9 @@ class GCSConnection:
         text = bytes(buf).decode("latin-1")
         try:
             return split_answer(text, target)
-        except GCSProtocolError:  # another controller's (late) answer: this one's may follow
+        except GCSProtocolError as exc:  # another controller's (late) answer: this one's may follow
             self._unanswered.add(target)
-            raise
+            raise GCSProtocolError(f"{self.port}: {exc}; every axis was sent a stop") from None
 
 
 # ---------------------------------------------------------------------- shared ports

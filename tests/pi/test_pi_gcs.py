@@ -204,3 +204,27 @@ def test_a_port_that_echoes_is_named_as_echoing_not_taken_for_an_answer():
         with GCSConnection(echo.path, timeout_s=LINE_TIMEOUT_S) as c:
             with pytest.raises(GCSProtocolError, match="echo"):  # not "fix the stage's axis"
                 PIStage(c)
+
+
+@pytest.mark.parametrize(("ask", "reply", "names"), [
+    (lambda c: c.query_one("POS? 1"), b"1=1.0 \n2=2.0\n", "answered 'POS? 1' with 2 lines"),
+    (lambda c: c.read_error(), b"x\n", "answered ERR? with 'x'"),
+    (lambda c: c.query("POS? 1", 1), b"0 2 1=1.0\n", "lacks the daisy-chain prefix '0 1 '"),
+])
+def test_a_bad_answer_names_the_port_and_the_controller(ask, reply, names):
+    """Every `GCSProtocolError` names the port (a bench has several) and what was asked."""
+    from pi_helpers import PtyResponder
+
+    with PtyResponder(lambda data: reply if not data.startswith(b"\x18") else None) as device:
+        with GCSConnection(device.path, timeout_s=LINE_TIMEOUT_S, daisy_chain=True) as c:
+            with pytest.raises(GCSProtocolError) as info:
+                ask(c)
+    assert str(info.value).startswith(f"{device.path}: ") and names in str(info.value)
+
+
+def test_a_query_timeout_says_a_controller_does_not_answer_a_query_it_refuses(conn):
+    with pytest.raises(DeviceTimeout, match="does not answer a query it refuses"):
+        conn.query("POS? 9")
+    with pytest.raises(DeviceTimeout) as info:  # a single-byte command: no such hint
+        conn.single_byte(0x07, 5)  # no controller at address 5 on this line
+    assert "refuses" not in str(info.value)
