@@ -298,7 +298,8 @@ class GCSConnection:
         with self.lock:  # the stop must not cut into another thread's exchange
             lines = self.query(cmd, target, timeout_s)
             if len(lines) != 1:
-                self._fault_stop()
+                if self.stop_on_fault:
+                    self._fault_stop()
                 raise GCSProtocolError(
                     f"{self.port}: {_who(target)} answered {cmd!r} with {len(lines)} lines "
                     f"{lines!r}, not one; every axis was sent a stop. Check that the port is the "
@@ -357,7 +358,8 @@ class GCSConnection:
             try:
                 return int(answer.strip())
             except ValueError:
-                self._fault_stop()
+                if self.stop_on_fault:
+                    self._fault_stop()
                 raise GCSProtocolError(
                     f"{self.port}: {_who(target)} answered ERR? with {answer!r}, not an error "
                     "code; every axis was sent a stop. Check that the port is the PI "

@@ -228,3 +228,26 @@ def test_a_query_timeout_says_a_controller_does_not_answer_a_query_it_refuses(co
     with pytest.raises(DeviceTimeout) as info:  # a single-byte command: no such hint
         conn.single_byte(0x07, 5)  # no controller at address 5 on this line
     assert "refuses" not in str(info.value)
+
+
+@pytest.mark.parametrize(("ask", "reply"), [
+    (lambda c: c.query_one("*IDN?"), b"line one \nline two\n"),
+    (lambda c: c.read_error(), b"ready\n"),
+])
+def test_a_probe_sends_no_stop_for_a_bad_answer(ask, reply):
+    """`stop_on_fault=False` (a probe of a port that may be another instrument): an answer of
+    the wrong form raises, but no stop byte is sent, as for a timeout or garbage."""
+    from pi_helpers import PtyResponder
+
+    received = []
+
+    def answer(data):
+        received.append(data)
+        return None if data.startswith(b"\x18") else reply
+
+    with PtyResponder(answer) as device:
+        with GCSConnection(device.path, timeout_s=LINE_TIMEOUT_S, stop_on_fault=False) as c:
+            with pytest.raises(GCSProtocolError):
+                ask(c)
+            c.query("*IDN?")  # an exchange after it: anything written so far has been read
+    assert not any(0x18 in data for data in received)
