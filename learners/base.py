@@ -767,7 +767,11 @@ def read_state_dict(path: str | os.PathLike[str]) -> dict[str, Any]:
             raise ValueError("not an .npz archive (it holds a single array)")
         with loaded as z:
             return {key: z[key] for key in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:  # cut or damaged files
+    # cut or damaged files; a damaged archive directory (which no CRC covers) makes zipfile
+    # raise NotImplementedError (a compression method or zip version byte) or RuntimeError
+    # (the "encrypted" flag bit), too
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, NotImplementedError,
+            RuntimeError) as exc:
         # numpy's own text for a non-numpy file or object arrays suggests unpickling: never
         # name it here (nothing is ever unpickled)
         why = ("not a numpy .npz file, or it holds Python objects, which are never unpickled"

@@ -250,6 +250,27 @@ def test_a_cut_learner_checkpoint_is_a_typed_error(tmp_path):
         load_learner(path)
 
 
+@pytest.mark.parametrize("field, offset, value", [
+    ("flags", 8, 1),                  # bit 0: encrypted (zipfile: RuntimeError)
+    ("compression method", 10, 99),   # AES (zipfile: NotImplementedError)
+    ("version needed", 6, 134),       # 13.4 (zipfile: NotImplementedError)
+])
+def test_a_learner_checkpoint_with_a_damaged_zip_header_is_a_typed_error(tmp_path, field,
+                                                                           offset, value):
+    """A damaged byte in the archive's directory (not caught by its CRCs, which cover the
+    data only) is a LearnerStateError naming the file, whatever zipfile raises for it."""
+    learner = make_learner("stmq", n_states=5, n_actions=2, seed=1)
+    path = tmp_path / "l.npz"
+    learner.save(path)
+    data = bytearray(path.read_bytes())
+    entry = data.index(b"PK\x01\x02")  # the first member's central directory record
+    data[entry + offset: entry + offset + 2] = value.to_bytes(2, "little")
+    path.write_bytes(bytes(data))
+    for load in (load_learner, make_learner("stmq", n_states=5, n_actions=2, seed=1).load):
+        with pytest.raises(LearnerStateError, match=f"cannot read learner checkpoint '{path}'"):
+            load(path)
+
+
 def test_learner_load_names_the_file_it_refuses(tmp_path):
     """`Learner.load(path)` of another learner's, another shape's or a foreign .npz names the
     file (load_learner did, load did not), and leaves the learner as it was."""
