@@ -273,7 +273,8 @@ def _prepare(session: Session, restored, first, old_segments, sinks: list, force
     if restored is not None:
         try:
             sink_states = session.restore(restored)
-        except (LearnerError, AttributeError, IndexError, KeyError, TypeError, ValueError) as exc:
+        except (LearnerError, AttributeError, IndexError, KeyError, TypeError, ValueError,
+                OverflowError) as exc:  # OverflowError: an integer no generator or array holds
             raise _damaged(resume, exc) from None
     if restored is not None and "session_rules" not in restored.meta and first is not None:
         session.session_rules = _recorded_rules(first)

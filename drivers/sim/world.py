@@ -609,13 +609,23 @@ class SimWorld:
     def load_state_dict(self, state: dict) -> None:
         """Restore a `state_dict()` into a world built with the same design and physics.
         ValueError, the world unchanged, for a state with a pusher moving or its tip away from
-        its carriage (`state_dict` is taken between pushes only: an edited or foreign state)."""
+        its carriage (`state_dict` is taken between pushes only: an edited or foreign state),
+        or with a pose, force or friction not finite or a force below 0 (which would make
+        Chipmunk abort the process)."""
         time_ns = int(state["time_ns"])
         motions = [Motion(float(a), int(b), float(c), float(d)) for a, b, c, d in state["motions"]]
         tips = [float(v) for v in state["tip_stage_mm"]]
         if len(motions) != len(self.tips) or len(tips) != len(self.tips):
             raise ValueError(f"the world state has {len(motions)} motions and {len(tips)} tips "
                              f"for {len(self.tips)} pushers")
+        part = [float(v) for v in state["part"]]
+        friction_force, tip_friction = float(state["friction_force"]), float(state["tip_friction"])
+        # Chipmunk aborts the process on a negative or NaN force or friction: refuse them here
+        if not all(math.isfinite(v) for v in (*part, *tips, friction_force, tip_friction)) \
+                or friction_force < 0 or tip_friction < 0:
+            raise ValueError(f"the world state has a part pose {part}, tips {tips}, friction "
+                             f"force {friction_force!r} or tip friction {tip_friction!r} that is "
+                             "not a finite number (the forces not below 0)")
         moving = [i for i, (m, tip) in enumerate(zip(motions, tips))
                   if m.end_ns > time_ns or abs(tip - m.position_mm(time_ns)) >= 1e-9]
         if moving:
@@ -624,7 +634,7 @@ class SimWorld:
         self.time_ns = time_ns
         self.physics_steps = int(state["physics_steps"])
         self.rng.bit_generator.state = json.loads(str(state["rng"]))
-        x, y, angle = (float(v) for v in state["part"])
+        x, y, angle = part
         self.part.angle = angle
         self._set_part(x, y)  # where the state had it, against a tip it may be resting on
         self.motions = motions
@@ -632,9 +642,9 @@ class SimWorld:
         for i, tip in enumerate(self.tips):
             tip.position = self._axis_point(i, self.tip_stage_mm[i])
             self.space.reindex_shapes_for_body(tip)
-        self._friction_force = float(state["friction_force"])
+        self._friction_force = friction_force
         self._bend_force = self.physics.fibre_force_ratio * self._friction_force
         for shape in self.tip_shapes:
-            shape.friction = float(state["tip_friction"])
+            shape.friction = tip_friction
         self._forget_warm_start()
         self._last_dt_ns = int(state["last_dt_ns"])

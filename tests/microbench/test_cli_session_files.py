@@ -339,6 +339,11 @@ def _wrong_learner(checkpoint):
      "pusher 0 moving"),
     (lambda c: c.meta["bench"]["devices"]["camera"].update(sequence=-1),
      "frame sequence -1 is outside"),
+    (lambda c: c.meta["bench"]["devices"]["camera"].update(randoms=[[2**70, 0, 0]]),
+     "OverflowError"),
+    # values Chipmunk would abort the whole process for (found by fuzzing)
+    (lambda c: c.meta["bench"]["devices"]["world"].update(friction_force=-1.0),
+     "friction force -1.0"),
 ])
 def test_a_checkpoint_whose_content_does_not_fit_is_named_with_what_to_do(tmp_path, damage,
                                                                           words):
