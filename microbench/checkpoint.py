@@ -83,7 +83,10 @@ class Checkpoint:
             raise CheckpointError(f"{where}: not a readable checkpoint ({why}); use the last good "
                                   "checkpoint or start a new session") from None
         if str(arrays.get("format", "")) != FORMAT:
-            raise CheckpointError(f"{where}: not a microbench checkpoint (no '{FORMAT}' marker)")
+            raise CheckpointError(
+                f"{where}: not a microbench session checkpoint (no '{FORMAT}' marker); "
+                "`--resume` takes the run.ckpt.npz that `learn` writes beside its recording, not "
+                "a learner's own .npz (`Learner.save`, read with `load_learner`)")
         if "format_version" not in arrays:
             raise CheckpointError(f"{where}: damaged checkpoint (no format version); use the last "
                                   "good checkpoint or start a new session")
@@ -100,7 +103,8 @@ class Checkpoint:
         try:
             meta = json.loads(_meta_text(arrays["meta"], version))
         except (KeyError, ValueError) as exc:  # JSONDecodeError and UnicodeDecodeError too
-            raise CheckpointError(f"{where}: damaged session data ({exc})") from None
+            raise CheckpointError(f"{where}: damaged session data ({exc}); use the last good "
+                                  "checkpoint or start a new session") from None
         if not isinstance(meta, dict):
             raise CheckpointError(f"{where}: damaged session data (a JSON {type(meta).__name__}, "
                                   "not an object); use the last good checkpoint or start a new "

@@ -256,6 +256,17 @@ def test_checkpoint_is_plain_npz_and_bad_files_are_clear_errors(tmp_path):
             Checkpoint.from_bytes(replaced(name, value), "crafted.npz")
 
 
+def test_a_learner_npz_given_as_a_session_checkpoint_says_which_file_resume_takes(tmp_path):
+    """A learner's own .npz (`Learner.save`) is a valid archive but no session checkpoint: the
+    error names the file and says which file `--resume` takes."""
+    from learners import make_learner
+    path = tmp_path / "policy.npz"
+    make_learner("stmq", n_states=4, n_actions=2, seed=0).save(path)
+    with pytest.raises(CheckpointError, match=f"{path}: not a microbench session checkpoint.*"
+                       "run.ckpt.npz.*not a learner's own .npz"):
+        Checkpoint.load(path)
+
+
 def test_a_checkpoint_holds_its_session_data_as_utf8_and_format_1_still_reads(tmp_path):
     """Format 1 held the session data as a numpy unicode string, 4 bytes a character: the
     per-episode lists made a checkpoint grow by about 40 bytes an episode. Format 2 holds UTF-8
