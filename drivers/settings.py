@@ -76,6 +76,8 @@ def check_ranges(obj: Any, prefix: str = "") -> None:
         value = getattr(obj, f.name)
         key = f"{prefix}{f.name}"
         meta = f.metadata
+        if isinstance(value, str) and "\x00" in value:  # no path, port or name holds one
+            raise SettingError(key, value, allowed_text(f) + " without a NUL character")
         if meta.get("choices"):
             if value not in meta["choices"]:
                 raise SettingError(key, value, allowed_text(f))

@@ -183,8 +183,9 @@ def config_from_dict(data: dict, where: str = "<config>") -> Config:
                 raise ConfigError(f"{where}: '{key}' must be a table ([{key}])")
             kwargs[key] = _build(types[key].default_factory, value, key + ".", where)
         elif key == "backend":
-            if not isinstance(value, str):
-                raise ConfigError(f"{where}: backend = {value!r}; expected a backend name")
+            if not isinstance(value, str) or "\x00" in value:  # a NUL: no path holds one
+                raise ConfigError(f"{where}: backend = {value!r}; expected a backend name "
+                                  "(without a NUL character)")
             kwargs[key] = value
         elif key == "seed":
             if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:

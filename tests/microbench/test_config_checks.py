@@ -218,3 +218,21 @@ def test_strings_with_backslashes_quotes_and_controls_load_back_as_written(tmp_p
         path = tmp_path / f"{write.__name__}.toml"
         path.write_text(write(config), encoding="utf-8")
         assert load_config(path) == config, write.__name__
+
+
+@pytest.mark.parametrize("text, key", [
+    ('backend = "real:cal\\u0000.json"\n', "backend"),
+    ('backend = "replay:run\\u0000.mcap"\n', "backend"),
+    ('[real]\ncalibration = "cal\\u0000.json"\n', "real.calibration"),
+    ('[real.camera]\nsource = "day\\u0000.avi"\n', "real.camera.source"),
+    ('[[real.ports]]\nport = "/dev/ttyUSB0\\u0000"\n', "real.ports[0].port"),
+    ('[learner]\nname = "stmq\\u0000"\n', "learner.name"),
+])
+def test_a_nul_character_in_a_string_is_refused_naming_the_key(tmp_path, text, key):
+    """TOML lets a string hold U+0000, which no file, port or name can: a path holding one
+    was "error: embedded null byte" (os's ValueError), naming neither the file nor the key."""
+    path = tmp_path / "n.toml"
+    path.write_text(text)
+    for command in (["config"], ["learn", "--episodes", "1"]):
+        result = mb(*command, "--config", path)
+        assert_error(result, 2, f"{path}: {key} = ", "without a NUL character")
