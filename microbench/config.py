@@ -139,6 +139,9 @@ def _coerce(value: Any, f: dataclasses.Field, key: str, where: str) -> Any:
     if kind.startswith("tuple"):
         if not isinstance(value, list):
             raise bad
+        if kind.startswith("tuple[int") and any(
+                isinstance(v, bool) or not isinstance(v, int) for v in value):
+            raise bad  # a pixel of 16.9 was taken as pixel 16
         return tuple(value)
     if kind == "bool":
         if not isinstance(value, bool):

@@ -236,3 +236,17 @@ def test_a_nul_character_in_a_string_is_refused_naming_the_key(tmp_path, text, k
     for command in (["config"], ["learn", "--episodes", "1"]):
         result = mb(*command, "--config", path)
         assert_error(result, 2, f"{path}: {key} = ", "without a NUL character")
+
+
+@pytest.mark.parametrize("value", ["[16.9, 15.5]", "[16.0, 16]", "[true, 16]"])
+def test_a_goal_pixel_that_is_not_a_whole_number_is_refused(tmp_path, value):
+    """task.goal_px is a list of whole numbers: [16.9, 15.5] loaded, `config` printed it back
+    as it was, and the session's goal was pixel (16, 15), the value cut short, without a word."""
+    path = tmp_path / "g.toml"
+    path.write_text("[geometry]\npx_per_mm = 5.0\nframe_width_px = 32\nframe_height_px = 32\n"
+                    f"[push]\nshort_push_mm = 0.2\n[task]\ngoal_px = {value}\n")
+    for command in (["config"], ["learn", "--episodes", "1"]):
+        assert_error(mb(*command, "--config", path), 2, f"{path}: task.goal_px = ",
+                     "a list of whole numbers in [0, 100000]")
+    path.write_text(path.read_text().replace(value, "[16, 15]"))
+    assert mb("config", "--config", path).exit_code == 0
