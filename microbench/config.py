@@ -410,6 +410,7 @@ def check_sim_design(config: Config, where: str) -> None:
             f"{where}: locator.threshold = {locator.threshold} does not separate the part "
             f"(sim.part_level = {sim.part_level}) from the field (sim.background_level = "
             f"{sim.background_level}); pick a level between them, or 0 for one per frame")
+    _check_part_located(config, where)
     if not 0.0 <= push.home_mm < design.travel_mm:
         raise ConfigError(f"{where}: push.home_mm = {push.home_mm:g} is outside the simulated "
                           f"stages' travel, 0 to geometry.travel_mm = {design.travel_mm:g} mm")
@@ -449,6 +450,72 @@ def check_sim_design(config: Config, where: str) -> None:
     except BackendError:
         return  # a bad MICROBENCH_HIL_TIME_SCALE: the bench says so when it opens
     _check_move_timeout(push, design.travel_mm, where, time_scale=scale)
+
+
+#: Frames `_check_part_located` renders (the part at the barrier centre, a fresh sensor noise
+#: each, seeded by the configuration's seed) before it calls the design one the locator cannot see.
+LOCATOR_CHECK_FRAMES = 4
+
+
+def _check_part_located(config: Config, where: str) -> None:
+    """The locator finds the part the simulated camera renders, at the barrier centre, in one
+    of `LOCATOR_CHECK_FRAMES` frames: otherwise every observation of a session failed
+    (PartNotFound, a device error that names no key), for instance under a blur that widens the
+    blob past `locator.max_area_fraction` or flattens it under `locator.min_contrast`, or a
+    `locator.min_area_fraction` above the area the blob's contour encloses (about
+    pi (r - 0.5)^2 of the nominal pi r^2)."""
+    import numpy as np
+
+    from drivers.errors import PartNotFound
+    from drivers.geometry import BenchGeometry
+    from drivers.locator import PartLocator
+    from drivers.sim.camera import PartRenderer
+    from drivers.types import Frame
+    design, sim, locator = config.geometry, config.sim, config.locator
+    geometry = BenchGeometry.from_design(design)
+    renderer = PartRenderer(geometry, sim)
+    finder = PartLocator(geometry, locator)
+    rng = np.random.default_rng(config.seed)
+    shape = (design.frame_height_px, design.frame_width_px)
+    cx, cy = geometry.centre_px
+    first = ""
+    for i in range(LOCATOR_CHECK_FRAMES):
+        noise = rng.standard_normal(shape, dtype=np.float32) * np.float32(sim.noise_sigma)
+        field = np.clip(np.rint(noise + np.float32(sim.background_level)), 0, 255)
+        field = renderer.render_onto(field.astype(np.int16), cx + float(rng.uniform(-0.5, 0.5)),
+                                     cy + float(rng.uniform(-0.5, 0.5)))
+        image = np.clip(field, 0, 255).astype(np.uint8)
+        try:
+            finder.locate(Frame(image=image, time_ns=0, sequence=i))
+            return
+        except PartNotFound as exc:
+            first = first or (str(exc).split(";")[0].split(" (check")[0]
+                              .removeprefix("part not found: "))
+            if len(first) > 200:  # a list of every blob's position
+                first = first[:first.index(", at ")] if ", at " in first else first[:200]
+    if "too small for the part" in first:
+        fix = (f"lower locator.min_area_fraction = {locator.min_area_fraction:g} (the blob's "
+               "contour, through its edge pixels' centres, encloses less than the disc)")
+    elif "too large for the part" in first:
+        fix = (f"raise locator.max_area_fraction = {locator.max_area_fraction:g} or lower "
+               f"sim.blur_sigma_px = {sim.blur_sigma_px:g} (the blur widens the blob)")
+    elif "no dark part" in first:
+        fix = (f"lower sim.blur_sigma_px = {sim.blur_sigma_px:g} (it spreads the part's darkness "
+               f"thin) or locator.min_contrast = {locator.min_contrast}")
+    elif "part-sized blobs" in first and not locator.threshold:
+        fix = (f"the per-frame (Otsu) threshold cuts the sensor noise (sim.noise_sigma = "
+               f"{sim.noise_sigma:g}) of a field this large into blobs; set locator.threshold "
+               f"to a level between sim.part_level = {sim.part_level} and sim.background_level = "
+               f"{sim.background_level}, or lower the noise or geometry.frame_width_px x "
+               "geometry.frame_height_px")
+    else:
+        fix = (f"check sim.noise_sigma = {sim.noise_sigma:g}, sim.blur_sigma_px = "
+               f"{sim.blur_sigma_px:g} and the [locator] keys")
+    raise ConfigError(
+        f"{where}: the locator finds no part in the simulated camera's frames, with "
+        f"geometry.part_radius_mm = {design.part_radius_mm:g} ({design.part_radius_mm * design.px_per_mm:.2f} px at "
+        f"geometry.px_per_mm = {design.px_per_mm:g}) at the barrier centre ({first}, and so in "
+        f"each of {LOCATOR_CHECK_FRAMES} frames): every observation of a session would fail; {fix}")
 
 
 def _check_move_timeout(push, far_mm: float, where: str, time_scale: float | None = None) -> None:

@@ -27,19 +27,14 @@ _NOISE_BANK_FRAMES = 4
 _RANDOM_BATCH = 1024
 
 
-class SimCamera:
-    """Camera contract over a `SimWorld`."""
+class PartRenderer:
+    """The part as the simulated camera draws it: a dark disc with an anti-aliased edge and
+    optical blur, added onto a field of `geometry`'s frame size (`render_onto`)."""
 
-    def __init__(self, world: SimWorld, seed: int) -> None:
-        self.world = world
-        g = world.geometry
-        ph = world.physics
+    def __init__(self, geometry, physics) -> None:
+        g, ph = geometry, physics
         self._width = g.frame_width_px
         self._height = g.frame_height_px
-        self._period_ns = max(1, int(round(ph.frame_period_s * NS_PER_S)))
-        self._sequence = 0
-        self._seed = int(seed)  # the noise bank below is drawn from it, once
-        self._rng = np.random.default_rng(seed)
         self._contrast = float(ph.part_level - ph.background_level)
         self._radius_px = g.part_radius_mm * g.px_per_mm
         self._blur = ph.blur_sigma_px
@@ -47,19 +42,6 @@ class SimCamera:
         grid = np.arange(-self._half, self._half + 1, dtype=np.float32)
         self._grid_x, self._grid_y = np.meshgrid(grid, grid)
         self._patches: dict[tuple[int, int], np.ndarray] = {}
-        field = self._rng.normal(float(ph.background_level), ph.noise_sigma,
-                                 (_NOISE_BANK_FRAMES, 2 * self._height, 2 * self._width))
-        self._fields = np.clip(np.rint(field), 0, 255).astype(np.int16)
-        self._randoms = np.empty((0, 3), dtype=np.int64)
-        self._closed = False
-
-    @property
-    def width_px(self) -> int:
-        return self._width
-
-    @property
-    def height_px(self) -> int:
-        return self._height
 
     def _patch(self, phase_x: int, phase_y: int) -> np.ndarray:
         key = (phase_x, phase_y)
@@ -89,6 +71,33 @@ class SimCamera:
         if iy0 < iy1 and ix0 < ix1:
             field[iy0:iy1, ix0:ix1] += patch[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0]
         return field
+
+
+class SimCamera(PartRenderer):
+    """Camera contract over a `SimWorld`."""
+
+    def __init__(self, world: SimWorld, seed: int) -> None:
+        self.world = world
+        g = world.geometry
+        ph = world.physics
+        super().__init__(g, ph)
+        self._period_ns = max(1, int(round(ph.frame_period_s * NS_PER_S)))
+        self._sequence = 0
+        self._seed = int(seed)  # the noise bank below is drawn from it, once
+        self._rng = np.random.default_rng(seed)
+        field = self._rng.normal(float(ph.background_level), ph.noise_sigma,
+                                 (_NOISE_BANK_FRAMES, 2 * self._height, 2 * self._width))
+        self._fields = np.clip(np.rint(field), 0, 255).astype(np.int16)
+        self._randoms = np.empty((0, 3), dtype=np.int64)
+        self._closed = False
+
+    @property
+    def width_px(self) -> int:
+        return self._width
+
+    @property
+    def height_px(self) -> int:
+        return self._height
 
     def _random_window(self) -> tuple[int, int, int]:
         if len(self._randoms) == 0:

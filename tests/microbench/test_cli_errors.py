@@ -32,13 +32,19 @@ def assert_error(result, status, *words):
 
 @pytest.fixture
 def no_part(tmp_path, monkeypatch):
-    """A configuration whose camera sees no part (a locator that never finds it)."""
-    from drivers.errors import PartNotFound
-    from drivers.locator import PartLocator
+    """A configuration whose camera sees no part (its frames show the bare field; the
+    configuration's own check, which renders the part itself, finds it)."""
+    import dataclasses
 
-    def locate(self, frame):
-        raise PartNotFound("part not found in the frame (dust on the lens)")
-    monkeypatch.setattr(PartLocator, "locate", locate)
+    import numpy as np
+
+    from drivers.sim.camera import SimCamera
+    grab = SimCamera.grab
+
+    def bare(self):
+        frame = grab(self)
+        return dataclasses.replace(frame, image=np.full_like(frame.image, 210))
+    monkeypatch.setattr(SimCamera, "grab", bare)
     path = tmp_path / "pl.toml"
     path.write_text("[sim]\nnoise_sigma = 2.0\n")
     return path

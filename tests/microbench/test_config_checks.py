@@ -250,3 +250,41 @@ def test_a_goal_pixel_that_is_not_a_whole_number_is_refused(tmp_path, value):
                      "a list of whole numbers in [0, 100000]")
     path.write_text(path.read_text().replace(value, "[16, 15]"))
     assert mb("config", "--config", path).exit_code == 0
+
+
+TINY_BENCH = ("[geometry]\npx_per_mm = 5.0\nframe_width_px = 32\nframe_height_px = 32\n"
+              "[push]\nshort_push_mm = 0.2\n[task]\ngoal_px = [16, 16]\n")
+
+
+@pytest.mark.parametrize("text, words", [
+    # the blob's contour encloses about pi (r - 0.5)^2: 68 of the disc's 79 px at 5 px
+    ("[locator]\nmin_area_fraction = 1.0\n", ["too small for the part",
+                                              "lower locator.min_area_fraction = 1"]),
+    # a blur of 5 px on a part of 5 px widens the blob past max_area_fraction...
+    ("[sim]\nblur_sigma_px = 5.0\n", ["too large for the part",
+                                      "raise locator.max_area_fraction = 1.6",
+                                      "sim.blur_sigma_px = 5"]),
+    # ... and one of 10 px spreads its darkness under min_contrast
+    ("[sim]\nblur_sigma_px = 10.0\n", ["has no dark part", "lower sim.blur_sigma_px = 10",
+                                       "locator.min_contrast = 30"]),
+])
+def test_a_simulated_part_the_locator_cannot_find_is_refused_naming_the_keys(
+        tmp_path, text, words):
+    """In range each, these loaded, and every observation of the session failed: a
+    PartNotFound device error (exit 3) naming no key of the configuration."""
+    path = tmp_path / "l.toml"
+    path.write_text(TINY_BENCH + text)
+    for command in (["config"], ["learn", "--episodes", "1"]):
+        assert_error(mb(*command, "--config", path), 2, f"{path}: the locator finds no part "
+                     "in the simulated camera's frames", "geometry.part_radius_mm = 1 (5.00 px",
+                     *words)
+
+
+@pytest.mark.parametrize("text", ["", "[locator]\nmin_area_fraction = 0.8\n",
+                                  "[sim]\nblur_sigma_px = 3.0\n",
+                                  "[sim]\nnoise_sigma = 50.0\n"])  # fails some frames, not all
+def test_a_simulated_part_the_locator_finds_is_not_refused(tmp_path, text):
+    path = tmp_path / "l.toml"
+    path.write_text(TINY_BENCH + text)
+    result = mb("config", "--config", path)
+    assert result.exit_code == 0, result.output
