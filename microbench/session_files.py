@@ -42,14 +42,20 @@ def _short(session_id: str) -> str:
     return session_id[:8] + "…" if len(session_id) > 8 else session_id
 
 
-def recording_session(path: Path) -> str:
-    """'session 5f29…' for a recording's first file, or why its session is unknown."""
+def _recording_session_id(path: Path) -> str | None:
+    """The session id of a recording's first file, or None when it does not read as one."""
     from replay import RecordingError
     from replay.reader import _read_head
     try:
-        return f"session {_short(_read_head(path).session['session_id'])}"
+        return str(_read_head(path).session['session_id'])
     except RecordingError:
-        return "not a readable recording"
+        return None
+
+
+def recording_session(path: Path) -> str:
+    """'session 5f29…' for a recording's first file, or why its session is unknown."""
+    sid = _recording_session_id(path)
+    return "not a readable recording" if sid is None else f"session {_short(sid)}"
 
 
 def checkpoint_session(path: Path) -> tuple[str | None, str]:
@@ -80,8 +86,12 @@ def check_new_session(record: str | None, checkpoint: str | None, force: bool) -
         later = find_segments(first)[1:]
         if not force:
             if first.is_file():
+                sid = _recording_session_id(first)
+                # Resuming is the way on only with a checkpoint of this very session.
+                resumable = (sid is not None and checkpoint and Path(checkpoint).is_file()
+                             and checkpoint_session(Path(checkpoint))[0] == sid)
                 hint = (f"resume it with 'microbench learn --resume {checkpoint}'"
-                        if checkpoint and Path(checkpoint).exists() else "recover or move it")
+                        if resumable else "recover or move it")
                 raise SessionFileError(f"{first} exists ({recording_session(first)}); {hint}, "
                                        "pick another --record, or pass --force to replace it")
             if later:
@@ -89,11 +99,13 @@ def check_new_session(record: str | None, checkpoint: str | None, force: bool) -
                                        f"recorded as {first}; move it away, pick another "
                                        "--record, or pass --force to replace that session")
     if checkpoint and Path(checkpoint).is_file() and not force:
-        _, what = checkpoint_session(Path(checkpoint))
-        raise SessionFileError(f"{checkpoint} exists ({what}); resume it with 'microbench "
-                               f"learn --resume {checkpoint}', pick another --checkpoint (by "
-                               "default RUN.ckpt.npz beside --record RUN.mcap), or pass --force "
-                               "to replace it")
+        sid, what = checkpoint_session(Path(checkpoint))
+        # A file that is no checkpoint (a recording, anything else) cannot be resumed.
+        hint = (f"resume it with 'microbench learn --resume {checkpoint}'" if sid is not None
+                else "move it away")
+        raise SessionFileError(f"{checkpoint} exists ({what}); {hint}, pick another "
+                               "--checkpoint (by default RUN.ckpt.npz beside --record RUN.mcap), "
+                               "or pass --force to replace it")
     if record:
         check_output_file(record, "--record", (".mcap",))
     if checkpoint:

@@ -110,6 +110,30 @@ def test_a_leftover_segment_or_checkpoint_of_another_session_is_refused(tmp_path
     assert not (tmp_path / "b.mcap").exists()
 
 
+def test_an_existing_file_that_is_no_checkpoint_is_not_offered_for_resume(tmp_path):
+    learn_tiny(tmp_path, name="a.mcap")
+    result = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "b.mcap",
+                "--checkpoint", tmp_path / "a.mcap")
+    assert result.exit_code == 2
+    assert "a.mcap exists (not a readable checkpoint)" in result.stderr
+    assert "--resume" not in result.stderr
+    assert "move it away" in result.stderr and "--force" in result.stderr
+
+
+def test_an_existing_recording_is_offered_for_resume_only_with_its_own_checkpoint(tmp_path):
+    learn_tiny(tmp_path, name="a.mcap")
+    learn_tiny(tmp_path, name="b.mcap")
+    result = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "a.mcap",
+                "--checkpoint", tmp_path / "b.ckpt.npz")
+    assert result.exit_code == 2
+    assert "a.mcap exists (session " in result.stderr
+    assert "--resume" not in result.stderr and "recover or move it" in result.stderr
+    result = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "a.mcap",
+                "--checkpoint", tmp_path / "a.ckpt.npz")
+    assert result.exit_code == 2
+    assert f"--resume {tmp_path / 'a.ckpt.npz'}" in result.stderr
+
+
 def test_checkpoint_equal_to_record_is_refused_before_anything_is_written(tmp_path):
     result = mb("learn", "--config", TINY, "--episodes", 1, "--record", tmp_path / "same.mcap",
                 "--checkpoint", tmp_path / "same.mcap")
