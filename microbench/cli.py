@@ -390,6 +390,11 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
     from .experiments import EXPERIMENTS, journal_path, make_executor, run_experiment
     from .experiments.executor import ExecutorError, RunFailed, WorkerCodeDiffers, WorkerLost
     from .experiments.model_world import ModelTableMissing, shared_filesystem_text
+    if name != "efficiency" and world == "sim" and \
+            ctx.get_parameter_source("model_samples") == click.core.ParameterSource.COMMANDLINE:
+        # the simulator samples nothing ahead: the option would be silently ignored
+        _fail("--model-samples applies to --world model only (the simulator's empirical "
+              "model); add --world model or drop it")
     if name in ("efficiency", "all"):
         _check_experiment_options(ctx, name, world)
     if name in ("value-map", "all") and runs != 1 and \

@@ -1841,3 +1841,21 @@ def test_a_journal_set_aside_never_replaces_one_set_aside_before(tmp_path):
     assert (tmp_path / "epsilon.runs.stale.jsonl").read_text().endswith('{"run": 1}\n')
     assert (tmp_path / "epsilon.runs.stale-2.jsonl").read_text().endswith('{"run": 2}\n')
     assert not path.exists()
+
+
+@pytest.mark.parametrize("name", ["epsilon", "all"])
+def test_model_samples_without_the_model_world_is_refused_not_ignored(tmp_path, name):
+    """`--model-samples` sets the model world's table; on the simulator (the default world)
+    it used to be ignored without a word, while every other option that does not apply is
+    refused."""
+    from click.testing import CliRunner
+
+    from microbench.cli import main
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, ["experiment", name, "--model-samples", "4", "--runs", "1",
+                                       "--episodes", "1", "--workers", "1", "--out", str(out)])
+    assert result.exit_code == 2, (result.output, result.exception)
+    assert result.stderr.splitlines()[-1] == (
+        "error: --model-samples applies to --world model only (the simulator's empirical model); "
+        "add --world model or drop it")
+    assert not out.exists()
