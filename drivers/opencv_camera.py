@@ -455,7 +455,9 @@ class OpenCVCamera:
                     f"{self.name}: {self.source!r} opens but delivers no frame ({self.kind}): "
                     "not a video or image OpenCV can decode (damaged or empty?); give another "
                     "file")
-            what = "delivered no frame" if opening else f"ended after {reader.frames_read} frames"
+            n = reader.frames_read
+            what = ("delivered no frame" if opening
+                    else f"ended after {n} frame{'' if n == 1 else 's'}")
             why = ("the camera or stream was lost - check its cable, power or URL" if self.live
                    else "it has no more frames")
             raise DeviceConnectionError(f"{self.name}: the source {what} ({self.kind}); {why}")

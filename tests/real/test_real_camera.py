@@ -65,6 +65,16 @@ def test_end_of_source_raises_connection_error(tmp_path):
     assert "has no more frames" in str(ended.value) and "cable" not in str(ended.value)
 
 
+def test_the_end_of_a_one_frame_source_counts_one_frame(tmp_path):
+    """`microbench camera PICTURE.png` said 'the source ended after 1 frames'."""
+    path = write_video(tmp_path / "one.avi", POSITIONS[:1])
+    with OpenCVCamera(str(path)) as cam:
+        cam.grab()
+        with pytest.raises(DeviceConnectionError) as ended:
+            cam.grab()
+    assert "ended after 1 frame (" in str(ended.value)
+
+
 def test_roi_cuts_every_frame(tmp_path):
     path = write_video(tmp_path / "scene.avi", POSITIONS)
     with OpenCVCamera(str(path), roi=(10, 20, 100, 90)) as cam:
