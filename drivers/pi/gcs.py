@@ -162,7 +162,8 @@ class GCSConnection:
     `lock` to make several exchanges atomic (a command and its `ERR?` check).
 
     Every call ends within its timeout (default `timeout_s`): silence raises `DeviceTimeout`,
-    garbage `GCSProtocolError` (both after stopping every reachable axis), a vanished port
+    garbage `GCSProtocolError` (both after stopping every reachable axis, unless
+    `stop_on_fault` is False), a vanished port
     `DeviceConnectionError`.
 
     The port is opened exclusively (pyserial `exclusive=True`, an advisory `flock` on
@@ -236,6 +237,12 @@ class GCSConnection:
         return f"GCSConnection({self.port!r}, baud={self.baud}, daisy_chain={self.daisy_chain})"
 
     @property
+    def _stop_text(self) -> str:
+        """What a fault's message says of the stop (`_fault_stop`): a probe sends none."""
+        return ("every axis was sent a stop" if self.stop_on_fault else
+                "no stop was sent (a probe, which moves nothing)")
+
+    @property
     def is_open(self) -> bool:
         return not self._closed and self._broken is None
 
@@ -302,7 +309,7 @@ class GCSConnection:
                     self._fault_stop()
                 raise GCSProtocolError(
                     f"{self.port}: {_who(target)} answered {cmd!r} with {len(lines)} lines "
-                    f"{lines!r}, not one; every axis was sent a stop. Check that the port is the "
+                    f"{lines!r}, not one; {self._stop_text}. Check that the port is the "
                     "PI controller's (`microbench devices`) and the daisy-chain addresses")
         return lines[0]
 
@@ -362,7 +369,7 @@ class GCSConnection:
                     self._fault_stop()
                 raise GCSProtocolError(
                     f"{self.port}: {_who(target)} answered ERR? with {answer!r}, not an error "
-                    "code; every axis was sent a stop. Check that the port is the PI "
+                    f"code; {self._stop_text}. Check that the port is the PI "
                     "controller's (`microbench devices`) and the daisy-chain addresses") from None
 
     def command(self, cmd: str, target: int | None = None, context: str = "") -> None:
@@ -516,12 +523,12 @@ class GCSConnection:
         if any(not (0x20 <= b < 0x7F or b in (0x0A, 0x0D, READY_BYTE, BUSY_BYTE)) for b in buf):
             raise GCSProtocolError(  # a line that stays garbled: what the garbage error says
                 f"{self.port}: only garbage came back within {self.timeout_s:g} s to *IDN?, "
-                f"asked after an earlier exchange failed (got {bytes(buf)!r}); every axis was "
-                f"sent a stop. Check the baud rate (8N1, {self.baud}) and the cable")
+                f"asked after an earlier exchange failed (got {bytes(buf)!r}); "
+                f"{self._stop_text}. Check the baud rate (8N1, {self.baud}) and the cable")
         raise DeviceTimeout(
             f"{self.port}: {'the controller' if target is None else f'controller {target}'} "
             f"still gives no answer to *IDN? within {self.timeout_s:g} s, after an earlier exchange timed out "
-            f"(got {bytes(buf)!r}); every axis was sent a stop. Check that the controller is "
+            f"(got {bytes(buf)!r}); {self._stop_text}. Check that the controller is "
             "powered and not busy, the cable, and the daisy-chain address")
 
     def _exchange(self, data: bytes, target: int | None, timeout_s: float | None, *, ready: bool) -> list[str]:
@@ -557,7 +564,7 @@ class GCSConnection:
                 self._unanswered.add(target)  # its answer may still come
                 raise DeviceTimeout(
                     f"{self.port}: no complete answer to {data!r} within {timeout:g} s "
-                    f"(got {bytes(buf)!r}); every axis was sent a stop. Check that the controller "
+                    f"(got {bytes(buf)!r}); {self._stop_text}. Check that the controller "
                     "is powered, the baud rate and the daisy-chain address"
                     + ("" if len(data) <= 1 or data[-2] in _SINGLE_BYTES else
                        ", and that it knows this command and axis (a controller does not answer "
@@ -570,7 +577,7 @@ class GCSConnection:
                     raise GCSEchoError(
                         f"{self.port}: the device echoed {data!r} back instead of answering: a "
                         "loopback plug, a modem or a terminal server in echo mode, not a PI "
-                        "controller (PI controllers never echo); every axis was sent a stop. "
+                        f"controller (PI controllers never echo); {self._stop_text}. "
                         "Check that this is the controller's port (`microbench devices`)"
                     )
                 for byte in chunk:
@@ -579,7 +586,7 @@ class GCSConnection:
                         self._unanswered.add(target)  # the rest of the answer may follow
                         raise GCSProtocolError(
                             f"{self.port}: garbage in the answer to {data!r}: {bytes(buf + chunk)!r}; "
-                            "every axis was sent a stop. Check the baud rate (8N1, "
+                            f"{self._stop_text}. Check the baud rate (8N1, "
                             f"{self.baud}) and the cable"
                         )
                 buf += chunk
@@ -588,7 +595,7 @@ class GCSConnection:
             return split_answer(text, target)
         except GCSProtocolError as exc:  # another controller's (late) answer: this one's may follow
             self._unanswered.add(target)
-            raise GCSProtocolError(f"{self.port}: {exc}; every axis was sent a stop") from None
+            raise GCSProtocolError(f"{self.port}: {exc}; {self._stop_text}") from None
 
 
 # ---------------------------------------------------------------------- shared ports

@@ -251,3 +251,39 @@ def test_a_probe_sends_no_stop_for_a_bad_answer(ask, reply):
                 ask(c)
             c.query("*IDN?")  # an exchange after it: anything written so far has been read
     assert not any(0x18 in data for data in received)
+
+
+@pytest.mark.parametrize(("ask", "reply", "daisy"), [
+    (lambda c: c.query_one("*IDN?"), b"line one \nline two\n", False),  # wrong line count
+    (lambda c: c.read_error(), b"ready\n", False),                       # ERR? not a number
+    (lambda c: c.query("*IDN?", 1), b"0 2 PI C-863\n", True),            # another's prefix
+    (lambda c: c.query("*IDN?"), b"\x01\x02\n", False),                  # garbage
+    (lambda c: c.query("*IDN?"), None, False),                           # silence
+])
+@pytest.mark.parametrize("stop_on_fault", [True, False])
+def test_a_fault_message_says_a_stop_was_sent_only_when_one_was(ask, reply, daisy,
+                                                                 stop_on_fault):
+    """A probe (`stop_on_fault=False`) sends no stop byte: its errors said 'every axis was
+    sent a stop' all the same."""
+    from drivers.errors import DeviceError
+    from pi_helpers import PtyResponder
+
+    received = []
+
+    def answer(data):
+        received.append(data)
+        return None if data.startswith(b"\x18") else reply
+
+    with PtyResponder(answer) as device:
+        with GCSConnection(device.path, timeout_s=LINE_TIMEOUT_S, daisy_chain=daisy,
+                           stop_on_fault=stop_on_fault) as c:
+            with pytest.raises(DeviceError) as info:
+                ask(c)
+            try:
+                c.query("*IDN?")  # an exchange after it: anything written so far has been read
+            except DeviceError:
+                pass
+    stopped = any(b"STP" in data or 0x18 in data for data in received)
+    assert stopped == stop_on_fault
+    assert ("every axis was sent a stop" in str(info.value)) == stopped, str(info.value)
+    assert ("no stop was sent" in str(info.value)) == (not stopped), str(info.value)
