@@ -459,8 +459,9 @@ LOCATOR_CHECK_FRAMES = 4
 
 def _check_part_located(config: Config, where: str) -> None:
     """The locator finds the part the simulated camera renders, at the barrier centre, in one
-    of `LOCATOR_CHECK_FRAMES` frames: otherwise every observation of a session failed
-    (PartNotFound, a device error that names no key), for instance under a blur that widens the
+    of `LOCATOR_CHECK_FRAMES` frames: otherwise most or all observations of a session failed
+    (PartNotFound, a device error that names no key; an episode's first observation, after
+    the part is placed, is not retried), for instance under a blur that widens the
     blob past `locator.max_area_fraction` or flattens it under `locator.min_contrast`, or a
     `locator.min_area_fraction` above the area the blob's contour encloses (about
     pi (r - 0.5)^2 of the nominal pi r^2)."""
@@ -514,8 +515,10 @@ def _check_part_located(config: Config, where: str) -> None:
     raise ConfigError(
         f"{where}: the locator finds no part in the simulated camera's frames, with "
         f"geometry.part_radius_mm = {design.part_radius_mm:g} ({design.part_radius_mm * design.px_per_mm:.2f} px at "
-        f"geometry.px_per_mm = {design.px_per_mm:g}) at the barrier centre ({first}, and so in "
-        f"each of {LOCATOR_CHECK_FRAMES} frames): every observation of a session would fail; {fix}")
+        f"geometry.px_per_mm = {design.px_per_mm:g}) at the barrier centre, in none of "
+        f"{LOCATOR_CHECK_FRAMES} frames ({first}; the other frames failed too): a session's "
+        "observations would fail, most or all of them, and an episode's first is not retried; "
+        f"{fix}")
 
 
 def _check_move_timeout(push, far_mm: float, where: str, time_scale: float | None = None) -> None:

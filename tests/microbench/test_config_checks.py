@@ -288,3 +288,35 @@ def test_a_simulated_part_the_locator_finds_is_not_refused(tmp_path, text):
     path.write_text(TINY_BENCH + text)
     result = mb("config", "--config", path)
     assert result.exit_code == 0, result.output
+
+
+def test_a_part_the_locator_finds_only_at_times_is_not_said_to_fail_every_observation(tmp_path):
+    """Refused (the part found in none of the check's frames, with seed 33), this design still
+    shows the part the locator finds in about half the frames of a session: the message said
+    'every observation of a session would fail' and that the first frame's reason held 'in each'
+    frame."""
+    import tomllib
+
+    from drivers.errors import PartNotFound
+    from drivers.sim.backend import build_sim_bench
+    from microbench.config import ConfigError, config_from_dict, load_config
+    path = tmp_path / "b.toml"
+    path.write_text("seed = 33\n" + TINY_BENCH + "[sim]\nblur_sigma_px = 3.6\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    text = str(info.value)
+    assert "the locator finds no part in the simulated camera's frames" in text
+    assert "every observation" not in text and "and so in each" not in text
+    assert "in none of 4 frames" in text and "most or all of them" in text
+    bench = build_sim_bench(config_from_dict(tomllib.loads(path.read_text()), "b"), 33)
+    found = 0
+    try:
+        for _ in range(40):
+            try:
+                bench.observe()
+                found += 1
+            except PartNotFound:
+                pass
+    finally:
+        bench.close()
+    assert 0 < found < 40
