@@ -619,6 +619,9 @@ class SimWorld:
             raise ValueError(f"the world state has {len(motions)} motions and {len(tips)} tips "
                              f"for {len(self.tips)} pushers")
         part = [float(v) for v in state["part"]]
+        if len(part) != 3:  # refused here, before anything is restored
+            raise ValueError(f"the world state has a part pose of {len(part)} numbers {part}, "
+                             "not x, y and angle")
         friction_force, tip_friction = float(state["friction_force"]), float(state["tip_friction"])
         # Chipmunk aborts the process on a negative or NaN force or friction: refuse them here
         if not all(math.isfinite(v) for v in (*part, *tips, friction_force, tip_friction)) \

@@ -407,3 +407,22 @@ def test_a_part_pushed_head_on_into_the_barrier_bends_the_fibre(velocity, ratio)
         _push_past_contact(bench, 0, start, 1.0, velocity)
         bend_mm = world.carriage_mm(0) - world.tip_stage_mm[0]
         assert bend_mm >= 0.1 - 1e-9, (velocity, ratio, seed, bend_mm)
+
+
+@pytest.mark.parametrize("part", [[0.1, 0.2], [0.1, 0.2, 0.0, 1.0]])
+def test_a_world_state_with_a_part_pose_of_another_length_leaves_the_world_unchanged(part):
+    """`load_state_dict` refuses such a state with ValueError and, as it says, the world
+    unchanged: the pose was unpacked only after the clock, the physics step count and the
+    random generator had been restored from the state."""
+    b = _bench()
+    try:
+        world = b.world
+        state = world.state_dict()
+        before = world.state_dict()
+        edited = dict(state, part=part, time_ns=state["time_ns"] + 10**9,
+                      physics_steps=state["physics_steps"] + 7)
+        with pytest.raises(ValueError, match="part pose"):
+            world.load_state_dict(edited)
+        assert world.state_dict() == before
+    finally:
+        b.close()
