@@ -593,8 +593,10 @@ def ignored_learner_keys(path: str | Path, config: Config) -> list[str]:
             if key in table and key not in accepted]
 
 
-def load_config(path: str | Path | None) -> Config:
-    """Read and validate a TOML file (None: the defaults). A relative `real.calibration`, a
+def load_config(path: str | Path | None, *, given_checks: bool = True) -> Config:
+    """Read and validate a TOML file (None: the defaults); `given_checks` False leaves out
+    `check_given_config` (the backend's own checks), for a caller that changes the backend
+    before it runs them (`--backend` on the command line). A relative `real.calibration`, a
     `real.camera.source` that is a relative path (a video, a sequence, a folder), and the files
     of a `backend = "replay:RUN.mcap"` or `"real:CAL.json"`, are the files beside the
     configuration, made absolute here, so that the configuration a
@@ -617,7 +619,8 @@ def load_config(path: str | Path | None) -> Config:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     config = config_from_dict(data, str(path))
-    check_given_config(config, str(path))
+    if given_checks:
+        check_given_config(config, str(path))
     backend = absolute_backend(config.backend, path.parent)
     if backend != config.backend:
         config = dataclasses.replace(config, backend=backend)

@@ -104,8 +104,11 @@ def config_or_fail(config_path: str | None, **overrides):
     from .config import (ConfigError, check_config, check_given_config, ignored_learner_keys,
                          load_config)
     try:
-        config = load_config(config_path)
         given = {k: v for k, v in overrides.items() if v is not None}
+        # the backend's own checks once, on the backend the command line may have changed: a
+        # real bench's file without `backend = "real"`, run with --backend real, is not checked
+        # as a simulated design
+        config = load_config(config_path, given_checks=not given)
         if given:
             try:
                 config = config.replace(**given)

@@ -320,3 +320,24 @@ def test_a_part_the_locator_finds_only_at_times_is_not_said_to_fail_every_observ
     finally:
         bench.close()
     assert 0 < found < 40
+
+
+def test_a_real_bench_file_run_with_backend_real_is_not_checked_as_a_simulated_design(tmp_path):
+    """A configuration without `backend = "real"` that a lab runs with `--backend real` gets
+    the real bench's checks, not the simulated design's (a fixed locator threshold outside the
+    simulated levels was refused before the command line's backend applied)."""
+    from pathlib import Path
+    example = Path(__file__).resolve().parents[2] / "examples" / "real_bench.toml"
+    text = "\n".join(line for line in example.read_text().splitlines()
+                     if not line.startswith("backend ="))
+    path = tmp_path / "bench.toml"
+    path.write_text(text + "\n[locator]\nthreshold = 250\n")
+    # as its own backend (sim) the file is refused for the simulated design...
+    assert_error(mb("config", "--config", path), 2, "locator.threshold = 250 does not separate")
+    # ...with --backend real it is the real bench's check that speaks (no calibration yet)
+    result = mb("learn", "--config", path, "--backend", "real", "--episodes", 1)
+    assert_error(result, 2, "calibration file", "does not exist", "microbench calibrate")
+    assert "does not separate" not in result.output
+    # and with --backend sim the simulated checks still apply, naming the command line
+    assert_error(mb("learn", "--config", path, "--backend", "sim", "--episodes", 1), 2,
+                 f"{path} with the command-line options: locator.threshold = 250")
