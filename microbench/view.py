@@ -46,6 +46,16 @@ def locations_by_frame(recording) -> tuple[dict[tuple[int, int], tuple[float, fl
     return found, steps
 
 
+def without_wall_clock(rec) -> None:
+    """Stop Rerun stamping `rec`'s rows with its `log_time` timeline (the wall-clock time each
+    row is logged): for a recording logged after the fact that is the conversion's minute,
+    not when the bench worked, which `bench_time` holds. A rerun-sdk without the switch
+    keeps it."""
+    switch = getattr(rec, "set_log_time_enabled", None)
+    if switch is not None:
+        switch(False)
+
+
 def log_recording(recording, rec, progress: bool = False) -> ViewSummary:
     """Log every record of `recording` (a replay.Recording) to the RecordingStream `rec`;
     `progress`: a bar of the steps logged on standard error (a terminal's)."""
@@ -105,6 +115,7 @@ def view(paths: str | Path | Sequence[str | Path], rrd: str | Path | None = None
     rec = None
     try:
         rec, where = open_stream(target, recording_id=recording.session_id)
+        without_wall_clock(rec)
         summary = log_recording(recording, rec, progress)
         flush_stream(rec, 60.0)
     except BaseException:

@@ -199,6 +199,29 @@ def test_view_rrd_shows_the_recording(session, converted):
         assert verified.returncode == 0, verified.stderr
 
 
+def timelines_of(rows) -> dict[str, set[str]]:
+    """{entity: the timelines its temporal rows are on} (Rerun's row id left out)."""
+    return {entity: {name for r in entity_rows for name in r
+                     if ":" not in name and name != "rerun.controls.RowId"}
+            for entity, entity_rows in rows.items()}
+
+
+def test_view_puts_a_recording_on_its_own_clock_not_the_conversions(session, converted):
+    """`view` logs a recording after the fact: Rerun's automatic `log_time` timeline (the
+    wall-clock time each row was logged) held the minute of the conversion, a day's session
+    squeezed into it under the name the MCAP file gives the bench's clock. The recording's
+    rows are on the session's timelines only (`bench_time` is the bench's clock); the live
+    sink keeps Rerun's `log_time`, which there is when the session logged them."""
+    mcap, live, _ = session
+    rows = read_rrd(converted[0])
+    expected = {TIMELINE_STEP, TIMELINE_EPISODE, TIMELINE_FRAME, TIMELINE_TIME}
+    for entity, names in timelines_of(rows).items():
+        camera = {"camera_sequence"} if entity in (FRAME, PART, PART + "/outline") else set()
+        assert names == expected | camera, entity
+    live_rows = read_rrd(live)
+    assert all("log_time" in names for names in timelines_of(live_rows).values())
+
+
 def test_live_sink_rrd_shows_the_same(session, converted):
     mcap, live, outcome = session
     check_rrd_against_recording(live, mcap)
