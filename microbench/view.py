@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from drivers.clocks import UNIX_EPOCH_TIMES_FROM_NS
 from drivers.types import Frame
 from replay import RecordingError, open_recording
 from replay import schema as S
@@ -56,6 +57,16 @@ def without_wall_clock(rec) -> None:
         switch(False)
 
 
+def start_at_time_of_day(rec, log_time_ns: int) -> None:
+    """Give `rec` the start time of a recording whose first message was logged at
+    `log_time_ns`, when that is a time of day (a physical bench's clock): Rerun's own is the
+    moment the stream opened, the conversion's. A virtual clock (from about 0) has no time of
+    day to give, and a rerun-sdk without the call keeps Rerun's."""
+    send = getattr(rec, "send_recording_start_time_nanos", None)
+    if send is not None and log_time_ns >= UNIX_EPOCH_TIMES_FROM_NS:
+        send(int(log_time_ns))
+
+
 def log_recording(recording, rec, progress: bool = False) -> ViewSummary:
     """Log every record of `recording` (a replay.Recording) to the RecordingStream `rec`;
     `progress`: a bar of the steps logged on standard error (a terminal's)."""
@@ -73,7 +84,11 @@ def log_recording(recording, rec, progress: bool = False) -> ViewSummary:
     where, steps = locations_by_frame(recording)
     summary = ViewSummary()
     bar = terminal_bar(total=steps, unit="step", desc="to Rerun", enabled=progress)
-    for segment, _, _, record in recording.iter_by_segment():
+    started = False
+    for segment, log_time_ns, _, record in recording.iter_by_segment():
+        if not started:
+            started = True
+            start_at_time_of_day(rec, log_time_ns)
         if isinstance(record, Frame):
             logger.frame(record, where.get((segment, record.sequence)))
             summary.frames += 1

@@ -734,6 +734,61 @@ def test_bench_time_is_a_duration_in_simulation_and_the_time_of_day_on_a_real_be
     assert str(cell.as_py()) == shown
 
 
+def start_time_of(path) -> int:
+    """The recording's start time (ns since the epoch) as the viewer shows it: the last
+    `RecordingInfo:start_time` sent (a static property: the latest one wins)."""
+    times = []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path == "/__properties":
+            batch = chunk.to_record_batch()
+            if "RecordingInfo:start_time" in batch.schema.names:
+                times += [v[0] for v in batch.column("RecordingInfo:start_time").to_pylist() if v]
+    assert times, path
+    return times[-1]
+
+
+def shifted_to_the_time_of_day(source: Path, out: Path, offset_ns: int) -> None:
+    """`source`'s records written again with every time `offset_ns` later, as a physical bench
+    (whose clock is the time of day) records them."""
+    from dataclasses import replace
+
+    from replay import SessionRecorder
+    from replay.records import EpisodeRecord, PushRecord, SnapshotRecord, StepRecord
+    recording = open_recording(source)
+    with SessionRecorder(out, session_id=recording.session_id,
+                         config_toml=recording.config_toml,
+                         geometry=recording.geometry_dict) as writer:
+        for _, _, _, r in recording.iter_by_segment():
+            if isinstance(r, Frame):
+                writer.write_frame(replace(r, time_ns=r.time_ns + offset_ns))
+            elif isinstance(r, PushRecord):
+                report = replace(r.report, start_time_ns=r.report.start_time_ns + offset_ns,
+                                 end_time_ns=r.report.end_time_ns + offset_ns)
+                writer.write_push(report, episode=r.episode, step=r.step, lost=r.lost)
+            elif isinstance(r, (StepRecord, EpisodeRecord, SnapshotRecord)):
+                shifted = replace(r, time_ns=r.time_ns + offset_ns)
+                {StepRecord: writer.write_step, EpisodeRecord: writer.write_episode,
+                 SnapshotRecord: writer.write_snapshot}[type(r)](shifted)
+
+
+def test_view_of_a_real_bench_recording_starts_when_the_session_did(tmp_path):
+    """The viewer shows a recording's start time (Rerun's `RecordingInfo`): Rerun sets it to
+    the moment the stream opens, so a real bench's session viewed the next day said it began
+    at the conversion. It is the first message's time of day; a recording on a virtual clock
+    (the simulator's, from 0) has no time of day to give and keeps Rerun's."""
+    learn(CONFIG.replace(session_episodes=1, session_max_steps_per_episode=20),
+          record=str(tmp_path / "sim.mcap"), progress=False)
+    offset = 1_766_000_000_000_000_000  # 2025-12-17
+    shifted_to_the_time_of_day(tmp_path / "sim.mcap", tmp_path / "real.mcap", offset)
+    first = min(t for _, t, _, _ in open_recording(tmp_path / "real.mcap").iter_by_segment())
+    assert first > offset
+    view(tmp_path / "real.mcap", tmp_path / "real.rrd")
+    assert start_time_of(tmp_path / "real.rrd") == first
+    before = time.time_ns()
+    view(tmp_path / "sim.mcap", tmp_path / "sim.rrd")
+    assert start_time_of(tmp_path / "sim.rrd") >= before - 60 * 10**9  # Rerun's own, not 1970
+
+
 def test_view_of_a_recording_corrupt_in_the_middle_leaves_no_cut_rrd(tmp_path):
     """The error comes after the first chunks were logged: the half-written .rrd is removed,
     so the file is not taken for the whole session, nor refused as existing next time."""
