@@ -59,7 +59,9 @@ class PushEnv(gym.Env):
         self._state = -1
         # Start states come from the env's own seed (reset(seed=S) reseeds), so an env is
         # reproducible from its configuration and seed alone, whatever touches np_random first.
-        self._np_random, _ = gym.utils.seeding.np_random(self.config.seed)
+        # The seed is kept too: Gymnasium's `np_random_seed` property replaces the generator
+        # with an unseeded one when it finds none.
+        self._np_random, self._np_random_seed = gym.utils.seeding.np_random(self.config.seed)
 
     def _info(self, observation, contact=None) -> dict:
         loc = observation.location

@@ -1,5 +1,7 @@
 """The Gymnasium environment's arguments and render contract (microbench/gym_env.py)."""
 
+from pathlib import Path
+
 import gymnasium as gym
 import pytest
 
@@ -89,3 +91,20 @@ def test_a_reset_by_pushes_does_not_start_on_the_goal():
         assert len(pushes) == 2 * n and state != task.goal_state
     finally:
         env.close()
+
+
+def test_reading_np_random_seed_before_reset_keeps_the_seeded_start_states():
+    """`np_random_seed` is the constructor's seed before any `reset`: Gymnasium's property
+    draws a fresh random generator when the seed is unknown, which would replace the one the
+    start states come from (a vector env's `np_random_seed` reads every copy's)."""
+    import microbench  # noqa: F401 - registers the environment
+    tiny = str(Path(__file__).resolve().parents[2] / "recordings" / "tiny.toml")
+    read, plain = (gym.make_vec("microbench/Push-v0", num_envs=2, vectorization_mode="sync",
+                                config=tiny, seed=11) for _ in range(2))
+    try:
+        assert read.np_random_seed == (11, 11)
+        starts = [(read.reset()[0].tolist(), plain.reset()[0].tolist()) for _ in range(4)]
+        assert all(a == b for a, b in starts)
+    finally:
+        read.close()
+        plain.close()
