@@ -10,11 +10,13 @@ push report's contact flag. Works over any backend that `drivers.backends.open_b
 on a bench that cannot place the part, `reset` makes `session.reset_pushes` random long pushes,
 and as many rounds more as leave the part on the goal (`session.MAX_RESET_ROUNDS` at most, as
 `learn` does).
-The `seed` seeds the bench and the start states: two envs of one seed give the same episodes;
-`reset(seed=S)` reseeds both. In a Gymnasium vector env (`gym.make_vec`, `SyncVectorEnv`,
-`AsyncVectorEnv` with fork or spawn workers), whose `reset(seed=S)` seeds copy i with S + i,
-copy i runs the episodes of a `PushEnv(seed=S + i)`; copies built from the same arguments
-and never reset with a seed share `seed`, and so start in the same states.
+`backend` and `seed` left None are the configuration's (`backend` and `seed` of a TOML file;
+"sim" and 0 by default); a file is checked on the backend it runs on, as the command line
+checks it. The `seed` seeds the bench and the start states: two envs of one seed give the
+same episodes; `reset(seed=S)` reseeds both. In a Gymnasium vector env (`gym.make_vec`,
+`SyncVectorEnv`, `AsyncVectorEnv` with fork or spawn workers), whose `reset(seed=S)` seeds
+copy i with S + i, copy i runs the episodes of a `PushEnv(seed=S + i)`; copies built from the
+same arguments and never reset with a seed share `seed`, and so start in the same states.
 
 Arguments are checked before the bench opens: a `render_mode` other than None or "rgb_array",
 a `max_episode_steps` that is not a positive whole number, or a `seed` outside 0 to
@@ -32,7 +34,7 @@ from drivers.backends import open_bench
 from drivers.types import N_ACTIONS, Action
 from learners.defaults import MAX_SEED
 
-from .config import Config, ConfigError, load_config
+from .config import Config, ConfigError, check_config, check_given_config, load_config
 from .session import MAX_RESET_ROUNDS
 from .task import PushTask
 
@@ -40,11 +42,11 @@ from .task import PushTask
 class PushEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, backend: str = "sim", config: str | Config | None = None, seed: int = 0,
-                 max_episode_steps: int = 100_000, render_mode: str | None = None) -> None:
+    def __init__(self, backend: str | None = None, config: str | Config | None = None,
+                 seed: int | None = None, max_episode_steps: int = 100_000,
+                 render_mode: str | None = None) -> None:
         _check_arguments(seed, max_episode_steps, render_mode)
-        cfg = config if isinstance(config, Config) else load_config(config)
-        self.config = cfg.replace(backend=backend, seed=seed)
+        self.config = _configuration(config, backend, seed)
         self.bench = open_bench(self.config.backend, self.config.bench, seed=self.config.seed)
         try:
             self.task = PushTask(self.bench.geometry, self.config.task)
@@ -117,6 +119,24 @@ class PushEnv(gym.Env):
 
     def close(self):
         self.bench.close()
+
+
+def _configuration(config, backend, seed) -> Config:
+    """`config` (a TOML path, a `Config`, None: the defaults) with the `backend` and `seed`
+    given (None: the configuration's). A file is checked, as the command line checks it, with
+    the backend's own checks once, on the backend it runs on (`exits.config_or_fail`)."""
+    given = {k: v for k, v in (("backend", backend), ("seed", seed)) if v is not None}
+    if isinstance(config, Config):
+        return config.replace(**given)
+    cfg = load_config(config, given_checks=not given)
+    if not given:
+        return cfg
+    cfg = cfg.replace(**given)
+    arguments = "PushEnv(" + ", ".join(f"{k}={v!r}" for k, v in given.items()) + ")"
+    where = f"{config} with {arguments}" if config is not None else arguments
+    check_config(cfg, where)
+    check_given_config(cfg, where)
+    return cfg
 
 
 def _check_arguments(seed, max_episode_steps, render_mode) -> None:

@@ -108,3 +108,51 @@ def test_reading_np_random_seed_before_reset_keeps_the_seeded_start_states():
     finally:
         read.close()
         plain.close()
+
+
+class _Opened(Exception):
+    """What a stand-in `open_bench` raises: the bench the env asked for."""
+
+
+def _opening(monkeypatch):
+    import microbench.gym_env as gym_env
+
+    def open_bench(backend, settings, seed):
+        raise _Opened(backend, seed)
+    monkeypatch.setattr(gym_env, "open_bench", open_bench)
+
+
+def test_the_configuration_file_s_backend_and_seed_hold_unless_given(tmp_path, monkeypatch):
+    """A file's `backend` and `seed` are those the bench opens with (the defaults "sim" and 0
+    do not override them); a `backend` or `seed` given replaces the file's."""
+    _opening(monkeypatch)
+    path = tmp_path / "hil.toml"
+    path.write_text('backend = "hil"\nseed = 5\n')
+    for kwargs, opened in [({}, ("hil", 5)), (dict(backend="sim"), ("sim", 5)),
+                           (dict(seed=2), ("hil", 2))]:
+        with pytest.raises(_Opened) as exc:
+            PushEnv(config=str(path), **kwargs)
+        assert exc.value.args == opened
+    with pytest.raises(_Opened) as exc:
+        PushEnv()
+    assert exc.value.args == ("sim", 0)
+
+
+@pytest.mark.parametrize("file_backend, backend, refused", [("real", "sim", True),
+                                                            ("sim", "real", False)])
+def test_a_file_is_checked_on_the_backend_the_env_runs(tmp_path, monkeypatch, file_backend,
+                                                       backend, refused):
+    """A design the simulated bench cannot run (a part no darker than the field) is refused,
+    naming the key, when the env runs it on sim, whatever backend the file names; and not when
+    it runs on another backend, where the simulation's levels do not apply."""
+    _opening(monkeypatch)
+    path = tmp_path / "bench.toml"
+    path.write_text(f'backend = "{file_backend}"\n'
+                    "[sim]\npart_level = 200\nbackground_level = 200\n")
+    if refused:
+        where = r"bench\.toml with PushEnv\(backend='sim'\)"
+        with pytest.raises(ConfigError, match=where + r".*sim\.part_level"):
+            PushEnv(config=str(path), backend=backend)
+    else:
+        with pytest.raises(_Opened, match=backend):
+            PushEnv(config=str(path), backend=backend)
