@@ -18,13 +18,16 @@ same episodes; `reset(seed=S)` reseeds both. In a Gymnasium vector env (`gym.mak
 copy i with S + i, copy i runs the episodes of a `PushEnv(seed=S + i)`; copies built from the
 same arguments and never reset with a seed share `seed`, and so start in the same states.
 
-Arguments are checked before the bench opens: a `render_mode` other than None or "rgb_array",
+Arguments are checked before the bench opens: a `backend` that is not a name (a string), a
+`config` that is not a path or a `Config`, a `render_mode` other than None or "rgb_array",
 a `max_episode_steps` that is not a positive whole number, or a `seed` outside 0 to
 `MAX_SEED` raise `ConfigError` naming the argument and what it accepts. `render()` before the
 first `reset()` raises Gymnasium's `ResetNeeded`.
 """
 
 from __future__ import annotations
+
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -45,7 +48,7 @@ class PushEnv(gym.Env):
     def __init__(self, backend: str | None = None, config: str | Config | None = None,
                  seed: int | None = None, max_episode_steps: int = 100_000,
                  render_mode: str | None = None) -> None:
-        _check_arguments(seed, max_episode_steps, render_mode)
+        _check_arguments(backend, config, seed, max_episode_steps, render_mode)
         self.config = _configuration(config, backend, seed)
         self.bench = open_bench(self.config.backend, self.config.bench, seed=self.config.seed)
         try:
@@ -139,10 +142,17 @@ def _configuration(config, backend, seed) -> Config:
     return cfg
 
 
-def _check_arguments(seed, max_episode_steps, render_mode) -> None:
+def _check_arguments(backend, config, seed, max_episode_steps, render_mode) -> None:
     """`ConfigError` for an argument of `PushEnv` it cannot run with (module docstring)."""
     def whole(value) -> bool:
         return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+    if backend is not None and not isinstance(backend, str):
+        raise ConfigError(f"PushEnv: backend = {backend!r} is not allowed; expected a backend "
+                          "name such as 'sim', 'hil' or 'replay:RUN.mcap' (`microbench learn "
+                          "--help` lists them), or None for the configuration's")
+    if config is not None and not isinstance(config, (str, os.PathLike, Config)):
+        raise ConfigError(f"PushEnv: config = {config!r} is not allowed; expected the path of a "
+                          "TOML file, a microbench.config.Config, or None for the defaults")
     if render_mode is not None and render_mode not in PushEnv.metadata["render_modes"]:
         raise ConfigError(f"PushEnv: render_mode = {render_mode!r} is not supported; expected "
                           "None or one of " + ", ".join(map(repr, PushEnv.metadata["render_modes"])))

@@ -17,6 +17,9 @@ from microbench.gym_env import PushEnv
     (dict(max_episode_steps=2.5), "max_episode_steps"),
     (dict(seed=-1), "seed"),
     (dict(seed=1.5), "seed"),
+    (dict(backend=3), "backend = 3"),
+    (dict(backend=("sim",)), "backend"),
+    (dict(config=3), "config = 3"),
 ])
 def test_bad_arguments_are_refused_by_name_before_the_bench_opens(kwargs, named, monkeypatch):
     import microbench.gym_env as gym_env
