@@ -9,7 +9,8 @@ episode; `max_episode_steps` truncates it. `info` carries the located centroid i
 push report's contact flag. Works over any backend that `drivers.backends.open_bench` builds;
 on a bench that cannot place the part, `reset` makes `session.reset_pushes` random long pushes,
 and as many rounds more as leave the part on the goal (`session.MAX_RESET_ROUNDS` at most, as
-`learn` does).
+`learn` does); with none, it starts where the part is, looked at again after a step that
+raised (a lost part, a stopped push).
 `backend` and `seed` left None are the configuration's (`backend` and `seed` of a TOML file;
 "sim" and 0 by default); a file is checked on the backend it runs on, as the command line
 checks it. The `seed` seeds the bench and the start states: two envs of one seed give the
@@ -87,7 +88,11 @@ class PushEnv(gym.Env):
             state = self.task.random_start_state(rng)
             observation = self.bench.reset_part(*self.task.start_position_mm(state, rng))
         else:
-            observation = self.bench.last_observation or self.bench.observe()
+            observation = self.bench.last_observation
+            if observation is None or getattr(self.bench, "observation_stale", False):
+                # a step that failed (the part lost, a push stopped) may have moved the part:
+                # look again, as learn does before an episode's first step
+                observation = self.bench.observe()
             for _ in range(MAX_RESET_ROUNDS if self.config.session.reset_pushes else 0):
                 for _ in range(self.config.session.reset_pushes):
                     _, observation = self.bench.push(Action(int(rng.integers(3)), True))

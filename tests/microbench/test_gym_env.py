@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import pytest
 
 from microbench.config import ConfigError
@@ -159,3 +160,36 @@ def test_a_file_is_checked_on_the_backend_the_env_runs(tmp_path, monkeypatch, fi
     else:
         with pytest.raises(_Opened, match=backend):
             PushEnv(config=str(path), backend=backend)
+
+
+def test_a_reset_without_pushes_after_a_failed_step_observes_the_part_again():
+    """On a bench that resets by pushes, with `session.reset_pushes = 0` (an episode starts
+    where the last one ended), a step that raised (the part lost after a push that moved it)
+    leaves the bench's observation stale: `reset` then looks again and starts where the part
+    is, not where it was before that push."""
+    from drivers.errors import PartNotFound
+    from microbench.config import Config
+
+    env = PushEnv(config=Config().replace(session_reset_pushes=0), seed=4)
+    try:
+        start, _ = env.reset()
+        bench, task = env.bench, env.task
+        placer, bench._placer = bench._placer, None
+        elsewhere = next(s for s in range(task.n_states)
+                         if s not in (start, task.goal_state)
+                         and abs(task.state_pixels[s][0] - task.state_pixels[start][0]) > 3)
+        push = bench.push
+
+        def push_that_loses_the_part(action):
+            placer(*task.start_position_mm(elsewhere, np.random.default_rng(0)))
+            bench._stale = True  # as GenericBench.push leaves it after a failure
+            raise PartNotFound("lost in the test")
+        bench.push = push_that_loses_the_part
+        with pytest.raises(PartNotFound):
+            env.step(1)
+        bench.push = push
+        state, info = env.reset()
+        assert state == elsewhere == task.state_of(bench.observe().location)
+        assert info["frame_sequence"] > 0
+    finally:
+        env.close()
