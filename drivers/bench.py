@@ -352,31 +352,7 @@ class GenericBench:
         """Stop every axis; one that cannot be stopped (its port gone) does not keep the
         others moving: the failure is logged as a warning, naming the stage, and the next
         stage is stopped. `unstopped_axes` names the stages this call could not stop."""
-        unstopped = []
-
-        def attempt(stage, step) -> bool:
-            try:
-                step()
-                return True
-            except Exception as exc:  # noqa: BLE001 - stopping must reach every axis
-                name = str(getattr(stage, "name", stage))
-                log.warning("%s: could not stop %s: %s", self.name, name, exc)
-                unstopped.append(name)
-                return False
-
-        # Every halt is sent before any answer is awaited (stages that can split their stop,
-        # the PI ones): a controller that does not answer must not delay, by its timeout, the
-        # stop of an axis that is still moving on another controller or port.
-        checks = []
-        for stage in self.stages:
-            send = getattr(stage, "send_halt", None)
-            if send is None:
-                attempt(stage, stage.stop)
-            elif attempt(stage, send):
-                checks.append(stage)
-        for stage in checks:
-            attempt(stage, stage.check_halt)
-        self.unstopped_axes = tuple(unstopped)
+        self.unstopped_axes = stop_stages(self.stages, self.name)
 
     def close(self) -> None:
         """Close every stage (each stops its axis first) and the camera. Idempotent."""
@@ -400,6 +376,38 @@ class GenericBench:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def stop_stages(stages, name: str = "bench") -> tuple[str, ...]:
+    """Stop every one of `stages` (`GenericBench.stop`, for stages not yet in a bench: those of
+    one that is being opened); a stage that cannot be stopped (its port gone) is logged as a
+    warning naming it and `name`, and does not keep the others moving. Returns the names of
+    the stages that could not be stopped."""
+    unstopped = []
+
+    def attempt(stage, step) -> bool:
+        try:
+            step()
+            return True
+        except Exception as exc:  # noqa: BLE001 - stopping must reach every axis
+            stage_name = str(getattr(stage, "name", stage))
+            log.warning("%s: could not stop %s: %s", name, stage_name, exc)
+            unstopped.append(stage_name)
+            return False
+
+    # Every halt is sent before any answer is awaited (stages that can split their stop,
+    # the PI ones): a controller that does not answer must not delay, by its timeout, the
+    # stop of an axis that is still moving on another controller or port.
+    checks = []
+    for stage in stages:
+        send = getattr(stage, "send_halt", None)
+        if send is None:
+            attempt(stage, stage.stop)
+        elif attempt(stage, send):
+            checks.append(stage)
+    for stage in checks:
+        attempt(stage, stage.check_halt)
+    return tuple(unstopped)
 
 
 def stop_after_error(bench, exc: BaseException) -> None:

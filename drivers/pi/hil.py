@@ -62,7 +62,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..bench import GenericBench
+from ..bench import GenericBench, stop_stages
 from ..clocks import UNIX_EPOCH_TIMES_FROM_NS
 from ..errors import BackendError, DeviceConnectionError, DeviceError
 from ..locator import PartLocator
@@ -347,6 +347,7 @@ def build_hil_bench(settings, seed: int, argument: str | None = None, *,
     server = EmulatorServer.create(N_PUSHERS, daisy_chain=daisy, clock_ns=clock,
                                    listener=coupling.on_motion, axis_config=_axis_config(settings))
     stages: list[PIStage] = []
+    label = "hil bench (daisy chain)" if daisy else "hil bench"
     try:
         server.start()
         travel = float(settings.geometry.travel_mm)
@@ -360,7 +361,12 @@ def build_hil_bench(settings, seed: int, argument: str | None = None, *,
         for stage in stages:
             stage.reference()
         camera = HilCamera(SimCamera(world, int(camera_seed)), coupling)
-    except BaseException:
+    except BaseException as exc:
+        # every axis stopped before anything closes (closing skips a line that failed), and
+        # those that could not be are named, as a bench's own stop does (`stop_after_error`)
+        unstopped = stop_stages(stages, label)
+        if unstopped and not getattr(exc, "unstopped_axes", ()):
+            exc.unstopped_axes = unstopped
         _shut_down(stages, server, coupling)
         raise
 
@@ -383,7 +389,6 @@ def build_hil_bench(settings, seed: int, argument: str | None = None, *,
             coupling.carry_on_to(_checked_time_ns(time_ns), server.any_moving)
         coupling.place_part(*state["part_mm"])
 
-    label = "hil bench (daisy chain)" if daisy else "hil bench"
     bench = GenericBench(camera, stages, world.geometry, push,
                          PartLocator(world.geometry, settings.locator),
                          clock_ns=clock, placer=coupling.place_part, on_close=on_close, name=label,

@@ -428,3 +428,40 @@ def test_move_timeouts_allow_for_a_time_scale_below_one():
         assert stage.position_mm == pytest.approx(settings.push.home_mm, abs=1e-6)
     finally:
         bench.close()
+
+
+@pytest.mark.parametrize("argument", [None, "daisy"], ids=["controller", "daisy"])
+def test_a_cable_pulled_while_the_bench_references_says_the_axes_were_not_stopped(
+        monkeypatch, argument):
+    """The line lost while the stages are referenced (the bench opening): the error said
+    'the axes could not be stopped over this line' and then '(every axis was stopped)',
+    as nothing asked the stages to stop and named those that could not be."""
+    from click.testing import CliRunner
+
+    from drivers.pi.emulator import EmulatorServer
+    from microbench.cli import main
+
+    servers = []
+    start, reference = EmulatorServer.start, PIStage.reference
+
+    def started(self):
+        servers.append(self)
+        return start(self)
+
+    def pulled(self):
+        if self.name == "hil stage 1":  # stage 0 referenced; the cable goes as stage 1 starts
+            servers[-1].disconnect()
+        return reference(self)
+    monkeypatch.setattr(EmulatorServer, "start", started)
+    monkeypatch.setattr(PIStage, "reference", pulled)
+    with pytest.raises(DeviceError) as info:
+        build_hil_bench(BenchSettings(), seed=0, argument=argument)
+    assert set(info.value.unstopped_axes) == {"hil stage 0", "hil stage 1", "hil stage 2"}
+
+    backend = "hil" if argument is None else f"hil:{argument}"
+    result = CliRunner().invoke(main, ["learn", "--backend", backend, "--episodes", "1"])
+    assert result.exit_code == 3, result.output
+    line = result.stderr.strip().splitlines()[-1]
+    assert line.startswith("error: DeviceConnectionError: ") and servers[-1].port() in line
+    assert "every axis was stopped" not in line
+    assert "hil stage 0, hil stage 1, hil stage 2 could not be stopped from here" in line
