@@ -193,36 +193,40 @@ def learn(config: Config, *, record: str | None = None, checkpoint: str | None =
     # Referencing moves, and preparing the session (the recording's file made, a viewer
     # connected) takes time: there, Ctrl-C / SIGTERM / SIGHUP raise `Interrupted`, which stops
     # and closes everything on its way out. The session handles them itself while it runs;
-    # after it, the closing is not cut short (`signals_deferred`).
-    with signals_interrupt(handle_signals):
-        bench = open_bench(config.backend, config.bench, seed=config.seed)
+    # from there to the end of the closing they are noted (`signals_deferred`): one noted
+    # before the session's handlers were in place stops it as it starts, one after it ran is
+    # the same stop (a second Ctrl-C) and does not cut the closing short.
+    with signals_deferred(handle_signals) as noted:
+        with signals_interrupt(handle_signals):
+            bench = open_bench(config.backend, config.bench, seed=config.seed)
+            try:
+                task = PushTask(bench.geometry, config.task)
+                if restored is not None:
+                    _check_resumed_geometry(restored, task, config, resume)
+                learner = build_learner(config, task)
+                session = Session(bench, task, learner, config, session_id=session_id,
+                                  checkpoint_path=checkpoint, handle_signals=handle_signals)
+                _prepare(session, restored, first, old_segments, sinks, force, progress,
+                         extra_sinks, session_hook, resume=resume)
+            except BaseException as exc:
+                _close_after_failure(exc, sinks, bench, session, restored is not None,
+                                     ran=False, handle_signals=handle_signals)
+                raise
+        session.signals_noted = noted
         try:
-            task = PushTask(bench.geometry, config.task)
-            if restored is not None:
-                _check_resumed_geometry(restored, task, config, resume)
-            learner = build_learner(config, task)
-            session = Session(bench, task, learner, config, session_id=session_id,
-                              checkpoint_path=checkpoint, handle_signals=handle_signals)
-            _prepare(session, restored, first, old_segments, sinks, force, progress,
-                     extra_sinks, session_hook, resume=resume)
+            result = asyncio.run(session.run())
+            recording = str(sinks[0].path) if sinks and isinstance(sinks[0], RecorderSink) \
+                else None
+            outcome = LearnOutcome(result=result, config=config, n_states=task.n_states,
+                                   recording=recording, checkpoint=session.checkpoint_path,
+                                   session_id=session_id,
+                                   signal=session.stop_signal if result.interrupted else None,
+                                   recording_first=None if first is None else str(first))
         except BaseException as exc:
-            _close_after_failure(exc, sinks, bench, session, restored is not None,
-                                 ran=False, handle_signals=handle_signals)
+            _close_after_failure(exc, sinks, bench, session, restored is not None, ran=True,
+                                 handle_signals=handle_signals)
             raise
-    try:
-        result = asyncio.run(session.run())
-        recording = str(sinks[0].path) if sinks and isinstance(sinks[0], RecorderSink) else None
-        outcome = LearnOutcome(result=result, config=config, n_states=task.n_states,
-                               recording=recording, checkpoint=session.checkpoint_path,
-                               session_id=session_id,
-                               signal=session.stop_signal if result.interrupted else None,
-                               recording_first=None if first is None else str(first))
-    except BaseException as exc:
-        _close_after_failure(exc, sinks, bench, session, restored is not None, ran=True,
-                             handle_signals=handle_signals)
-        raise
-    with signals_deferred(handle_signals):  # the session is over: closing it is not cut short
-        _close_all(sinks, bench, pending=None)
+        _close_all(sinks, bench, pending=None)  # the session is over: not cut short
     return outcome
 
 

@@ -24,7 +24,7 @@ from .exits import config_or_fail as _load
 from .exits import (axes_stopped_text, device_fail, drop_output, echo_interrupted,
                     interrupted_status)
 from .exits import fail as _fail
-from .interrupts import Interrupted
+from .interrupts import Interrupted, signals_deferred
 from .outputs import OutputPathError, write_error_text
 from .plugin_options import LazyHelpOption, LearnerChoice, plugin_backends_text
 from .view_cmd import RerunError, rerun_options, rerun_sinks
@@ -152,21 +152,24 @@ def learn(ctx, config_path, backend, learner, episodes, seed, epsilon, gamma, al
     except OSError as exc:  # a write that failed mid-session (a full disk, a folder removed)
         _fail(_failed_write_text(exc, record, checkpoint or resume,
                                  episodes if resume is not None else None))
-    out = outcome.to_json()
-    try:
-        if out["interrupted"] and outcome.checkpoint:
-            click.echo(f"interrupted after {out['steps']} steps; every axis stopped. Resume "
-                       f"with:\n  microbench learn --resume {outcome.checkpoint}", err=True)
-        elif out["interrupted"]:  # no step was complete to keep, or a sink stopped it unnamed
-            click.echo(f"interrupted after {out['steps']} steps; every axis stopped. No "
-                       "checkpoint was kept (pass --checkpoint FILE or --record RUN.mcap to "
-                       "keep one); start the session again", err=True)
-        if as_json:
-            click.echo(json.dumps(out))
-        else:
-            _print_learn_summary(out, outcome)
-    except OSError:  # the terminal is gone (SIGHUP: EIO) or the pipe closed: the status still says
-        drop_output()
+    # the session is over, its files closed: a second Ctrl-C (or a SIGTERM) as its outcome is
+    # reported does not cut off the resume line or the JSON
+    with signals_deferred():
+        out = outcome.to_json()
+        try:
+            if out["interrupted"] and outcome.checkpoint:
+                click.echo(f"interrupted after {out['steps']} steps; every axis stopped. Resume "
+                           f"with:\n  microbench learn --resume {outcome.checkpoint}", err=True)
+            elif out["interrupted"]:  # no step was complete to keep, or a sink stopped it unnamed
+                click.echo(f"interrupted after {out['steps']} steps; every axis stopped. No "
+                           "checkpoint was kept (pass --checkpoint FILE or --record RUN.mcap to "
+                           "keep one); start the session again", err=True)
+            if as_json:
+                click.echo(json.dumps(out))
+            else:
+                _print_learn_summary(out, outcome)
+        except OSError:  # the terminal gone (SIGHUP: EIO) or the pipe closed: the status says
+            drop_output()
     if out["interrupted"]:
         sys.exit(interrupted_status(outcome.signal))
 

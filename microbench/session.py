@@ -185,6 +185,9 @@ class Session:
         # Set once the loop has ended (the handlers stay until the final checkpoint is written
         # and the sinks have the end): a signal then stops nothing more itself.
         self._loop_over = False
+        #: Stop signals noted before `run` put its handlers in place (`learn` defers them from
+        #: the bench's opening on): the session stops as it starts, as if they came then.
+        self.signals_noted: list[int] = []
 
     # --- resume -------------------------------------------------------------------------
     def restore(self, checkpoint: Checkpoint) -> dict:
@@ -416,6 +419,8 @@ class Session:
             except ValueError:  # not the main thread
                 pass
         restore_wakeup = self._wake_loop_on_signals() if previous else None
+        for signum in list(self.signals_noted) if previous else ():
+            self._stop_on_signal(signum)
         try:
             return await self._run()
         finally:

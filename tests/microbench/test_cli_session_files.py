@@ -408,6 +408,36 @@ def test_an_interrupted_learn_exits_128_plus_the_signal(tmp_path, sig):
 
 
 
+def test_a_second_ctrl_c_as_the_outcome_is_reported_keeps_the_resume_line(tmp_path,
+                                                                          monkeypatch):
+    """Ctrl-C, and again as the stopped session's outcome is reported: the second raised a
+    KeyboardInterrupt there, and the command printed 'interrupted' in place of the resume line
+    and the JSON (the exit status still 130)."""
+    from microbench.events import StepDone
+    from microbench.learn import LearnOutcome
+    from microbench.session import Session
+
+    emit, to_json = Session._emit, LearnOutcome.to_json
+
+    def first(self, event):
+        emit(self, event)
+        if isinstance(event, StepDone) and event.record.global_step == 5:
+            signal.raise_signal(signal.SIGINT)
+
+    def second(self):
+        signal.raise_signal(signal.SIGINT)
+        return to_json(self)
+    monkeypatch.setattr(Session, "_emit", first)
+    monkeypatch.setattr(LearnOutcome, "to_json", second)
+    ckpt = tmp_path / "run.ckpt.npz"
+    result = mb("learn", "--config", TINY, "--episodes", 2, "--record", tmp_path / "run.mcap",
+                "--json")
+    monkeypatch.undo()
+    assert result.exit_code == 130, result.output
+    assert f"microbench learn --resume {ckpt}" in result.stderr
+    assert last_json(result)["interrupted"] and last_json(result)["steps"] == 6
+
+
 def test_a_closed_ssh_terminal_stops_the_session_as_sigterm_does(tmp_path):
     """The terminal of a learn session goes away (an ssh window closed): its writes fail
     (EIO) and SIGHUP comes. The session stops as for SIGTERM: every axis stopped, a

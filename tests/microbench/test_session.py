@@ -958,6 +958,27 @@ def test_ctrl_c_as_a_finished_session_closes_does_not_undo_it():
     assert not out.result.interrupted and len(out.result.steps_per_episode) == 1
 
 
+def test_a_ctrl_c_after_the_sessions_handlers_are_gone_does_not_undo_it(tmp_path, monkeypatch):
+    """Ctrl-C (a second one, or the first as the session ends) once the session has run and put
+    back the handlers it found, while asyncio closes its loop and the outcome is made: that
+    was Python's own handler, and a bare KeyboardInterrupt came out of `learn` instead of the
+    outcome (the command's 'interrupted' in place of its resume line)."""
+    import microbench.learn as learn_module
+
+    made = learn_module.LearnOutcome
+
+    def ctrl_c_first(*args, **kwargs):
+        signal.raise_signal(signal.SIGINT)
+        return made(*args, **kwargs)
+    monkeypatch.setattr(learn_module, "LearnOutcome", ctrl_c_first)
+    try:
+        out = learn(_small(episodes=1), checkpoint=str(tmp_path / "run.ckpt.npz"), progress=False)
+    except KeyboardInterrupt:
+        pytest.fail("a Ctrl-C after the session ran escaped as a KeyboardInterrupt")
+    assert not out.result.interrupted and len(out.result.steps_per_episode) == 1
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_a_second_ctrl_c_as_a_physical_bench_is_stopped_at_the_end_does_not_stop_it_again_within(
         tmp_path):
     """On a physical bench a stop request aborts the bench (every axis stopped), from the

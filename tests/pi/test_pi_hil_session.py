@@ -183,3 +183,38 @@ def test_a_resumed_session_carries_its_log_times_on_after_the_last_segment(tmp_p
     out = run_replay([str(rec)], mode="strict")
     assert out["ok"] and out["divergences"] == 0 and out["states_match"] and out["q_match"], out
     assert out["steps"] == 16
+
+
+def test_a_ctrl_c_before_the_sessions_handlers_are_in_place_stops_it_as_it_starts(
+        tmp_path, monkeypatch):
+    """Ctrl-C once the bench is referenced and the session prepared, before the session has put
+    its handlers in place (asyncio's loop being made): Python's own handler raised a bare
+    KeyboardInterrupt out of `learn` (the command's 'interrupted', no checkpoint, no resume
+    line; a SIGTERM there killed the process). It is now the session's stop: nothing moves, a
+    checkpoint of step 0 is kept and the session resumes to its end."""
+    import asyncio
+
+    config = load_config(TINY).replace(backend="hil", seed=3, session_episodes=1,
+                                       session_max_steps_per_episode=4)
+    ckpt = tmp_path / "run.ckpt.npz"
+    run, seen = asyncio.run, {}
+
+    def ctrl_c_first(main, **kwargs):
+        seen["sent"] = {c.address: len(c.received) for c in seen["bench"].emulator.controllers}
+        signal.raise_signal(signal.SIGINT)
+        return run(main, **kwargs)
+    monkeypatch.setattr(asyncio, "run", ctrl_c_first)
+    try:
+        out = learn(config, record=str(tmp_path / "run.mcap"), checkpoint=str(ckpt),
+                    progress=False, session_hook=lambda s: seen.update(bench=s.bench))
+    except KeyboardInterrupt:
+        pytest.fail("the Ctrl-C escaped as a KeyboardInterrupt")
+    monkeypatch.undo()
+    assert out.result.interrupted and out.signal == signal.SIGINT
+    assert out.result.global_step == 0
+    assert Checkpoint.load(ckpt).meta["progress"]["global_step"] == 0
+    for c in seen["bench"].emulator.controllers:
+        after = c.received[seen["sent"][c.address]:]
+        assert not [line for line in after if line.split()[0] in MOTION], after
+    resumed = learn(None, resume=str(ckpt), progress=False)
+    assert not resumed.result.interrupted and resumed.result.steps_per_episode == [4]
