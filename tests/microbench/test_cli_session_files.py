@@ -531,6 +531,38 @@ def test_a_full_disk_names_the_session_files_and_how_to_resume(tmp_path):
     assert len(last_json(resumed)["steps_per_episode"]) == 3
 
 
+def test_a_folder_made_read_only_mid_session_names_the_checkpoint_and_what_to_do(tmp_path,
+                                                                              monkeypatch):
+    """The session's folder turns read-only (a remount, a permission change) after the first
+    checkpoint: the line named the checkpoint's hidden temporary ('.r.ckpt.npz.x1y2.tmp') and
+    said 'choose a writable folder', though the resume records beside the first file."""
+    import errno
+    import tempfile
+
+    made = []
+    mkstemp = tempfile.mkstemp
+    ckpt = tmp_path / "r.ckpt.npz"
+
+    def read_only_after_the_first(*args, dir=None, prefix="", suffix="", **kwargs):
+        if prefix == f".{ckpt.name}.":  # a checkpoint's write, not the folder checks before
+            if made:  # as os.open refuses the new file in a read-only folder
+                name = os.path.join(dir, f"{prefix}x1y2{suffix}")
+                raise PermissionError(errno.EACCES, "Permission denied", name)
+            made.append(True)
+        return mkstemp(*args, dir=dir, prefix=prefix, suffix=suffix, **kwargs)
+    monkeypatch.setattr(tempfile, "mkstemp", read_only_after_the_first)
+    result = mb("learn", "--config", TINY, "--episodes", 2, "--record", tmp_path / "r.mcap")
+    monkeypatch.undo()
+    assert result.exit_code == 2, result.output
+    line = result.stderr.strip().splitlines()[-1]
+    assert line.startswith(f"error: {ckpt}: Permission denied; make {tmp_path} writable again")
+    assert ".tmp" not in line and "choose a writable folder" not in line
+    assert line.endswith(f"then resume with 'microbench learn --resume {ckpt}'")
+    resumed = mb("learn", "--resume", ckpt, "--json")
+    assert resumed.exit_code == 0, resumed.output
+    assert len(last_json(resumed)["steps_per_episode"]) == 2
+
+
 def test_a_replay_backend_given_relatively_resumes_from_another_folder(tmp_path, monkeypatch):
     """`--backend replay:RUN.mcap` is kept with its path made absolute, so `--resume` of the
     session works from any folder (the checkpoint keeps the spec)."""
