@@ -12,7 +12,9 @@ Importing this module registers the name `replay` with `drivers.backends`. The s
   the bench (`replay.counterfactual.CounterfactualBench`); a push samples, with the factory's
   seed, one of the outcomes recorded for the current state and action, frames included.
   fallback=sim answers pairs never recorded with the simulator (built from the first
-  recording's configuration) instead of raising `UnrecordedTransition`.
+  recording's configuration) instead of raising `UnrecordedTransition`; it is refused for
+  recordings of a bench calibrated otherwise than its configuration's design (the simulator
+  would be another bench).
 - mode=strict: one session, replayed exactly (`replay.strict.StrictReplayBench`); the session
   loop must then make the recorded pushes.
 

@@ -11,7 +11,10 @@ loop asks of a bench (like `replay.strict.StrictReplayBench`), over an
   and returns its push report and its frame, located again by the bench's locator. A pair
   never recorded raises `UnrecordedTransition` naming the state and action, or with
   fallback "sim" is answered by a simulated bench (built from the first recording's
-  configuration) on which the part is placed at the current located position first;
+  configuration) on which the part is placed at the current located position first. The
+  simulator is built to the configuration's [geometry] design, so fallback "sim" is refused
+  (`ReplaySpecError` naming both geometries) for recordings whose bench pushed with another
+  geometry (a real bench's calibration): it would answer for another bench;
 - `reset_part(x_mm, y_mm)` shows a recorded frame of the part in the state of (x_mm, y_mm),
   drawn among those recorded. A state no recorded frame shows is replaced by the nearest
   (in pixels) state that has recorded frames and pushes (`resets_substituted` counts them),
@@ -35,15 +38,39 @@ import numpy as np
 
 from drivers.backends import BenchSettings, open_bench
 from drivers.errors import PartNotFound
+from drivers.geometry import BenchGeometry
 from drivers.locator import PartLocator
 from drivers.types import Action, Frame, Location, Observation, PushReport
 
-from .errors import ReplayError, UnrecordedTransition
+from .errors import ReplayError, ReplaySpecError, UnrecordedTransition
 from .model import EmpiricalModel
 from .reader import Recording
 from .settings import bench_settings_from_toml
 
 _FRAME_GAP_NS = 1_000_000  # between the end of a push and the frame after it
+
+
+def _check_simulated_geometry(model: EmpiricalModel, settings: BenchSettings) -> None:
+    """ReplaySpecError unless the simulator of `settings` (built to its [geometry] design)
+    has the geometry the recordings of `model` were pushed with."""
+    simulated = BenchGeometry.from_design(settings.geometry)
+    if simulated == model.geometry:
+        return
+    recorded = model.geometry
+    diffs = [f"{name} {getattr(recorded, name)!r} recorded, {getattr(simulated, name)!r} "
+             "simulated" for name in ("px_per_mm", "frame_width_px", "frame_height_px",
+                                      "centre_px", "barrier_radius_mm", "part_radius_mm",
+                                      "tip_radius_mm")
+             if getattr(recorded, name) != getattr(simulated, name)]
+    if recorded.pushers != simulated.pushers:
+        diffs.append("the pushers' homes or directions")
+    where = model.paths[0] if model.paths else "the recordings"
+    raise ReplaySpecError(
+        f"{where} was pushed with another geometry than its configuration's [geometry] design, "
+        f"which the fallback simulator is built to ({'; '.join(diffs)}: a calibrated bench): "
+        "fallback=sim would answer unrecorded pushes with another bench (other pushes, frames "
+        "and states); replay it without fallback (a pair never recorded is then an error "
+        "naming it)")
 
 
 class CounterfactualBench:
@@ -60,6 +87,8 @@ class CounterfactualBench:
         self.model = model
         self.settings = settings
         self.geometry = model.geometry
+        if fallback == "sim":
+            _check_simulated_geometry(model, settings)
         self.push_config = settings.push
         self.locator = PartLocator(self.geometry, locator_config or settings.locator)
         self.fallback = fallback

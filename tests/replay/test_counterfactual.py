@@ -357,3 +357,62 @@ def test_with_the_simulator_as_fallback_only_what_no_recording_holds_is_simulate
     assert (bench.model_pushes, bench.fallback_pushes, bench.resets_substituted) == (1, 1, 0)
     reference.close()
     bench.close()
+
+
+def _calibrated_copy(source, path, px_per_mm):
+    """A copy of the recording `source` as if its bench had been calibrated at `px_per_mm`
+    (a real bench's calibration, which its configuration's design does not hold): the same
+    frames and pushes, its geometry metadata the calibrated one, its states numbered by it."""
+    import dataclasses
+
+    from drivers.pixel_grid import PixelGrid
+    from drivers.types import Frame
+    from replay import EpisodeRecord, SessionRecorder, SnapshotRecord, StepRecord
+    from replay.records import PushRecord
+    from replay.settings import recording_geometry
+    recording = open_recording(source)
+    calibrated = dataclasses.replace(recording_geometry(recording), px_per_mm=px_per_mm)
+    grid = PixelGrid(calibrated)
+    rec = SessionRecorder(path, session_id="calibrated", config_toml=recording.config_toml,
+                          geometry=calibrated.to_dict(), seed=recording.seed,
+                          learner=recording.learner)
+    for log_time, _, item in recording.iter_logged():
+        if isinstance(item, Frame):
+            rec.write_frame(item, log_time_ns=log_time)
+        elif isinstance(item, PushRecord):
+            rec.write_push(item.report, episode=item.episode, step=item.step, lost=item.lost)
+        elif isinstance(item, StepRecord):
+            rec.write_step(dataclasses.replace(
+                item, state=grid.state_of(item.x_px, item.y_px),
+                next_state=grid.state_of(item.next_x_px, item.next_y_px)))
+        elif isinstance(item, EpisodeRecord):
+            rec.write_episode(item)
+        elif isinstance(item, SnapshotRecord):
+            rec.write_snapshot(item)
+    rec.close()
+    return calibrated
+
+
+def test_fallback_sim_is_refused_for_a_bench_calibrated_otherwise_than_its_design(tmp_path):
+    """The fallback simulator is built to the recording's configuration (its [geometry]
+    design): for a recording whose bench pushed with another, calibrated geometry, it would
+    answer with another bench (other pixels per mm: other pushes, frames and states), so
+    fallback=sim is refused, naming both geometries; without fallback the recording's own
+    outcomes are sampled."""
+    from replay.errors import ReplaySpecError
+    path = tmp_path / "calibrated.mcap"
+    calibrated = _calibrated_copy(QLEARNING, path, 5.1)
+    recordings = open_sessions([path])
+    bench = CounterfactualBench.from_recordings(recordings, seed=1)
+    assert bench.geometry == calibrated and bench.model.steps == 94
+    bench.close()
+    with pytest.raises(ReplaySpecError, match=r"px_per_mm 5\.1 recorded, 5\.0 simulated") as info:
+        CounterfactualBench.from_recordings(recordings, seed=1, fallback="sim")
+    assert str(path) in str(info.value)
+    from replay_fixtures import tiny_config
+    with pytest.raises(ReplaySpecError, match=r"px_per_mm 5\.1 recorded, 5\.0 simulated"):
+        open_bench(make_spec([path], fallback="sim"), tiny_config().bench, seed=1)
+    # the shipped recordings' benches are their design's: their fallback simulator is theirs
+    with CounterfactualBench.from_recordings(open_sessions([QLEARNING]), seed=1,
+                                             fallback="sim") as bench:
+        assert bench._sim_bench().geometry == bench.geometry
