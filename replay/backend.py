@@ -107,8 +107,11 @@ def make_spec(paths, *, mode: str = "counterfactual", fallback: str | None = Non
 
 def open_sessions(paths) -> list[Recording]:
     """One Recording per session among `paths`: a first segment brings its later segments,
-    and segment files of one session given together are read as one."""
+    and segment files of one session given together are read as one (a file named twice,
+    however spelled, `run.mcap` and `./x/../run.mcap`, or a segment also found beside its
+    first file, is read once)."""
     groups: dict[str, list[Path]] = {}
+    seen: dict[str, set[Path]] = {}
     order: list[str] = []
     for raw in paths:
         path = Path(raw)
@@ -117,9 +120,11 @@ def open_sessions(paths) -> list[Recording]:
         sid = _read_head(path).session["session_id"]
         if sid not in groups:
             groups[sid] = []
+            seen[sid] = set()
             order.append(sid)
         for f in files:
-            if f not in groups[sid]:
+            if f.resolve() not in seen[sid]:
+                seen[sid].add(f.resolve())
                 groups[sid].append(f)
     return [open_recording(groups[sid]) for sid in order]
 

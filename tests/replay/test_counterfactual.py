@@ -416,3 +416,19 @@ def test_fallback_sim_is_refused_for_a_bench_calibrated_otherwise_than_its_desig
     with CounterfactualBench.from_recordings(open_sessions([QLEARNING]), seed=1,
                                              fallback="sim") as bench:
         assert bench._sim_bench().geometry == bench.geometry
+
+
+def test_a_file_named_twice_in_other_spellings_is_read_once():
+    """The segments of a resumed session, or one file, named again under another spelling of
+    their path (absolute and relative, `dir/../dir/file`) are read once: not refused as "also
+    segment N", not pooled twice."""
+    from replay_fixtures import RECORDINGS
+    first = RECORDINGS / "hil-stmq-goal-resumed.mcap"
+    again = RECORDINGS / ".." / RECORDINGS.name
+    sessions = open_sessions([first, again / "hil-stmq-goal-resumed.seg1.mcap", QLEARNING,
+                              again / QLEARNING.name])
+    assert [len(list(r.steps())) for r in sessions] == [120, 94]
+    assert [len(r.paths) for r in sessions] == [2, 1]
+    model = EmpiricalModel.from_recordings(sessions)
+    assert model.coverage()["transitions"] == 214 and model.coverage()["recordings"] == 2
+    model.close()
