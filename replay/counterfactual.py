@@ -11,10 +11,11 @@ loop asks of a bench (like `replay.strict.StrictReplayBench`), over an
   and returns its push report and its frame, located again by the bench's locator. A pair
   never recorded raises `UnrecordedTransition` naming the state and action, or with
   fallback "sim" is answered by a simulated bench (built from the first recording's
-  configuration) on which the part is placed at the current located position first. The
-  simulator is built to the configuration's [geometry] design, so fallback "sim" is refused
-  (`ReplaySpecError` naming both geometries) for recordings whose bench pushed with another
-  geometry (a real bench's calibration): it would answer for another bench;
+  configuration, its frames located by the bench's locator) on which the part is placed at
+  the current located position first. The simulator is built to the configuration's
+  [geometry] design, so fallback "sim" is refused (`ReplaySpecError` naming both
+  geometries) for recordings whose bench pushed with another geometry (a real bench's
+  calibration): it would answer for another bench;
 - `reset_part(x_mm, y_mm)` shows a recorded frame of the part in the state of (x_mm, y_mm),
   drawn among those recorded. A state no recorded frame shows is replaced by the nearest
   (in pixels) state that has recorded frames and pushes (`resets_substituted` counts them),
@@ -116,7 +117,10 @@ class CounterfactualBench:
     # --- helpers ----------------------------------------------------------------------
     def _sim_bench(self):
         if self._sim is None:
-            self._sim = open_bench("sim", self.settings, seed=self._seed)
+            # the vision under test locates the simulator's frames too (its contact points
+            # and the observations it hands out), as it does the recorded ones
+            self._sim = open_bench("sim", replace(self.settings, locator=self.locator.config),
+                                   seed=self._seed)
         return self._sim
 
     def _emit(self, image: np.ndarray, location: Location | None) -> Observation:

@@ -432,3 +432,26 @@ def test_a_file_named_twice_in_other_spellings_is_read_once():
     model = EmpiricalModel.from_recordings(sessions)
     assert model.coverage()["transitions"] == 214 and model.coverage()["recordings"] == 2
     model.close()
+
+
+def test_the_fallback_simulator_locates_with_the_vision_under_test():
+    """A bench opened with another locator configuration than the recording's (the vision
+    under test: `learn --backend replay:...?fallback=sim --config FILE`) locates the
+    simulator's frames with it too, as it does the recorded ones: a fallback push returns the
+    location that locator finds, not the recording's locator's."""
+    from drivers.locator import LocatorConfig, PartLocator
+    under_test = LocatorConfig(threshold=80)
+    bench = CounterfactualBench.from_recordings(open_sessions([QLEARNING]), seed=0,
+                                                fallback="sim", locator_config=under_test)
+    model = bench.model
+    state = next(s for s in model.views if any((s, a) not in model.outcomes for a in range(6))
+                 and any((s, a) in model.outcomes for a in range(6)))
+    action = next(a for a in range(6) if (state, a) not in model.outcomes)
+    view = model.views[state][0]
+    bench.reset_part(*model.geometry.px_to_mm(view.x_px, view.y_px))
+    _, after = bench.push(action)
+    assert bench.fallback_pushes == 1
+    recorded_vision = PartLocator(model.geometry, bench.settings.locator).locate(after.frame)
+    assert recorded_vision.x_px != PartLocator(model.geometry, under_test).locate(after.frame).x_px
+    assert after.location == PartLocator(model.geometry, under_test).locate(after.frame)
+    bench.close()
