@@ -30,7 +30,9 @@ logged and listed in `unsupported`. The resolution is judged by the first frame,
 a file already of the size asked for is not. A region of interest `(x, y, w, h)` in source pixels
 is cut from every frame after the conversion to mono8 (BGR/BGRA by luminance, 16-bit by
 scaling to 8 bits). `width_px` / `height_px` are those of the delivered frames (the ROI if
-set), known from the first frame, which `__init__` waits for.
+set), known from the first frame, which `__init__` waits for. In `latest` mode a grab hands
+that first frame out only if no newer one has come since (it may be an auto-exposure's black
+frame, or show the part before a referencing moved it).
 
 The end of a file or sequence raises `DeviceConnectionError` ("the source ended"); a
 capture that cannot be opened raises it at construction. Nothing here sleeps except while
@@ -379,11 +381,17 @@ class OpenCVCamera:
         within `timeout_s`, `DeviceConnectionError` when the source ended or failed."""
         if self._closed:
             raise DeviceConnectionError(f"{self.name} is closed; open the camera again")
-        if self._pending is not None:
+        newer = None
+        if self._pending is not None and self.mode == "latest":
+            # the frame read on opening waits here while the reader goes on: a newer one (after
+            # the auto-exposure settled, or a referencing that moved the part) replaces it
+            newer = self._reader.take(0.0)
+        if self._pending is not None and newer is None:
             image, time_ns, index = self._pending
             self._pending = None
         else:
-            raw, time_ns, index = self._take(self.timeout_s)
+            self._pending = None  # frames before the first grab are not dropped ones
+            raw, time_ns, index = newer if newer is not None else self._take(self.timeout_s)
             image = to_mono8(raw, self.bit_depth)
         if image.shape != (self.source_height_px, self.source_width_px):
             raise FrameSizeChanged(

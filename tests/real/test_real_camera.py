@@ -182,6 +182,43 @@ def test_latest_mode_reports_dropped_frames(monkeypatch):
         assert cam.dropped_frames == second.sequence - first.sequence - 1
 
 
+class _DarkThenLitCapture(_LiveCapture):
+    """A live 'device' whose first frame is black (the auto-exposure not yet settled), the
+    second lit, read once `opened` is set; the third read waits for `done` (it has begun once
+    the second is delivered)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.opened, self.third_read = threading.Event(), threading.Event()
+        self.done = threading.Event()
+
+    def read(self):
+        self.n += 1
+        if self.n == 1:
+            return True, np.zeros((16, 16), np.uint8)
+        if self.n == 2:
+            self.opened.wait(10.0)
+            return True, np.full((16, 16), 200, np.uint8)
+        self.third_read.set()
+        self.done.wait(10.0)
+        return False, None
+
+
+def test_a_live_camera_does_not_hand_out_its_opening_frame_once_a_newer_one_came(monkeypatch):
+    """The frame read on opening waited for the first grab however old it was: a camera's
+    auto-exposure black frame, or the part before a referencing (minutes) moved it."""
+    import drivers.opencv_camera as oc
+    capture = _DarkThenLitCapture()
+    monkeypatch.setattr(oc, "open_capture", lambda s, **kw: capture)
+    with OpenCVCamera(0, timeout_s=1.0) as cam:
+        capture.opened.set()
+        assert capture.third_read.wait(10.0)  # the lit frame is in the reader's slot
+        frame = cam.grab()
+        assert frame.image.max() == 200 and frame.sequence == 0
+        assert cam.dropped_frames == 0
+        capture.done.set()
+
+
 def test_to_mono8_conversions():
     assert to_mono8(np.full((4, 5, 3), 100, np.uint8)).shape == (4, 5)
     assert to_mono8(np.full((4, 5, 4), 100, np.uint8))[0, 0] == 100
