@@ -61,7 +61,11 @@ class PartLocator:
             raise PartNotFound(f"frame {frame.sequence} has no dark part: grey levels span "
                                f"{low}..{high}, less than the {cfg.min_contrast} levels of contrast "
                                "expected (check the back light and exposure)")
-        contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        # The outer boundary of every dark region, also of one inside another's hole: the part
+        # within the dark outline of a barrier wholly in view (RETR_EXTERNAL lost it there).
+        contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+        if hierarchy is not None:
+            contours = [c for c, h in zip(contours, hierarchy[0]) if h[3] < 0]
         blobs = []
         boxes = []  # of every dark blob, specks too
         for contour in contours:

@@ -143,3 +143,21 @@ def test_each_refusal_says_what_to_do(bench):
         locator.locate(_frame(_render(bench, (35.0, 64.0), (92.0, 64.0))))
     with pytest.raises(PartNotFound, match="too large for the part"):
         locator.locate(_frame(_render(bench, (50.0, 64.0), (80.0, 64.0))))  # two touching
+
+
+def test_a_part_within_the_dark_outline_of_a_barrier_wholly_in_view_is_found(bench):
+    """A real barrier's wall shows as a dark ring on the back light. With the whole ring in
+    view the part lies inside the ring's hole, and only outer boundaries were searched: the
+    ring was the one blob, 'too large for the part', and the part was never seen."""
+    import cv2
+
+    locator = PartLocator(bench.geometry)
+    x, y = 58.4, 71.2
+    clean = locator.locate(_frame(_render(bench, (x, y))))
+    image = _render(bench, (x, y))
+    centre = tuple(int(round(c)) for c in bench.geometry.centre_px)
+    cv2.circle(image, centre, 56, 90, 3, cv2.LINE_AA)  # the barrier's wall, clear of the part
+    ringed = locator.locate(_frame(image))
+    assert ringed.x_px == pytest.approx(clean.x_px, abs=0.05)
+    assert ringed.y_px == pytest.approx(clean.y_px, abs=0.05)
+    assert ringed.area_px == pytest.approx(clean.area_px, rel=0.05)
