@@ -363,19 +363,23 @@ def load_calibration(path: str | Path) -> BenchGeometry:
             f"calibration file {path} does not exist; run `microbench calibrate --backend real "
             f"--config BENCH.toml --out {path}` first, BENCH.toml being the bench's "
             "configuration") from None
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:
         raise CalibrationError(f"calibration file {path} cannot be read as JSON: {exc}; run "
                                f"`microbench calibrate ... --out {path}` again") from None
+    prefix = ""
     if isinstance(data, dict) and "geometry" in data:
         version = data.get("version", VERSION)
         if (data.get("format", FORMAT) != FORMAT or isinstance(version, bool)
-                or not isinstance(version, int) or version > VERSION):
+                or not isinstance(version, int) or not 1 <= version <= VERSION):
             raise CalibrationError(f"{path}: format {data.get('format')!r} version "
                                    f"{version!r} is not one this version reads; run "
                                    f"`microbench calibrate --out {path}` again")
-        data = data["geometry"]
+        data, prefix = data["geometry"], "geometry."
     again = (f"; point it at the file `microbench calibrate --out` wrote, or run `microbench "
              f"calibrate --backend real --config BENCH.toml --out {path}` again")
+    wrong = _wrong_value(data, prefix)
+    if wrong:
+        raise CalibrationError(f"{path}: {wrong}{again}")
     try:
         geometry = BenchGeometry.from_dict(data)
     except (KeyError, TypeError, ValueError, IndexError) as exc:
@@ -392,3 +396,47 @@ def load_calibration(path: str | Path) -> BenchGeometry:
             raise CalibrationError(f"{path}: pusher {i}'s direction {p.direction} is not a unit "
                                    f"vector{again}")
     return geometry
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _wrong_value(data, prefix: str) -> str | None:
+    """What is wrong with a value of a geometry's keys that are there ("geometry.px_per_mm is
+    '20', not a positive number"): a string, a boolean, a non-finite scale, a pixel pair that is
+    not two numbers. Missing keys and other shapes are left to `BenchGeometry.from_dict`; a
+    NaN axis to the checks after it, which name the pusher."""
+    if not isinstance(data, dict):
+        return None
+
+    def bad(key: str, value, what: str) -> str:
+        return f"{prefix}{key} is {value!r}, not {what}"
+
+    for key in ("px_per_mm", "barrier_radius_mm", "part_radius_mm", "tip_radius_mm"):
+        if key in data:
+            v = data[key]
+            if not (_is_number(v) and math.isfinite(v) and v > 0):
+                return bad(key, v, "a positive number")
+    for key in ("frame_width_px", "frame_height_px"):
+        if key in data:
+            v = data[key]
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                return bad(key, v, "a whole number of pixels")
+
+    def pair(value) -> bool:
+        return isinstance(value, list) and len(value) == 2 and all(_is_number(v) for v in value)
+
+    if "centre_px" in data and not pair(data["centre_px"]):
+        return bad("centre_px", data["centre_px"], "two numbers [x, y]")
+    pushers = data.get("pushers")
+    if pushers is not None:
+        if not isinstance(pushers, list):
+            return bad("pushers", pushers, f"a list of {N_PUSHERS} pushers")
+        for i, p in enumerate(pushers):
+            if not isinstance(p, dict):
+                return bad(f"pushers[{i}]", p, "an object with home_px and direction")
+            for key in ("home_px", "direction"):
+                if key in p and not pair(p[key]):
+                    return bad(f"pushers[{i}].{key}", p[key], "two numbers [x, y]")
+    return None

@@ -130,6 +130,36 @@ def test_a_damaged_calibration_file_is_refused_naming_it(tmp_path):
         load_calibration(path)
 
 
+@pytest.mark.parametrize("key, value, said", [
+    ("px_per_mm", float("inf"), r"geometry.px_per_mm is inf, not a positive number"),
+    ("px_per_mm", True, r"geometry.px_per_mm is True, not a positive number"),
+    ("px_per_mm", "20", r"geometry.px_per_mm is '20', not a positive number"),
+    ("frame_width_px", 127.6, r"geometry.frame_width_px is 127.6, not a whole number"),
+    ("home_px", "12", r"geometry.pushers\[2\].home_px is '12', not two numbers \[x, y\]"),
+])
+def test_a_hand_edited_calibration_value_is_refused_naming_its_key(tmp_path, key, value, said):
+    """A value of the wrong kind was taken as float() or int() made it: an infinite scale (JSON
+    Infinity), `true` as 1 px/mm, a string scale, a frame width cut to 127 px, and the home
+    "12" as the pixel (1, 2), each loaded as a calibration to push with."""
+    data = _result(BenchGeometry.from_design(GeometryConfig())).to_dict()
+    if key == "home_px":
+        data["geometry"]["pushers"][2]["home_px"] = value
+    else:
+        data["geometry"][key] = value
+    path = tmp_path / "edited.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(CalibrationError, match=r"edited.json: " + said + r".*; point it at the "
+                       r"file `microbench calibrate --out` wrote"):
+        load_calibration(path)
+
+
+def test_a_calibration_file_nested_too_deep_is_refused_naming_it(tmp_path):
+    path = tmp_path / "deep.json"
+    path.write_text("[" * 100_000 + "]" * 100_000)  # a RecursionError out of json
+    with pytest.raises(CalibrationError, match=r"deep.json cannot be read as JSON"):
+        load_calibration(path)
+
+
 def _result(geometry):
     from drivers.calibration import CalibrationResult, PusherFit
     fits = [PusherFit(i, p.home_px, p.direction, geometry.px_per_mm, 6, 0.0, 0.0)
