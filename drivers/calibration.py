@@ -300,8 +300,22 @@ def _fit(estimate: BenchGeometry, data: list[list[tuple[float, float, float]]]) 
         x0 += [axis.home_px[0], axis.home_px[1], math.atan2(axis.direction[1], axis.direction[0])]
     params = _least_squares(lambda p: _tip_residuals(p, arrays, width), np.array(x0))
     # Outliers (a step in which the part slid off the tip, or rolled): drop and refit once.
+    # A least-squares fit spreads a few outliers over every residual (and raises their
+    # median), which hid them: they are found after a robust fit (Tukey's biweight, by
+    # iteratively reweighted least squares), which lets them miss by what they miss.
     res = _tip_residuals(params, arrays, width)
-    limit = max(OUTLIER_PX, 4.0 * 1.4826 * float(np.median(np.abs(res))))
+    sigma = max(OUTLIER_PX / 4.0, 1.4826 * float(np.median(np.abs(res))))
+    robust = params
+    for _ in range(10):
+        u = _tip_residuals(robust, arrays, width) / (4.685 * sigma)
+        weights = np.sqrt(np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0))
+        if np.count_nonzero(weights) < len(robust):
+            break
+        robust = _least_squares(lambda p: weights * _tip_residuals(p, arrays, width), robust)
+        sigma = max(OUTLIER_PX / 4.0, 1.4826 * float(np.median(np.abs(
+            _tip_residuals(robust, arrays, width)))))
+    res = _tip_residuals(robust, arrays, width)
+    limit = max(OUTLIER_PX, 4.0 * sigma)
     kept, offset = [], 0
     for samples in arrays:
         keep = np.abs(res[offset:offset + len(samples)]) <= limit

@@ -160,6 +160,43 @@ def test_a_calibration_file_nested_too_deep_is_refused_naming_it(tmp_path):
         load_calibration(path)
 
 
+def _contacts(truth: BenchGeometry, pusher: int, lateral_mm: float, slid_px: float = 0.0,
+              steps: int = 6) -> list[tuple[float, float, float]]:
+    """The contact steps of one probe series on `truth`: the part's centre one contact width
+    from the tip, `lateral_mm` off the axis; with `slid_px`, the part slid that much further
+    off the axis in the last step (off the tip), and the step still counted as a contact."""
+    axis, ppm = truth.pushers[pusher], truth.px_per_mm
+    ux, uy = axis.direction
+    width, lateral = truth.contact_width_mm * ppm, lateral_mm * ppm
+    samples = []
+    for k in range(steps):
+        s = 1.0 + 0.2 * k
+        tx, ty = axis.tip_px(s, ppm)
+        along = math.sqrt(width * width - lateral * lateral)
+        off = lateral + (math.copysign(slid_px, lateral) if k == steps - 1 else 0.0)
+        samples.append((s, tx + along * ux - off * uy, ty + along * uy + off * ux))
+    return samples
+
+
+def test_steps_in_which_the_part_slid_off_the_tip_are_dropped_from_the_fit():
+    """The last step of a glancing series in which the part slid off the tip (it moved, so it
+    counted as a contact) misses the fit by about a pixel. One least-squares fit spread that
+    over every residual, so none was over the outlier limit and the scale came out 2 % off
+    (24.2 px/mm for 23.7); a robust fit finds them, and the refit without them recovers
+    the geometry."""
+    from drivers.calibration import _fit
+    truth = BenchGeometry.from_design(GeometryConfig(px_per_mm=23.7))
+    guess = BenchGeometry.from_design(GeometryConfig(px_per_mm=20.0,
+                                                     pusher_angles_deg=(93.0, 207.0, 332.0)))
+    width = truth.contact_width_mm
+    data = [_contacts(truth, i, 0.0) + _contacts(truth, i, 0.35 * width, slid_px=2.5)
+            + _contacts(truth, i, -0.35 * width, slid_px=2.5) for i in range(3)]
+    geometry, fits = _fit(guess, data)
+    assert [f.contact_points for f in fits] == [16, 16, 16]
+    assert max(f.contact_rms_px for f in fits) < 0.01
+    assert_recovered(geometry, truth)
+
+
 def _result(geometry):
     from drivers.calibration import CalibrationResult, PusherFit
     fits = [PusherFit(i, p.home_px, p.direction, geometry.px_per_mm, 6, 0.0, 0.0)
