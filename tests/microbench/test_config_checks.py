@@ -3,6 +3,8 @@ the key, the value and what is allowed, exit 2, before `learn` would meet the pr
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 from click.testing import CliRunner
 
@@ -312,11 +314,9 @@ def test_a_part_the_locator_finds_only_at_times_is_not_said_to_fail_every_observ
     found = 0
     try:
         for _ in range(40):
-            try:
+            with contextlib.suppress(PartNotFound):  # the frames it does not find the part in
                 bench.observe()
                 found += 1
-            except PartNotFound:
-                pass
     finally:
         bench.close()
     assert 0 < found < 40

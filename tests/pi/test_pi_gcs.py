@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 
 import pytest
@@ -279,10 +280,9 @@ def test_a_fault_message_says_a_stop_was_sent_only_when_one_was(ask, reply, dais
                            stop_on_fault=stop_on_fault) as c:
             with pytest.raises(DeviceError) as info:
                 ask(c)
-            try:
-                c.query("*IDN?")  # an exchange after it: anything written so far has been read
-            except DeviceError:
-                pass
+            # an exchange after it: anything written so far has been read
+            with contextlib.suppress(DeviceError):
+                c.query("*IDN?")
     stopped = any(b"STP" in data or 0x18 in data for data in received)
     assert stopped == stop_on_fault
     assert ("every axis was sent a stop" in str(info.value)) == stopped, str(info.value)
