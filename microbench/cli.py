@@ -328,6 +328,11 @@ def _kept_runs_text(stop: BaseException) -> str:
     from .experiments.executor import RunsStopped
     if isinstance(stop, (ExperimentInterrupted, RunsStopped)) and stop.journal is not None:
         kept = "is kept" if stop.finished == 1 else "are kept"
+        if stop.finished >= stop.total:  # stopped while the outputs were being made
+            runs = "its run" if stop.total == 1 else f"all {stop.total} of its runs"
+            again = "does not run it" if stop.total == 1 else "runs none of them"
+            return (f"{runs} finished and {kept} in {stop.journal}; the same command {again} "
+                    "again and only writes the outputs")
         return (f"{stop.finished} of its {stop.total} runs finished and {kept} in "
                 f"{stop.journal}; the same command runs only the other "
                 f"{stop.total - stop.finished}")

@@ -100,7 +100,7 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
                    desc=f"{name} ({experiment.title}) on {executor.name}")
         if reused:
             bar.write(f"{name}: {reused} of {len(specs)} runs finished earlier, kept in "
-                      f"{journal.path}; running the other {len(pending)}")
+                      f"{journal.path}; {_rest_text(len(pending))}")
     start = time.perf_counter()
     try:
         for index, result in executor.imap(run, [specs[i] for i in pending]):
@@ -157,6 +157,11 @@ def run_experiment(name: str, *, runs: int = 20, episodes: int = 50, out: str | 
             "plot": str(out / f"{stem}.png"), "report": str(out / REPORT),
             "results": {_result_key(r.spec): r.steps_per_episode for r in done},
             **({"model_csv": str(out / f"{name}-model.csv")} if world == "model" else {})}
+
+
+def _rest_text(pending: int) -> str:
+    """What a resumed experiment still runs, after the runs its journal gave back."""
+    return f"running the other {pending}" if pending else "none to run, writing the outputs"
 
 
 def _spec_key(spec: RunSpec) -> dict:

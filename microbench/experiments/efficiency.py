@@ -475,8 +475,9 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
         bar = tqdm(total=len(specs), initial=len(specs) - len(pending), unit="run",
                    desc=f"efficiency on {executor.name}")
         if len(pending) < len(specs):
+            from . import _rest_text
             bar.write(f"efficiency: {len(specs) - len(pending)} of {len(specs)} runs finished "
-                      f"earlier, kept in {journal.path}; running the other {len(pending)}")
+                      f"earlier, kept in {journal.path}; {_rest_text(len(pending))}")
     try:
         for index, result in executor.imap(run_efficiency, [specs[i] for i in pending]):
             results[pending[index]] = result

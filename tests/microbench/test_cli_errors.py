@@ -438,3 +438,26 @@ def test_a_missing_recording_or_a_folder_is_named_in_the_commands_own_words(tmp_
         in folder.output
     assert "Invalid value" not in missing.output + folder.output
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written
+
+
+@pytest.mark.parametrize("total, says", [
+    (14, "all 14 of its runs finished and are kept in"),
+    (1, "its run finished and is kept in"),
+])
+def test_ctrl_c_once_every_run_finished_says_the_same_command_only_writes(tmp_path, monkeypatch,
+                                                                          total, says):
+    """Ctrl-C after the last run, as the outputs were being made (the model world's figures,
+    the plot): the line said "14 of its 14 runs finished ...; the same command runs only the
+    other 0". It says that none is run again and the outputs are written."""
+    import microbench.experiments as experiments
+    journal = tmp_path / "compare.runs.jsonl"
+
+    def interrupted(name, **kwargs):
+        raise experiments.ExperimentInterrupted(name, journal, total, total)
+
+    monkeypatch.setattr(experiments, "run_experiment", interrupted)
+    result = mb("experiment", "compare", "--workers", "1", "--out", tmp_path)
+    assert result.exit_code == 130 and "Traceback" not in result.output
+    assert says in result.stderr and str(journal) in result.stderr
+    assert "the other 0" not in result.stderr
+    assert "only writes the outputs" in result.stderr

@@ -1859,3 +1859,46 @@ def test_model_samples_without_the_model_world_is_refused_not_ignored(tmp_path, 
         "error: --model-samples applies to --world model only (the simulator's empirical model); "
         "add --world model or drop it")
     assert not out.exists()
+
+
+def test_ctrl_c_after_the_last_run_then_the_same_command_only_writes(tmp_path, monkeypatch):
+    """Ctrl-C once every run had finished, as the outputs were being made: the line said
+    "3 of its 3 runs finished ...; the same command runs only the other 0", and the same
+    command then "3 of 3 runs finished earlier ...; running the other 0". Both now say that
+    nothing is run again, and the command runs nothing and writes the outputs."""
+    import dataclasses
+
+    from click.testing import CliRunner
+
+    import microbench.experiments as experiments
+    from microbench.cli import main
+    calls: list = []
+    _quick_runs_cut_once(monkeypatch, calls, lambda spec: spec.seed, lambda calls: False)
+    memory = experiments.EXPERIMENTS["memory"]
+    cut = [True]
+
+    def report_cut_once(results, folder, world):
+        if cut:
+            cut.clear()
+            raise KeyboardInterrupt  # a Ctrl-C as the plot is drawn
+        return memory.report(results, folder, world)
+
+    monkeypatch.setitem(experiments.EXPERIMENTS, "memory",
+                        dataclasses.replace(memory, report=report_cut_once))
+    out = tmp_path / "out"
+    command = ["experiment", "memory", "--runs", "3", "--episodes", "2", "--workers", "1",
+               "--out", str(out)]
+    first = CliRunner().invoke(main, command)
+    assert first.exit_code == 130, (first.output, first.exception)
+    assert "all 3 of its runs finished and are kept in" in first.stderr, first.stderr
+    assert "runs none of them again and only writes the outputs" in first.stderr
+    assert "the other 0" not in first.stderr
+    assert calls == [1, 2, 3] and not (out / "memory.csv").exists()
+    calls.clear()
+    again = CliRunner().invoke(main, command)
+    assert again.exit_code == 0, (again.output, again.exception)
+    assert calls == []
+    assert "3 of 3 runs finished earlier" in again.output, again.output
+    assert "none to run, writing the outputs" in again.output
+    assert "the other 0" not in again.output
+    assert (out / "memory.csv").exists()
