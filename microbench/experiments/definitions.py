@@ -197,11 +197,27 @@ def _episode_table(groups: dict[str, np.ndarray], label: str) -> list[str]:
     return lines
 
 
+#: What the `group` column of each experiment's CSV holds, with its unit.
+GROUP_COLUMNS = {"epsilon": "the exploration rate ε",
+                 "push-length": "the long push length L (mm)",
+                 "memory": "STM-Q's memory size M_max (outcomes kept per state-action pair)",
+                 "compare": "the learner", "value-map": "the learner"}
+
+
+def _data_line(name: str) -> str:
+    """What the columns of experiment `name`'s CSV (`write_csv`) are, units included."""
+    return (f"Data: `{name}.csv`, a row per run and episode: `group` is {GROUP_COLUMNS[name]}, "
+            "`learner` the learner's name, `seed` the run's seed, `episode` the episode's number "
+            "from 1, `steps` its pushes (to the goal, or to the episode cap where "
+            "`reached_goal` is 0).")
+
+
 def report_epsilon(results: list[RunResult], out: Path, world: str = "sim") -> str:
     groups = group_steps(results)
     plot_epsilon(results, out / "epsilon.png", world)
     return "\n".join(["## epsilon: steps per episode for several epsilon (paper Fig. 6)", "",
-                      *_episode_table(groups, "epsilon"), "", "![epsilon](epsilon.png)", ""])
+                      *_episode_table(groups, "epsilon"), "", _data_line("epsilon"), "",
+                      "![epsilon](epsilon.png)", ""])
 
 
 def report_memory(results: list[RunResult], out: Path, world: str = "sim") -> str:
@@ -213,7 +229,7 @@ def report_memory(results: list[RunResult], out: Path, world: str = "sim") -> st
              *_episode_table(groups, "M_max"), "",
              f"Worst run, {_tail_label(next(iter(groups.values())).shape[1])}: "
              + ", ".join(f"M_max {g}: {w:.0f}" for g, w in worst.items()), "",
-             "![memory](memory.png)", ""]
+             _data_line("memory"), "", "![memory](memory.png)", ""]
     return "\n".join(lines)
 
 
@@ -237,7 +253,8 @@ def report_push_length(results: list[RunResult], out: Path, world: str = "sim") 
             row += ([first, f"{paper_first:g}", fiftieth, f"{paper_50:g}", tail]
                     if learner == "stmq" else [first, fiftieth, tail])
         lines.append("| " + " | ".join(row) + " |")
-    return "\n".join([*lines, "", "![push length](push-length.png)", ""])
+    return "\n".join([*lines, "", _data_line("push-length"), "",
+                      "![push length](push-length.png)", ""])
 
 
 def report_compare(results: list[RunResult], out: Path, world: str = "sim") -> str:
@@ -268,7 +285,7 @@ def report_compare(results: list[RunResult], out: Path, world: str = "sim") -> s
     if next(iter(groups.values())).shape[1] < GOOD_POLICY_WINDOW:
         lines += ["", f"(\"-\": fewer than {GOOD_POLICY_WINDOW} episodes per run, too few to "
                   "tell whether a good policy was reached; run with more `--episodes`.)"]
-    return "\n".join([*lines, "", "![compare](compare.png)", ""])
+    return "\n".join([*lines, "", _data_line("compare"), "", "![compare](compare.png)", ""])
 
 
 def report_value_map(results: list[RunResult], out: Path, world: str = "sim") -> str:
@@ -290,9 +307,10 @@ def report_value_map(results: list[RunResult], out: Path, world: str = "sim") ->
     return "\n".join(["## value-map: the learnt V(x) over the camera's pixels (paper Fig. 10)", "",
                       f"One STM-Q learning (seed 1, {len(result.steps_per_episode)} episodes), "
                       "log colour scale (white: V = 0 or unreachable); pusher axes in red, green, "
-                      "blue, the goal in yellow. Data: value-map.npy.", "",
+                      "blue, the goal in yellow. The values: value-map.npy (V over the frame's pixels, "
+                      "NaN where a pixel is no state).", "",
                       *_value_map_table(task, geometry, v),
-                      "", "![value map](value-map.png)", ""])
+                      "", _data_line("value-map"), "", "![value map](value-map.png)", ""])
 
 
 def draw_value_map(image: np.ndarray, config, path: Path, *, episodes: int, learner: str,

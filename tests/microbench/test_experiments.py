@@ -1902,3 +1902,27 @@ def test_ctrl_c_after_the_last_run_then_the_same_command_only_writes(tmp_path, m
     assert "none to run, writing the outputs" in again.output
     assert "the other 0" not in again.output
     assert (out / "memory.csv").exists()
+
+
+@pytest.mark.parametrize("name, group_is", [
+    ("epsilon", "the exploration rate ε"), ("push-length", "the long push length L (mm)"),
+    ("memory", "STM-Q's memory size M_max"), ("compare", "the learner")])
+def test_each_report_says_what_its_csv_columns_are_with_their_units(tmp_path, name, group_is):
+    """The CSV's `group` column held the push length in mm, or ε, or M_max, or a learner, and
+    neither it nor the report said which (nor that `steps` are pushes): the report section now
+    names the CSV and what each column is."""
+    from microbench.experiments import EXPERIMENTS, RunResult
+    from microbench.experiments.definitions import write_csv
+    experiment = EXPERIMENTS[name]
+    results = [RunResult(spec=spec, steps_per_episode=[7 + spec.seed] * spec.episodes,
+                         reached_goal=[True] * spec.episodes, q_sha256="q", wall_s=0.0)
+               for spec in experiment.make_specs(1, 2)]
+    section = experiment.report(results, tmp_path, "sim")
+    write_csv(results, tmp_path / f"{name}.csv")
+    header = (tmp_path / f"{name}.csv").read_text().splitlines()[0].split(",")
+    assert f"`{name}.csv`" in section
+    assert f"`group` is {group_is}" in section
+    for column in header:
+        if column != "experiment":
+            assert f"`{column}`" in section, (column, section)
+    assert "`steps` its pushes" in section
