@@ -110,7 +110,27 @@ def make_learner(name: str, *, n_states: int, n_actions: int, seed: int, **param
     allowed.
     """
     cls = learner_class(name)
-    return cls(n_states=n_states, n_actions=n_actions, seed=seed, **params)
+    return _build(name, cls, n_states=n_states, n_actions=n_actions, seed=seed, **params)
+
+
+def _build(name: str, cls: type[Learner], **kwargs: Any) -> Learner:
+    """`cls(**kwargs)`. A plugin's class that fails otherwise than with a ValueError (its own
+    check of a parameter) raises ``LearnerPluginError`` naming its entry point, distribution
+    and what to do, not a traceback from inside the plugin."""
+    if name in LEARNERS:
+        return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ValueError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any failure of another package's code
+        plugin = _plugins.find(name)
+        where = plugin.where() if plugin is not None else f"learner plugin {name!r}"
+        dist = plugin.distribution.split(" ")[0] if plugin is not None else "its package"
+        raise LearnerPluginError(
+            f"{where} could not be built: {type(exc).__name__}: {exc}; fix the package or "
+            f"uninstall it (pip uninstall {dist})", learner=name, parameter="name", value=name,
+            allowed="a learner whose plugin can be used") from exc
 
 
 def load_learner(path: str | os.PathLike[str]) -> Learner:
@@ -132,7 +152,10 @@ def load_learner(path: str | os.PathLike[str]) -> Learner:
     params = {k[len("param."):]: v for k, v in d.items() if k.startswith("param.")}
     try:
         params = {k: _param_value(v) for k, v in params.items()}
-        learner = cls(n_states=n_states, n_actions=n_actions, seed=seed, **params)
+        learner = _build(name, cls, n_states=n_states, n_actions=n_actions, seed=seed, **params)
+    except LearnerPluginError as exc:
+        raise LearnerStateError(f"{where} is of learner {name!r}, which cannot be built here: "
+                                f"{exc}") from exc
     except (LearnerConfigError, ValueError) as exc:
         raise LearnerStateError(f"{where}: its parameters are invalid: {exc}") from exc
     try:

@@ -324,3 +324,39 @@ def test_a_script_that_imports_learners_alone_is_told_why_it_sees_no_plugin():
                          check=True, cwd=Path(__file__).resolve().parents[2]).stdout
     assert "unknown learner 'counting-q'" in out
     assert "plugins are read once `microbench` is imported, and it is not" in out
+
+
+FAULTY_LEARNER = {"faulty_lab/__init__.py": '''
+from learners.qlearning import QLearning
+
+
+class Licensed(QLearning):
+    """A learner whose constructor fails as a lab's might (its license server is down)."""
+
+    name = "licensed"
+
+    def __init__(self, **kwargs):
+        raise RuntimeError("license server unreachable")
+'''}
+
+
+def test_a_plugin_learner_that_raises_as_it_is_built_is_named_not_a_traceback(
+        tmp_path, monkeypatch):
+    """A plugin learner whose constructor raised (not a ValueError) ended `learn` with a
+    traceback from inside the plugin, exit 1, naming neither the entry point nor its
+    distribution."""
+    install(tmp_path / "site", monkeypatch, "faulty-lab", "0.4", FAULTY_LEARNER,
+            {"microbench.learners": {"licensed": "faulty_lab:Licensed"}})
+    from learners import LearnerPluginError, make_learner
+    try:
+        with pytest.raises(LearnerPluginError, match="license server unreachable"):
+            make_learner("licensed", n_states=4, n_actions=2, seed=0)
+        used = run("learn", "--config", TINY, "--learner", "licensed", "--episodes", "1")
+        assert used.exit_code == 2, used.output
+        text = " ".join(used.stderr.split())
+        assert ("learner plugin 'licensed' (entry point 'licensed = faulty_lab:Licensed' of "
+                "faulty-lab 0.4, group microbench.learners) could not be built: RuntimeError: "
+                "license server unreachable; fix the package or uninstall it (pip uninstall "
+                "faulty-lab)") in text
+    finally:
+        sys.modules.pop("faulty_lab", None)
