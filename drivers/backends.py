@@ -146,9 +146,30 @@ def check_spec(spec: str) -> None:
     elif name in _BUILTIN:
         check = None
     else:
-        check = getattr(_plugin(name).obj, "check_argument", None)
+        plugin = _plugin(name)
+        check = getattr(plugin.obj, "check_argument", None)
+        if check is not None:
+            _plugin_call(plugin, f"checking the argument {argument!r}", check, argument)
+        return
     if check is not None:
         check(argument)
+
+
+def _plugin_call(plugin: _plugins.Plugin, doing: str, fn: Callable, *args):
+    """`fn(*args)`, code of plugin `plugin`. A BackendError, DeviceError or ValueError (its
+    own words on a bad argument, value or device) passes as it is; any other exception is a
+    BackendError naming the entry point and its distribution, not a traceback from inside the
+    plugin."""
+    from .errors import DeviceError
+    try:
+        return fn(*args)
+    except (BackendError, DeviceError, ValueError):
+        raise
+    except Exception as exc:  # noqa: BLE001 - any failure of another package's code
+        raise BackendError(
+            f"{plugin.where()} raised {type(exc).__name__} while {doing}: {exc}; fix the "
+            f"package or uninstall it (pip uninstall {plugin.distribution.split(' ')[0]})"
+        ) from exc
 
 
 def open_bench(spec: str, settings: BenchSettings | None = None, seed: int = 0) -> GenericBench:
@@ -156,8 +177,13 @@ def open_bench(spec: str, settings: BenchSettings | None = None, seed: int = 0) 
     A plugin's factory must return a `GenericBench`: anything else is closed and refused with
     a BackendError naming the entry point."""
     name, argument = parse_spec(spec)
-    bench = _factory(name)(settings or BenchSettings(), int(seed), argument)
+    factory = _factory(name)
     plugin = _plugin(name)
+    if plugin is None:
+        bench = factory(settings or BenchSettings(), int(seed), argument)
+    else:
+        bench = _plugin_call(plugin, "building its bench", factory,
+                             settings or BenchSettings(), int(seed), argument)
     if plugin is not None and not isinstance(bench, GenericBench):
         close = getattr(bench, "close", None)
         if callable(close):

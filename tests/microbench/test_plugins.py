@@ -360,3 +360,48 @@ def test_a_plugin_learner_that_raises_as_it_is_built_is_named_not_a_traceback(
                 "faulty-lab)") in text
     finally:
         sys.modules.pop("faulty_lab", None)
+
+
+FAULTY_BENCH = {"faulty_bench/__init__.py": '''
+def build(settings, seed, argument):
+    """A GigE camera whose SDK is not there."""
+    raise RuntimeError("libgige.so not found")
+
+
+def check(argument):
+    raise TypeError("check() got a str")
+
+
+def build_checked(settings, seed, argument):
+    """Never opened: its argument's check fails first."""
+    raise AssertionError("opened")
+
+
+build_checked.check_argument = check
+'''}
+
+
+def test_a_plugin_backend_that_raises_is_named_not_a_traceback(tmp_path, monkeypatch):
+    """A plugin backend's factory (or check_argument) that raised anything but a BackendError,
+    DeviceError or ValueError ended `learn` with a traceback from inside the plugin, exit 1,
+    naming neither the entry point nor its distribution."""
+    install(tmp_path / "site", monkeypatch, "faulty-bench", "0.5", FAULTY_BENCH,
+            {"microbench.backends": {"gige": "faulty_bench:build",
+                                     "gige-checked": "faulty_bench:build_checked"}})
+    from drivers.backends import check_spec, open_bench
+    from drivers.errors import BackendError
+    try:
+        with pytest.raises(BackendError, match=r"backend plugin 'gige' \(entry point 'gige = "
+                                               r"faulty_bench:build' of faulty-bench 0.5.*raised "
+                                               r"RuntimeError while building its bench"):
+            open_bench("gige")
+        with pytest.raises(BackendError, match="raised TypeError while checking the argument 'x'"):
+            check_spec("gige-checked:x")
+        used = run("learn", "--config", TINY, "--backend", "gige", "--episodes", "1")
+        assert used.exit_code == 2, used.output
+        assert ("backend plugin 'gige' (entry point 'gige = faulty_bench:build' of faulty-bench "
+                "0.5, group microbench.backends) raised RuntimeError while building its bench: "
+                "libgige.so not found; fix the package or uninstall it (pip uninstall "
+                "faulty-bench)") in " ".join(used.stderr.split())
+    finally:
+        sys.modules.pop("faulty_bench", None)
