@@ -231,10 +231,10 @@ def bench(what, as_json):
     from .benchmarks import run_benchmarks
     try:
         results = run_benchmarks(what, echo=None if as_json else lambda m: click.echo(m, err=True))
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # Ctrl-C, or the replay session's SIGTERM / SIGHUP
         click.echo("interrupted: no figures (a benchmark's figures come from whole rounds)",
                    err=True)
-        sys.exit(interrupted_status(signal.SIGINT))
+        sys.exit(interrupted_status(getattr(exc, "signum", signal.SIGINT)))
     if as_json:
         click.echo(json.dumps(results))
     else:

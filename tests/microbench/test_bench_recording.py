@@ -82,3 +82,21 @@ def test_bench_recording_json_names_every_figure_of_the_recorder_benchmark(monke
     figures = json.loads(result.stdout)
     assert figures["recorder_frame_px"] == "128x128" and figures["recorder_n_steps"] == 5
     assert figures["recorder_bytes_per_step"] > figures["recorder_raw_frame_bytes"] == 128 * 128
+
+
+def test_bench_stopped_by_sigterm_in_its_replay_session_exits_143(monkeypatch):
+    """The strict replay's session turns SIGTERM into `Interrupted(SIGTERM)`; `bench` exited
+    130 for it, as for Ctrl-C, where every other command exits 128 + the signal."""
+    import signal
+
+    from click.testing import CliRunner
+
+    import microbench.replay_cmd as replay_cmd
+    from microbench.cli import main
+    from microbench.interrupts import Interrupted
+
+    def terminated(*args, **kwargs):
+        raise Interrupted(signal.SIGTERM)
+    monkeypatch.setattr(replay_cmd, "run_replay_benchmark", terminated)
+    cut = CliRunner().invoke(main, ["bench", "--what", "replay"])
+    assert cut.exit_code == 143 and "interrupted: no figures" in cut.stderr
