@@ -149,8 +149,22 @@ STALE_TEMPORARY_S = 600.0
 def write_atomically(path: Path, data: bytes) -> None:
     """Write `data` to `path` so that `path` holds either the old or the new content. The
     temporary file lies beside it (`.NAME.*.tmp`); those a killed writer left (older than
-    `STALE_TEMPORARY_S`) are removed once this write is in place."""
+    `STALE_TEMPORARY_S`) are removed once this write is in place. An `OSError` on the
+    temporary names `path` (the hidden temporary means nothing to the user)."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        _write_through_temporary(path, data)
+    except OSError as exc:
+        if exc.filename is None or Path(exc.filename).parent != path.parent \
+                or not Path(exc.filename).name.startswith(f".{path.name}."):
+            raise
+        raise OSError(exc.errno, exc.strerror, str(path)) from exc
+    remove_stale(path.parent, f".{glob.escape(path.name)}.*.tmp", STALE_TEMPORARY_S)
+    fsync_folder(path.parent)
+
+
+def _write_through_temporary(path: Path, data: bytes) -> None:
+    """`data` to a temporary beside `path`, then moved onto it (`write_atomically`)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, new_file_mode())  # mkstemp's 0600 would hide it from the group
@@ -165,5 +179,3 @@ def write_atomically(path: Path, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
-    remove_stale(path.parent, f".{glob.escape(path.name)}.*.tmp", STALE_TEMPORARY_S)
-    fsync_folder(path.parent)

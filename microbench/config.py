@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -633,6 +634,28 @@ def load_config(path: str | Path | None, *, given_checks: bool = True) -> Config
     if source != config.real.camera.source:
         camera = dataclasses.replace(config.real.camera, source=source)
         config = dataclasses.replace(config, real=dataclasses.replace(config.real, camera=camera))
+    return config
+
+
+def load_config_with(path: str | Path | None, given: dict, given_where: str, *,
+                     replace_error: Callable[[ValueError], ValueError] = lambda exc: exc
+                     ) -> Config:
+    """The configuration of file `path` (None: the defaults) with `given` applied
+    (`Config.replace` keys, such as a `--backend` of the command line), validated with every
+    check once: the backend's own on the backend that results, so that a real bench's file run
+    with `backend` given as "real" is not checked as a simulated design. `given_where` names
+    the given values in an error ("the command-line options"); a range that `Config.replace`
+    refuses raises `replace_error(exc)`."""
+    config = load_config(path, given_checks=not given)
+    if not given:
+        return config
+    try:
+        config = config.replace(**given)
+    except ValueError as exc:
+        raise replace_error(exc) from None
+    where = f"{path} with {given_where}" if path is not None else given_where
+    check_config(config, where)
+    check_given_config(config, where)
     return config
 
 

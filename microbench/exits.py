@@ -101,23 +101,12 @@ def config_or_fail(config_path: str | None, **overrides):
     """The configuration of `config_path` (None: the defaults) with the command line's
     `overrides` (`Config.replace` keys; None values are not given), validated with the checks
     across keys; a mistake exits with `USAGE` naming the file or the command line."""
-    from .config import (ConfigError, check_config, check_given_config, ignored_learner_keys,
-                         load_config)
+    from .config import ConfigError, ignored_learner_keys, load_config_with
     try:
         given = {k: v for k, v in overrides.items() if v is not None}
-        # the backend's own checks once, on the backend the command line may have changed: a
-        # real bench's file without `backend = "real"`, run with --backend real, is not checked
-        # as a simulated design
-        config = load_config(config_path, given_checks=not given)
-        if given:
-            try:
-                config = config.replace(**given)
-            except ValueError as exc:  # a range check of a section: name where the value came from
-                raise ValueError(_option_error_text(exc, given)) from None
-            where = (f"{config_path} with the command-line options" if config_path
-                     else "the command-line options")
-            check_config(config, where)
-            check_given_config(config, where)
+        config = load_config_with(
+            config_path, given, "the command-line options",
+            replace_error=lambda exc: ValueError(_option_error_text(exc, given)))
         if config_path is not None:
             ignored = ignored_learner_keys(config_path, config)
             if ignored:

@@ -38,7 +38,7 @@ from drivers.backends import open_bench
 from drivers.types import N_ACTIONS, Action
 from learners.defaults import MAX_SEED
 
-from .config import Config, ConfigError, check_config, check_given_config, load_config
+from .config import Config, ConfigError, load_config_with
 from .session import MAX_RESET_ROUNDS
 from .task import PushTask
 
@@ -132,19 +132,12 @@ class PushEnv(gym.Env):
 def _configuration(config, backend, seed) -> Config:
     """`config` (a TOML path, a `Config`, None: the defaults) with the `backend` and `seed`
     given (None: the configuration's). A file is checked, as the command line checks it, with
-    the backend's own checks once, on the backend it runs on (`exits.config_or_fail`)."""
+    the backend's own checks once, on the backend it runs on (`config.load_config_with`)."""
     given = {k: v for k, v in (("backend", backend), ("seed", seed)) if v is not None}
     if isinstance(config, Config):
         return config.replace(**given)
-    cfg = load_config(config, given_checks=not given)
-    if not given:
-        return cfg
-    cfg = cfg.replace(**given)
     arguments = "PushEnv(" + ", ".join(f"{k}={v!r}" for k, v in given.items()) + ")"
-    where = f"{config} with {arguments}" if config is not None else arguments
-    check_config(cfg, where)
-    check_given_config(cfg, where)
-    return cfg
+    return load_config_with(config, given, arguments)
 
 
 def _check_arguments(backend, config, seed, max_episode_steps, render_mode) -> None:

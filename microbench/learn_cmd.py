@@ -182,8 +182,6 @@ def _failed_write_text(exc: OSError, record: str | None, checkpoint: str | None,
     of a resume that extends the session, again)."""
     where = exc.filename or " or ".join(str(p) for p in (record, checkpoint) if p) \
         or "a session file"
-    if exc.filename and checkpoint and _is_temporary_of(exc.filename, checkpoint):
-        where = checkpoint  # its hidden temporary (`write_atomically`) means nothing to a user
     extend = f" --episodes {episodes}" if episodes is not None else ""
     resume = (f"; then resume with 'microbench learn --resume {checkpoint}{extend}'"
               if checkpoint and Path(checkpoint).exists() else "")
@@ -203,14 +201,6 @@ def _failed_write_text(exc: OSError, record: str | None, checkpoint: str | None,
         return (f"{where}: {exc.strerror}; make {Path(where).parent} writable again"
                 f"{resume}")
     return write_error_text(where, exc) + resume
-
-
-def _is_temporary_of(filename, path) -> bool:
-    """Whether `filename` is one of the temporary files `write_atomically` writes `path`
-    through (`.NAME.*.tmp` beside it)."""
-    filename, path = Path(filename), Path(path)
-    return (filename.parent.resolve() == path.parent.resolve()
-            and filename.name.startswith(f".{path.name}.") and filename.name.endswith(".tmp"))
 
 
 def _session_complete(checkpoint: str, episodes: int | None = None) -> bool:
