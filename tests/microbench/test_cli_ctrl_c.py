@@ -75,3 +75,36 @@ def test_calibrate_refuses_a_replay_backend_before_opening_it(tmp_path):
     assert result.exit_code == 2, result.output
     assert "is a recording, which has no stages to probe" in result.stderr
     assert "Traceback" not in result.output and not (tmp_path / "cal.json").exists()
+
+
+_SIGINT_WHILE_LOADING = """
+import importlib.abc, os, signal, sys
+
+class SigintOnCliImport(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "microbench.cli":  # a real SIGINT, delivered while the modules load
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+
+sys.meta_path.insert(0, SigintOnCliImport())
+sys.argv = ["microbench", "--version"]
+import microbench_entry
+microbench_entry.main()
+"""
+
+
+def test_ctrl_c_while_the_command_loads_exits_130_without_a_traceback():
+    """The first second of `microbench ...` is spent importing numpy, numba, gymnasium and
+    Rerun; a Ctrl-C then printed Python's KeyboardInterrupt traceback and exited 1."""
+    import subprocess
+    import sys
+    done = subprocess.run([sys.executable, "-c", _SIGINT_WHILE_LOADING], capture_output=True,
+                          text=True, timeout=120, cwd=Path(__file__).resolve().parents[2])
+    assert done.returncode == 130, (done.returncode, done.stderr)
+    assert done.stderr == "interrupted while starting: nothing was opened\n"
+
+
+def test_the_microbench_command_starts_through_the_entry_that_catches_ctrl_c():
+    from importlib.metadata import entry_points
+    (command,) = entry_points(group="console_scripts", name="microbench")
+    assert command.value == "microbench_entry:main"
