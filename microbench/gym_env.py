@@ -14,10 +14,15 @@ raised (a lost part, a stopped push).
 `backend` and `seed` left None are the configuration's (`backend` and `seed` of a TOML file;
 "sim" and 0 by default); a file is checked on the backend it runs on, as the command line
 checks it. The `seed` seeds the bench and the start states: two envs of one seed give the
-same episodes; `reset(seed=S)` reseeds both. In a Gymnasium vector env (`gym.make_vec`,
-`SyncVectorEnv`, `AsyncVectorEnv` with fork or spawn workers), whose `reset(seed=S)` seeds
-copy i with S + i, copy i runs the episodes of a `PushEnv(seed=S + i)`; copies built from the
-same arguments and never reset with a seed share `seed`, and so start in the same states.
+same episodes; `reset(seed=S)` reseeds both, closing the bench and opening it anew from S. If
+that opening fails, `reset` raises its error, with a note saying that the env has no open
+bench; until a `reset` opens one, `step` and `render` raise Gymnasium's `ResetNeeded` naming
+that failure, and the next `reset()` (seed or none) tries to open it again (from S, without a
+seed: its episodes are then those `reset(seed=S)` would have started). In a Gymnasium vector
+env (`gym.make_vec`, `SyncVectorEnv`, `AsyncVectorEnv` with fork or spawn workers), whose
+`reset(seed=S)` seeds copy i with S + i, copy i runs the episodes of a `PushEnv(seed=S + i)`;
+copies built from the same arguments and never reset with a seed share `seed`, and so start in
+the same states.
 
 Arguments are checked before the bench opens: a `backend` that is not a name (a string), a
 `config` that is not a path or a `Config`, a `render_mode` other than None or "rgb_array",
@@ -68,6 +73,8 @@ class PushEnv(gym.Env):
         # The seed is kept too: Gymnasium's `np_random_seed` property replaces the generator
         # with an unseeded one when it finds none.
         self._np_random, self._np_random_seed = gym.utils.seeding.np_random(self.config.seed)
+        # set while a seeded reset's bench failed to open: (its seed, what failed)
+        self._unopened: tuple[int, str] | None = None
 
     def _info(self, observation, contact=None) -> dict:
         loc = observation.location
@@ -81,8 +88,9 @@ class PushEnv(gym.Env):
         if seed is not None:
             # A seeded reset rebuilds the bench from that seed, so the world's friction draws
             # and the camera noise repeat too (what Gymnasium's determinism check asks).
-            self.bench.close()
-            self.bench = open_bench(self.config.backend, self.config.bench, seed=int(seed))
+            self._reopen_bench(int(seed))
+        elif self._unopened is not None:
+            self._reopen_bench(self._unopened[0])
         rng = self.np_random
         if self.bench.can_place_part:
             state = self.task.random_start_state(rng)
@@ -102,7 +110,32 @@ class PushEnv(gym.Env):
         self._steps = 0
         return int(self._state), self._info(observation)
 
+    def _reopen_bench(self, seed: int) -> None:
+        """Close the bench and open it anew from `seed`. If opening fails, its error is raised
+        with a note that the env has no open bench, and the env keeps `seed` and the failure
+        (`_unopened`) for `step`, `render` and the next `reset` (module docstring)."""
+        self.bench.close()
+        try:
+            self.bench = open_bench(self.config.backend, self.config.bench, seed=seed)
+        except BaseException as exc:
+            self._unopened = (seed, f"{type(exc).__name__}: {exc}")
+            exc.add_note(f"PushEnv.reset(seed={seed}) closed the {self.config.backend} bench to "
+                         "open it anew from that seed, and opening it failed: the env has no "
+                         f"open bench; call reset() to try again (from seed {seed}), or close()")
+            raise
+        self._unopened = None
+
+    def _check_bench_open(self, call: str) -> None:
+        """`ResetNeeded` for `call` while a seeded reset's bench failed to open."""
+        if self._unopened is not None:
+            seed, failure = self._unopened
+            raise gym.error.ResetNeeded(
+                f"PushEnv.{call}: the env has no open bench: reset(seed={seed}) closed the "
+                f"{self.config.backend} bench to open it anew, and opening it failed ({failure}); "
+                f"call reset() to try again (from seed {seed})")
+
     def step(self, action):
+        self._check_bench_open("step()")
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         report, observation = self.bench.push(Action.from_index(int(action)))
@@ -116,6 +149,7 @@ class PushEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
+        self._check_bench_open("render()")
         from .overlay import draw_overlay
         obs = self.bench.last_observation
         if obs is None:

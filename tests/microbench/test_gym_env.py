@@ -193,3 +193,46 @@ def test_a_reset_without_pushes_after_a_failed_step_observes_the_part_again():
         assert info["frame_sequence"] > 0
     finally:
         env.close()
+
+
+def test_a_seeded_reset_whose_bench_fails_to_open_says_so_and_the_next_reset_opens_it(
+        monkeypatch):
+    """`reset(seed=S)` closes the bench to open it anew from S. When that opening failed, the
+    env kept the closed bench, and the next `step` pushed on it. Now the error carries a note
+    that the env has no open bench, `step` and `render` raise `ResetNeeded` naming the
+    failure, and the next `reset()` opens the bench again from S: its episode is the one
+    `reset(seed=S)` starts."""
+    import microbench.gym_env as gym_env
+    from drivers.errors import DeviceConnectionError
+
+    opened = gym_env.open_bench
+
+    def unplugged(backend, settings, seed):
+        raise DeviceConnectionError("camera unplugged")
+
+    env = PushEnv(seed=0, render_mode="rgb_array")
+    try:
+        env.reset()
+        monkeypatch.setattr(gym_env, "open_bench", unplugged)
+        with pytest.raises(DeviceConnectionError, match="camera unplugged") as failed:
+            env.reset(seed=5)
+        assert any("PushEnv.reset(seed=5)" in note and "no open bench" in note
+                   and "call reset() to try again (from seed 5)" in note
+                   for note in failed.value.__notes__)
+        with pytest.raises(gym.error.ResetNeeded, match=r"step\(\).*reset\(seed=5\).*"
+                                                        "DeviceConnectionError: camera unplugged"):
+            env.step(0)
+        with pytest.raises(gym.error.ResetNeeded, match="camera unplugged"):
+            env.render()
+        with pytest.raises(DeviceConnectionError):  # it tries again, and fails again
+            env.reset()
+        monkeypatch.setattr(gym_env, "open_bench", opened)
+        state, info = env.reset()
+        after = env.step(3)
+    finally:
+        env.close()
+    fresh = PushEnv(seed=0)
+    try:
+        assert (fresh.reset(seed=5), fresh.step(3)) == ((state, info), after)
+    finally:
+        fresh.close()
