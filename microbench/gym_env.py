@@ -27,8 +27,11 @@ the same states.
 Arguments are checked before the bench opens: a `backend` that is not a name (a string), a
 `config` that is not a path or a `Config`, a `render_mode` other than None or "rgb_array",
 a `max_episode_steps` that is not a positive whole number, or a `seed` outside 0 to
-`MAX_SEED` raise `ConfigError` naming the argument and what it accepts. `render()` before the
-first `reset()` raises Gymnasium's `ResetNeeded`.
+`MAX_SEED` raise `ConfigError` naming the argument and what it accepts; so does a `seed` of
+`reset` outside that range (the seeds the configuration, the command line and checkpoints
+hold), before the env changes (a vector env of N copies resets copy i with S + i, so S + N - 1
+must lie within it too). `render()` before the first `reset()` raises Gymnasium's
+`ResetNeeded`.
 """
 
 from __future__ import annotations
@@ -84,11 +87,17 @@ class PushEnv(gym.Env):
         return info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode (Gymnasium's `reset`). A `seed` is checked as the constructor's
+        (`ConfigError` outside 0 to `MAX_SEED`) before anything changes; see the module
+        docstring for what a seeded reset does and what follows when its bench fails to open."""
+        if seed is not None:
+            _check_seed(seed, "PushEnv.reset")
+            seed = int(seed)
         super().reset(seed=seed)
         if seed is not None:
             # A seeded reset rebuilds the bench from that seed, so the world's friction draws
             # and the camera noise repeat too (what Gymnasium's determinism check asks).
-            self._reopen_bench(int(seed))
+            self._reopen_bench(seed)
         elif self._unopened is not None:
             self._reopen_bench(self._unopened[0])
         rng = self.np_random
@@ -174,10 +183,21 @@ def _configuration(config, backend, seed) -> Config:
     return load_config_with(config, given, arguments)
 
 
+def _whole(value) -> bool:
+    """Whether `value` is a whole number (a Python or NumPy integer, not a bool)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _check_seed(seed, call: str) -> None:
+    """`ConfigError` naming `call` for a `seed` that is not a whole number from 0 to
+    `MAX_SEED`, the seeds the configuration, the command line and checkpoints hold."""
+    if not _whole(seed) or not 0 <= seed <= MAX_SEED:
+        raise ConfigError(f"{call}: seed = {seed!r} is not allowed; expected a whole number "
+                          f"from 0 to {MAX_SEED} (2**63 - 1), or None")
+
+
 def _check_arguments(backend, config, seed, max_episode_steps, render_mode) -> None:
     """`ConfigError` for an argument of `PushEnv` it cannot run with (module docstring)."""
-    def whole(value) -> bool:
-        return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
     if backend is not None and not isinstance(backend, str):
         raise ConfigError(f"PushEnv: backend = {backend!r} is not allowed; expected a backend "
                           "name such as 'sim', 'hil' or 'replay:RUN.mcap' (`microbench learn "
@@ -188,10 +208,9 @@ def _check_arguments(backend, config, seed, max_episode_steps, render_mode) -> N
     if render_mode is not None and render_mode not in PushEnv.metadata["render_modes"]:
         raise ConfigError(f"PushEnv: render_mode = {render_mode!r} is not supported; expected "
                           "None or one of " + ", ".join(map(repr, PushEnv.metadata["render_modes"])))
-    if not whole(max_episode_steps) or max_episode_steps < 1:
+    if not _whole(max_episode_steps) or max_episode_steps < 1:
         raise ConfigError(f"PushEnv: max_episode_steps = {max_episode_steps!r} is not allowed; "
                           "expected a whole number >= 1 (the steps after which an episode is "
                           "truncated)")
-    if seed is not None and (not whole(seed) or not 0 <= seed <= MAX_SEED):
-        raise ConfigError(f"PushEnv: seed = {seed!r} is not allowed; expected a whole number "
-                          f"from 0 to {MAX_SEED}")
+    if seed is not None:
+        _check_seed(seed, "PushEnv")

@@ -1,5 +1,6 @@
 """The Gymnasium environment's arguments and render contract (microbench/gym_env.py)."""
 
+import re
 from pathlib import Path
 
 import gymnasium as gym
@@ -27,6 +28,36 @@ def test_bad_arguments_are_refused_by_name_before_the_bench_opens(kwargs, named,
     monkeypatch.setattr(gym_env, "open_bench", lambda *a, **k: pytest.fail("bench opened"))
     with pytest.raises(ConfigError, match=named):
         PushEnv(**kwargs)
+
+
+@pytest.mark.parametrize("seed", [2**63, 2**64, -1, True, 1.5])
+def test_a_reset_seed_outside_the_seeds_the_configuration_holds_is_refused_by_value(seed):
+    """`reset(seed=S)` took any seed Gymnasium's seeding takes: one above 2**63 - 1 (which no
+    configuration, --seed or checkpoint holds) opened the bench from it, and True was seed 1.
+    Now it is refused, as the constructor's, naming the value and the range, and the env is
+    as it was: the next `reset()` starts the episode it would have started."""
+    env, twin = PushEnv(seed=2), PushEnv(seed=2)
+    try:
+        bench = env.bench
+        with pytest.raises(ConfigError, match=re.escape(f"PushEnv.reset: seed = {seed!r} is not "
+                                                        "allowed; expected a whole number from 0 "
+                                                        "to 9223372036854775807")):
+            env.reset(seed=seed)
+        assert env.bench is bench and env.reset() == twin.reset()
+    finally:
+        env.close()
+        twin.close()
+
+
+def test_a_reset_seed_may_be_a_numpy_integer_as_the_constructor_s():
+    """A seed drawn with NumPy (np.int64) is taken by `reset` as by `PushEnv(seed=...)`; it
+    was Gymnasium's "Seed must be a python integer"."""
+    env, twin = PushEnv(seed=0), PushEnv(seed=0)
+    try:
+        assert env.reset(seed=np.int64(9)) == twin.reset(seed=9)
+    finally:
+        env.close()
+        twin.close()
 
 
 def test_render_before_reset_says_reset_first():
