@@ -158,18 +158,15 @@ def check_spec(spec: str) -> None:
 def _plugin_call(plugin: _plugins.Plugin, doing: str, fn: Callable, *args):
     """`fn(*args)`, code of plugin `plugin`. A BackendError, DeviceError or ValueError (its
     own words on a bad argument, value or device) passes as it is; any other exception is a
-    BackendError naming the entry point and its distribution, not a traceback from inside the
-    plugin."""
+    BackendError naming the entry point, its distribution and what to do (`Plugin.failure`),
+    not a traceback from inside the plugin."""
     from .errors import DeviceError
     try:
         return fn(*args)
     except (BackendError, DeviceError, ValueError):
         raise
     except Exception as exc:  # noqa: BLE001 - any failure of another package's code
-        raise BackendError(
-            f"{plugin.where()} raised {type(exc).__name__} while {doing}: {exc}; fix the "
-            f"package or uninstall it (pip uninstall {plugin.distribution.split(' ')[0]})"
-        ) from exc
+        raise BackendError(plugin.failure(doing, exc)) from exc
 
 
 def open_bench(spec: str, settings: BenchSettings | None = None, seed: int = 0) -> GenericBench:

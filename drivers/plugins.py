@@ -58,6 +58,15 @@ class Plugin:
         return (f"{self.label()} (entry point '{self.name} = {self.value}' of "
                 f"{self.distribution}, group {self.group})")
 
+    def failure(self, doing: str, exc: BaseException) -> str:
+        """"WHERE raised TYPE while DOING: MESSAGE; fix the package or uninstall it (pip
+        uninstall DIST)": the error for the plugin's code that failed while `doing`."""
+        return f"{self.where()} raised {type(exc).__name__} while {doing}: {exc}; {self.remedy()}"
+
+    def remedy(self) -> str:
+        """What to do about a plugin that fails: fix its package or uninstall it."""
+        return f"fix the package or uninstall it (pip uninstall {self.distribution.split(' ')[0]})"
+
 
 def distribution_text(entry_point: metadata.EntryPoint) -> str:
     """`name version` of the distribution that declares `entry_point`."""
@@ -139,8 +148,7 @@ class EntryPointGroup:
         # sys.exit when its SDK is missing would end a listing or --help, naming nothing)
         except (Exception, SystemExit) as exc:  # noqa: BLE001
             return _broken(plugin, f"{plugin.where()} cannot be imported: {type(exc).__name__}: "
-                                   f"{exc}; fix the package or uninstall it (pip uninstall "
-                                   f"{plugin.distribution.split(' ')[0]})")
+                                   f"{exc}; {plugin.remedy()}")
         problem = self._problem(name, obj)
         if problem is not None:
             return _broken(plugin, f"{plugin.where()} {problem}")

@@ -57,6 +57,7 @@ from .defaults import (
     MAX_SEED,
     SMALLEST_NORMAL,
 )
+from . import plugins as _plugins
 from .errors import LearnerConfigError, LearnerStateError
 
 __all__ = [
@@ -525,7 +526,9 @@ class Learner(abc.ABC):
         for key, value in self.params.items():
             d["param." + key] = value.copy() if isinstance(value, np.ndarray) else value
         d.update(rng_to_state(self.rng))
-        for key, value in self._extra_state().items():
+        with _plugins.failure_named(type(self), "saving its state (_extra_state)"):
+            extra = self._extra_state()
+        for key, value in extra.items():
             d["model." + key] = value
         return d
 
@@ -608,13 +611,16 @@ class Learner(abc.ABC):
         self.terminal[...] = terminal
         self.steps = steps
         extra = {k[len("model."):]: v for k, v in d.items() if k.startswith("model.")}
-        try:
-            self._load_extra_state(extra)
-        except KeyError as exc:
-            raise LearnerStateError(
-                f"{self.name}: checkpoint lacks the entry 'model.{exc.args[0]}'") from exc
-        except (ValueError, IndexError, TypeError) as exc:
-            raise LearnerStateError(f"{self.name}: malformed model in checkpoint: {exc}") from exc
+        with _plugins.failure_named(type(self), "loading its state (_load_extra_state)",
+                                    passes=(LearnerStateError,)):
+            try:
+                self._load_extra_state(extra)
+            except KeyError as exc:
+                raise LearnerStateError(f"{_plugins.who(type(self))}: checkpoint lacks the "
+                                        f"entry 'model.{exc.args[0]}'") from exc
+            except (ValueError, IndexError, TypeError) as exc:
+                raise LearnerStateError(f"{_plugins.who(type(self))}: malformed model in "
+                                        f"checkpoint: {exc}") from exc
 
     @abc.abstractmethod
     def _extra_state(self) -> dict[str, np.ndarray | int | float | str]:

@@ -15,14 +15,19 @@ This package imports nothing of ours, so it does not read entry points itself: `
 when imported, gives it its loader (`set_loader`: `drivers.plugins.EntryPointGroup` of `GROUP`
 with `problem`, read lazily, each plugin imported once). Until then no plugin is seen: `find`
 is None and `all_plugins` empty, and only the built-in learners are known.
+
+A plugin's class that fails as it is built or saves or loads its state (`failure_named`, used
+by `registry` and `base.Learner`) raises `LearnerPluginError` naming its entry point and
+distribution, in the words `drivers.plugins.Plugin.failure` gives a backend's failure too.
 """
 
 from __future__ import annotations
 
+import contextlib
 import inspect
-from typing import Any
+from typing import Any, Iterator
 
-from .base import Learner
+from .errors import LearnerPluginError
 
 GROUP = "microbench.learners"
 
@@ -31,7 +36,8 @@ _loader = None  # the EntryPointGroup microbench gives (set_loader)
 
 def set_loader(loader) -> None:
     """Read the plugins with `loader` (an object with `find(name)`, `all()` and
-    `warn_once(key, message)`, as `drivers.plugins.EntryPointGroup`)."""
+    `warn_once(key, message)`, as `drivers.plugins.EntryPointGroup`, whose plugins have
+    `where()` and `failure(doing, exc)`, as `drivers.plugins.Plugin`)."""
     global _loader
     _loader = loader
 
@@ -58,9 +64,48 @@ def warn_once(key: str, message: str) -> None:
         _loader.warn_once(key, message)
 
 
+def plugin_of(cls: type):
+    """The usable plugin whose learner class is `cls` or a base of it; None for a class of this
+    package (no plugin is read) or of no plugin."""
+    if cls.__module__.split(".")[0] == __name__.split(".")[0]:
+        return None
+    plugin = find(getattr(cls, "name", ""))
+    if plugin is None or plugin.obj is None or not issubclass(cls, plugin.obj):
+        return None
+    return plugin
+
+
+def who(cls: type) -> str:
+    """How errors name a learner of class `cls`: its plugin's entry point and distribution
+    (`where()`) for a plugin's class, else its name."""
+    plugin = plugin_of(cls)
+    return cls.name if plugin is None else plugin.where()
+
+
+@contextlib.contextmanager
+def failure_named(cls: type, doing: str,
+                  passes: tuple[type[BaseException], ...] = ()) -> Iterator[None]:
+    """Run the body, code of the learner class `cls` `doing` something ("saving its state").
+    When `cls` is a plugin's (`plugin_of`), an exception other than `passes` is a
+    `LearnerPluginError` naming its entry point, distribution and what to do
+    (`Plugin.failure`), not a traceback from inside the plugin; else it passes as it is."""
+    try:
+        yield
+    except passes:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any failure of another package's code
+        plugin = plugin_of(cls)
+        if plugin is None:
+            raise
+        raise LearnerPluginError(plugin.failure(doing, exc), learner=plugin.name,
+                                 parameter="name", value=plugin.name,
+                                 allowed="a learner whose plugin can be used") from exc
+
+
 def problem(name: str, obj: Any) -> str | None:
     """What makes `obj`, imported for the entry point `name`, no learner plugin (module doc),
     as the rest of a sentence that begins with the plugin's entry point; None when it is one."""
+    from .base import Learner  # imported here: `base` names its plugins' errors with this module
     if not (isinstance(obj, type) and issubclass(obj, Learner)):
         return (f"is {type(obj).__name__} {obj!r}, not a subclass of learners.base.Learner; "
                 "point the entry point at the learner's class")

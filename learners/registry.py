@@ -110,27 +110,15 @@ def make_learner(name: str, *, n_states: int, n_actions: int, seed: int, **param
     allowed.
     """
     cls = learner_class(name)
-    return _build(name, cls, n_states=n_states, n_actions=n_actions, seed=seed, **params)
+    return _build(cls, n_states=n_states, n_actions=n_actions, seed=seed, **params)
 
 
-def _build(name: str, cls: type[Learner], **kwargs: Any) -> Learner:
+def _build(cls: type[Learner], **kwargs: Any) -> Learner:
     """`cls(**kwargs)`. A plugin's class that fails otherwise than with a ValueError (its own
     check of a parameter) raises ``LearnerPluginError`` naming its entry point, distribution
-    and what to do, not a traceback from inside the plugin."""
-    if name in LEARNERS:
+    and what to do, not a traceback from inside the plugin (``plugins.failure_named``)."""
+    with _plugins.failure_named(cls, "building its learner", passes=(ValueError,)):
         return cls(**kwargs)
-    try:
-        return cls(**kwargs)
-    except ValueError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - any failure of another package's code
-        plugin = _plugins.find(name)
-        where = plugin.where() if plugin is not None else f"learner plugin {name!r}"
-        dist = plugin.distribution.split(" ")[0] if plugin is not None else "its package"
-        raise LearnerPluginError(
-            f"{where} could not be built: {type(exc).__name__}: {exc}; fix the package or "
-            f"uninstall it (pip uninstall {dist})", learner=name, parameter="name", value=name,
-            allowed="a learner whose plugin can be used") from exc
 
 
 def load_learner(path: str | os.PathLike[str]) -> Learner:
@@ -152,7 +140,7 @@ def load_learner(path: str | os.PathLike[str]) -> Learner:
     params = {k[len("param."):]: v for k, v in d.items() if k.startswith("param.")}
     try:
         params = {k: _param_value(v) for k, v in params.items()}
-        learner = _build(name, cls, n_states=n_states, n_actions=n_actions, seed=seed, **params)
+        learner = _build(cls, n_states=n_states, n_actions=n_actions, seed=seed, **params)
     except LearnerPluginError as exc:
         raise LearnerStateError(f"{where} is of learner {name!r}, which cannot be built here: "
                                 f"{exc}") from exc

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import tomllib
 
 from drivers.backends import open_bench
-from learners import LearnerError, distance_initial_values, learner_class, make_learner
+from learners import LearnerError, LearnerPluginError, distance_initial_values, learner_class, make_learner
 from replay import schema as replay_schema
 
 from .checkpoint import Checkpoint, CheckpointError
@@ -271,12 +271,15 @@ def _prepare(session: Session, restored, first, old_segments, sinks: list, force
     """Restore `session` from `restored` (read from the file `resume`) if given, and give it
     its sinks (appended to `sinks` as they are made, so that a failure closes those made); then
     call `session_hook`. A checkpoint whose learner, counters or generators do not fit raises
-    `CheckpointError` naming `resume`."""
+    `CheckpointError` naming `resume`; a plugin learner whose code fails as it loads raises
+    `LearnerPluginError` naming the plugin (`learners.plugins.failure_named`)."""
     config, task = session.config, session.task
     sink_states = {}
     if restored is not None:
         try:
             sink_states = session.restore(restored)
+        except LearnerPluginError:  # the plugin's code failed, not the file: it names the plugin
+            raise
         except (LearnerError, AttributeError, IndexError, KeyError, TypeError, ValueError,
                 OverflowError) as exc:  # OverflowError: an integer no generator or array holds
             raise _damaged(resume, exc) from None

@@ -355,8 +355,8 @@ def test_a_plugin_learner_that_raises_as_it_is_built_is_named_not_a_traceback(
         assert used.exit_code == 2, used.output
         text = " ".join(used.stderr.split())
         assert ("learner plugin 'licensed' (entry point 'licensed = faulty_lab:Licensed' of "
-                "faulty-lab 0.4, group microbench.learners) could not be built: RuntimeError: "
-                "license server unreachable; fix the package or uninstall it (pip uninstall "
+                "faulty-lab 0.4, group microbench.learners) raised RuntimeError while building "
+                "its learner: license server unreachable; fix the package or uninstall it (pip uninstall "
                 "faulty-lab)") in text
     finally:
         sys.modules.pop("faulty_lab", None)
@@ -405,3 +405,70 @@ def test_a_plugin_backend_that_raises_is_named_not_a_traceback(tmp_path, monkeyp
                 "faulty-bench)") in " ".join(used.stderr.split())
     finally:
         sys.modules.pop("faulty_bench", None)
+
+
+FRAGILE_LEARNER = {"fragile_lab/__init__.py": '''
+import os
+
+from learners.qlearning import QLearning
+
+
+class Fragile(QLearning):
+    """A learner whose model lives on a server that may fail (FRAGILE_FAILS says when)."""
+
+    name = "fragile"
+
+    def _extra_state(self):
+        if os.environ.get("FRAGILE_FAILS") == "save":
+            raise RuntimeError("model server unreachable")
+        return super()._extra_state()
+
+    def _load_extra_state(self, d):
+        if os.environ.get("FRAGILE_FAILS") == "load":
+            raise RuntimeError("model server unreachable")
+        if os.environ.get("FRAGILE_FAILS") == "malformed":
+            raise ValueError("model.visits has the wrong shape")
+        super()._load_extra_state(d)
+'''}
+FRAGILE_WHERE = ("learner plugin 'fragile' (entry point 'fragile = fragile_lab:Fragile' of "
+                 "fragile-lab 0.6, group microbench.learners)")
+
+
+def test_a_plugin_learner_whose_state_methods_fail_is_named_when_it_saves_and_resumes(
+        tmp_path, monkeypatch):
+    """A plugin learner's `_extra_state` (a checkpoint written) or `_load_extra_state` (one
+    resumed) that raised ended `learn` with a traceback from inside the plugin, and a model
+    the plugin found malformed was "fragile: malformed model": neither named the entry point
+    or its distribution. Now the failure is the plugin's error, exit 2, as its constructor's;
+    a resume that fails in the plugin's code is not called damaged session data."""
+    install(tmp_path / "site", monkeypatch, "fragile-lab", "0.6", FRAGILE_LEARNER,
+            {"microbench.learners": {"fragile": "fragile_lab:Fragile"}})
+    ckpt = tmp_path / "run.ckpt.npz"
+    try:
+        made = run("learn", "--config", TINY, "--learner", "fragile", "--episodes", "1",
+                   "--checkpoint", str(ckpt), "--json")
+        assert made.exit_code == 0, made.output
+
+        monkeypatch.setenv("FRAGILE_FAILS", "load")
+        resumed = run("learn", "--resume", str(ckpt), "--episodes", "2")
+        assert resumed.exit_code == 2, resumed.output
+        text = " ".join(resumed.stderr.split())
+        assert (f"{FRAGILE_WHERE} raised RuntimeError while loading its state "
+                "(_load_extra_state): model server unreachable; fix the package or uninstall "
+                "it (pip uninstall fragile-lab)") in text
+        assert "damaged" not in text
+
+        monkeypatch.setenv("FRAGILE_FAILS", "malformed")
+        resumed = run("learn", "--resume", str(ckpt), "--episodes", "2")
+        assert resumed.exit_code == 2, resumed.output
+        assert (f"{FRAGILE_WHERE}: malformed model in checkpoint: model.visits has the wrong "
+                "shape") in " ".join(resumed.stderr.split())
+
+        monkeypatch.setenv("FRAGILE_FAILS", "save")
+        saved = run("learn", "--config", TINY, "--learner", "fragile", "--episodes", "1",
+                    "--checkpoint", str(tmp_path / "new.ckpt.npz"))
+        assert saved.exit_code == 2, saved.output
+        assert (f"{FRAGILE_WHERE} raised RuntimeError while saving its state (_extra_state): "
+                "model server unreachable; fix the package") in " ".join(saved.stderr.split())
+    finally:
+        sys.modules.pop("fragile_lab", None)
