@@ -156,15 +156,18 @@ def check_spec(spec: str) -> None:
 
 
 def _plugin_call(plugin: _plugins.Plugin, doing: str, fn: Callable, *args):
-    """`fn(*args)`, code of plugin `plugin`. A BackendError, DeviceError or ValueError (its
-    own words on a bad argument, value or device) passes as it is; any other exception is a
-    BackendError naming the entry point, its distribution and what to do (`Plugin.failure`),
-    not a traceback from inside the plugin."""
+    """`fn(*args)`, code of plugin `plugin`. A BackendError or DeviceError (its own words on a
+    bad argument or device) passes as it is; another ValueError (its own refusal of a value) is
+    a BackendError of its words after the entry point (`Plugin.refusal`); any other exception
+    is a BackendError naming the entry point, its distribution and what to do
+    (`Plugin.failure`), not a traceback from inside the plugin."""
     from .errors import DeviceError
     try:
         return fn(*args)
-    except (BackendError, DeviceError, ValueError):
+    except (BackendError, DeviceError):
         raise
+    except ValueError as exc:
+        raise BackendError(plugin.refusal(exc)) from exc
     except Exception as exc:  # noqa: BLE001 - any failure of another package's code
         raise BackendError(plugin.failure(doing, exc)) from exc
 

@@ -63,6 +63,10 @@ class Plugin:
         uninstall DIST)": the error for the plugin's code that failed while `doing`."""
         return f"{self.where()} raised {type(exc).__name__} while {doing}: {exc}; {self.remedy()}"
 
+    def refusal(self, exc: BaseException) -> str:
+        """"WHERE: MESSAGE": the plugin's own refusal of a value (its ValueError), named."""
+        return f"{self.where()}: {exc}"
+
     def remedy(self) -> str:
         """What to do about a plugin that fails: fix its package or uninstall it."""
         return f"fix the package or uninstall it (pip uninstall {self.distribution.split(' ')[0]})"

@@ -18,7 +18,9 @@ is None and `all_plugins` empty, and only the built-in learners are known.
 
 A plugin's class that fails as it is built or saves or loads its state (`failure_named`, used
 by `registry` and `base.Learner`) raises `LearnerPluginError` naming its entry point and
-distribution, in the words `drivers.plugins.Plugin.failure` gives a backend's failure too.
+distribution, in the words `drivers.plugins.Plugin.failure` gives a backend's failure too; its
+constructor's own ValueError is a `LearnerConfigError` of its words after the entry point
+(`refusal`, as `Plugin.refusal` for a backend's).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import contextlib
 import inspect
 from typing import Any, Iterator
 
-from .errors import LearnerPluginError
+from .errors import LearnerConfigError, LearnerPluginError
 
 GROUP = "microbench.learners"
 
@@ -37,7 +39,7 @@ _loader = None  # the EntryPointGroup microbench gives (set_loader)
 def set_loader(loader) -> None:
     """Read the plugins with `loader` (an object with `find(name)`, `all()` and
     `warn_once(key, message)`, as `drivers.plugins.EntryPointGroup`, whose plugins have
-    `where()` and `failure(doing, exc)`, as `drivers.plugins.Plugin`)."""
+    `where()`, `failure(doing, exc)` and `refusal(exc)`, as `drivers.plugins.Plugin`)."""
     global _loader
     _loader = loader
 
@@ -100,6 +102,16 @@ def failure_named(cls: type, doing: str,
         raise LearnerPluginError(plugin.failure(doing, exc), learner=plugin.name,
                                  parameter="name", value=plugin.name,
                                  allowed="a learner whose plugin can be used") from exc
+
+
+def refusal(cls: type, exc: ValueError) -> ValueError:
+    """The error for a plugin class `cls`'s own ValueError `exc` (its refusal of a value): a
+    `LearnerConfigError` of its words after the entry point (`Plugin.refusal`); `exc` itself
+    when `cls` is no plugin's."""
+    plugin = plugin_of(cls)
+    if plugin is None:
+        return exc
+    return LearnerConfigError(plugin.refusal(exc), learner=plugin.name)
 
 
 def problem(name: str, obj: Any) -> str | None:

@@ -114,11 +114,18 @@ def make_learner(name: str, *, n_states: int, n_actions: int, seed: int, **param
 
 
 def _build(cls: type[Learner], **kwargs: Any) -> Learner:
-    """`cls(**kwargs)`. A plugin's class that fails otherwise than with a ValueError (its own
-    check of a parameter) raises ``LearnerPluginError`` naming its entry point, distribution
-    and what to do, not a traceback from inside the plugin (``plugins.failure_named``)."""
+    """`cls(**kwargs)`. A plugin's class whose own check of a parameter raises a ValueError
+    (not a ``LearnerConfigError``: the base class's checks already name the learner) raises a
+    ``LearnerConfigError`` of its words after the entry point (``plugins.refusal``); one that
+    fails otherwise raises ``LearnerPluginError`` naming its entry point, distribution and what
+    to do, not a traceback from inside the plugin (``plugins.failure_named``)."""
     with _plugins.failure_named(cls, "building its learner", passes=(ValueError,)):
-        return cls(**kwargs)
+        try:
+            return cls(**kwargs)
+        except LearnerConfigError:
+            raise
+        except ValueError as exc:
+            raise _plugins.refusal(cls, exc) from exc
 
 
 def load_learner(path: str | os.PathLike[str]) -> Learner:

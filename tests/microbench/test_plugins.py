@@ -259,23 +259,6 @@ def test_a_plugin_learner_must_be_a_learner_class_of_its_name(tmp_path, monkeypa
     sys.modules.pop("odd_lab", None)
 
 
-def test_a_plugin_backend_must_be_callable_and_build_a_generic_bench(tmp_path, monkeypatch):
-    install(tmp_path / "site", monkeypatch, "odd-bench", "0.3",
-            {"odd_bench/__init__.py": "NOT_A_FACTORY = 3\n\ndef build(settings, seed, argument):\n"
-                                      "    '''Not a bench.'''\n    return object()\n"},
-            {"microbench.backends": {"number": "odd_bench:NOT_A_FACTORY",
-                                     "thing": "odd_bench:build"}})
-    from drivers.backends import open_bench
-    from drivers.errors import BackendError
-    with pytest.raises(BackendError, match=r"backend plugin 'number' \(entry point 'number = "
-                                           r"odd_bench:NOT_A_FACTORY' of odd-bench 0.3.*is int "
-                                           r"3, not a factory"):
-        open_bench("number")
-    with pytest.raises(BackendError, match="returned object, not a drivers.bench.GenericBench"):
-        open_bench("thing")
-    sys.modules.pop("odd_bench", None)
-
-
 def test_calibrate_on_a_built_in_backend_reads_no_plugin_and_names_a_broken_one(
         tmp_path, monkeypatch):
     """`calibrate --backend sim` checked the name against every backend listed, which imported
@@ -337,6 +320,17 @@ class Licensed(QLearning):
 
     def __init__(self, **kwargs):
         raise RuntimeError("license server unreachable")
+
+
+class Picky(QLearning):
+    """A learner whose license covers 100 states."""
+
+    name = "picky"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        if self.n_states > 100:
+            raise ValueError(f"{self.n_states} states are more than the license's 100")
 '''}
 
 
@@ -362,14 +356,47 @@ def test_a_plugin_learner_that_raises_as_it_is_built_is_named_not_a_traceback(
         sys.modules.pop("faulty_lab", None)
 
 
-FAULTY_BENCH = {"faulty_bench/__init__.py": '''
-def build(settings, seed, argument):
+def test_a_plugin_learner_s_own_value_error_follows_its_entry_point(tmp_path, monkeypatch):
+    """A plugin learner's constructor that refused a value with its own ValueError was shown
+    as it was, naming no plugin: now its words follow the entry point (a LearnerConfigError).
+    The base class's checks of the learner's parameters already name the learner: as they
+    were."""
+    install(tmp_path / "site", monkeypatch, "faulty-lab", "0.4", FAULTY_LEARNER,
+            {"microbench.learners": {"picky": "faulty_lab:Picky"}})
+    from learners import LearnerConfigError, make_learner
+    where = ("learner plugin 'picky' (entry point 'picky = faulty_lab:Picky' of faulty-lab 0.4, "
+             "group microbench.learners)")
+    try:
+        with pytest.raises(LearnerConfigError) as info:
+            make_learner("picky", n_states=400, n_actions=2, seed=0)
+        assert str(info.value) == f"{where}: 400 states are more than the license's 100"
+        with pytest.raises(LearnerConfigError, match=r"^learner 'picky': parameter 'gamma'"):
+            make_learner("picky", n_states=4, n_actions=2, seed=0, gamma=2.0)
+        used = run("learn", "--config", TINY, "--learner", "picky", "--episodes", "1")
+        assert used.exit_code == 2, used.output
+        assert f"{where}: 216 states are more than the license's 100" in \
+            " ".join(used.stderr.split())
+    finally:
+        sys.modules.pop("faulty_lab", None)
+
+
+ODD_BENCH = {"odd_bench/__init__.py": '''
+NOT_A_FACTORY = 3
+
+
+def build_object(settings, seed, argument):
+    """Not a bench."""
+    return object()
+
+
+def build_missing_sdk(settings, seed, argument):
     """A GigE camera whose SDK is not there."""
     raise RuntimeError("libgige.so not found")
 
 
-def check(argument):
-    raise TypeError("check() got a str")
+def build_low_gain(settings, seed, argument):
+    """A camera that refuses the gain it is given."""
+    raise ValueError("gain -3 dB is below the camera's 0 dB")
 
 
 def build_checked(settings, seed, argument):
@@ -377,34 +404,78 @@ def build_checked(settings, seed, argument):
     raise AssertionError("opened")
 
 
-build_checked.check_argument = check
+def build_exposed(settings, seed, argument):
+    """Never opened: its argument's check refuses it first."""
+    raise AssertionError("opened")
+
+
+def check_typed(argument):
+    raise TypeError("check() got a str")
+
+
+def check_exposure(argument):
+    raise ValueError(f"exposure {argument!r} is not a number of microseconds")
+
+
+build_checked.check_argument = check_typed
+build_exposed.check_argument = check_exposure
 '''}
+ODD_BENCH_EPS = {"number": "odd_bench:NOT_A_FACTORY", "thing": "odd_bench:build_object",
+                 "gige": "odd_bench:build_missing_sdk", "gain": "odd_bench:build_low_gain",
+                 "gige-checked": "odd_bench:build_checked",
+                 "gige-exposed": "odd_bench:build_exposed"}
 
 
-def test_a_plugin_backend_that_raises_is_named_not_a_traceback(tmp_path, monkeypatch):
-    """A plugin backend's factory (or check_argument) that raised anything but a BackendError,
-    DeviceError or ValueError ended `learn` with a traceback from inside the plugin, exit 1,
-    naming neither the entry point nor its distribution."""
-    install(tmp_path / "site", monkeypatch, "faulty-bench", "0.5", FAULTY_BENCH,
-            {"microbench.backends": {"gige": "faulty_bench:build",
-                                     "gige-checked": "faulty_bench:build_checked"}})
+@pytest.fixture
+def odd_bench(tmp_path, monkeypatch):
+    """The package odd-bench 0.3 installed, whose backends (ODD_BENCH_EPS) each fail."""
+    install(tmp_path / "site", monkeypatch, "odd-bench", "0.3", ODD_BENCH,
+            {"microbench.backends": ODD_BENCH_EPS})
+    yield
+    sys.modules.pop("odd_bench", None)
+
+
+@pytest.mark.parametrize("spec, opened, words", [
+    ("number", True, " is int 3, not a factory; point the entry point at a function"),
+    ("thing", True, " returned object, not a drivers.bench.GenericBench"),
+    ("gige", True, " raised RuntimeError while building its bench: libgige.so not found; fix "
+                   "the package or uninstall it (pip uninstall odd-bench)"),
+    ("gige-checked:x", False, " raised TypeError while checking the argument 'x': check() got a "
+                              "str; fix the package"),
+    ("gain", True, ": gain -3 dB is below the camera's 0 dB"),
+    ("gige-exposed:fast", False, ": exposure 'fast' is not a number of microseconds"),
+])
+def test_a_plugin_backend_that_fails_is_a_backend_error_naming_it(odd_bench, spec, opened,
+                                                                   words):
+    """A plugin backend that is no factory, builds no GenericBench, or whose factory or
+    check_argument raises is a BackendError naming its entry point and distribution, not a
+    traceback from inside the plugin; its own ValueError (a value it refuses) was shown as it
+    was, naming no plugin, and now follows the entry point too."""
     from drivers.backends import check_spec, open_bench
     from drivers.errors import BackendError
-    try:
-        with pytest.raises(BackendError, match=r"backend plugin 'gige' \(entry point 'gige = "
-                                               r"faulty_bench:build' of faulty-bench 0.5.*raised "
-                                               r"RuntimeError while building its bench"):
-            open_bench("gige")
-        with pytest.raises(BackendError, match="raised TypeError while checking the argument 'x'"):
-            check_spec("gige-checked:x")
-        used = run("learn", "--config", TINY, "--backend", "gige", "--episodes", "1")
-        assert used.exit_code == 2, used.output
-        assert ("backend plugin 'gige' (entry point 'gige = faulty_bench:build' of faulty-bench "
-                "0.5, group microbench.backends) raised RuntimeError while building its bench: "
-                "libgige.so not found; fix the package or uninstall it (pip uninstall "
-                "faulty-bench)") in " ".join(used.stderr.split())
-    finally:
-        sys.modules.pop("faulty_bench", None)
+    name = spec.partition(":")[0]
+    where = (f"backend plugin '{name}' (entry point '{name} = {ODD_BENCH_EPS[name]}' of "
+             "odd-bench 0.3, group microbench.backends)")
+    with pytest.raises(BackendError) as info:
+        open_bench(spec) if opened else check_spec(spec)
+    assert str(info.value).startswith(where + words)
+
+
+def test_learn_on_a_failing_plugin_backend_names_it_and_exits_2(odd_bench, tmp_path):
+    used = run("learn", "--config", TINY, "--backend", "gige", "--episodes", "1")
+    assert used.exit_code == 2, used.output
+    assert ("backend plugin 'gige' (entry point 'gige = odd_bench:build_missing_sdk' of "
+            "odd-bench 0.3, group microbench.backends) raised RuntimeError while building its "
+            "bench: libgige.so not found; fix the package or uninstall it (pip uninstall "
+            "odd-bench)") in " ".join(used.stderr.split())
+    config = tmp_path / "exposed.toml"
+    config.write_text('backend = "gige-exposed:fast"\n')
+    refused = run("learn", "--config", str(config), "--episodes", "1")
+    assert refused.exit_code == 2, refused.output
+    assert ("backend = 'gige-exposed:fast' is not allowed: backend plugin 'gige-exposed' (entry "
+            "point 'gige-exposed = odd_bench:build_exposed' of odd-bench 0.3, group "
+            "microbench.backends): exposure 'fast' is not a number of microseconds"
+            ) in " ".join(refused.stderr.split())
 
 
 FRAGILE_LEARNER = {"fragile_lab/__init__.py": '''
