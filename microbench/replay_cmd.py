@@ -7,7 +7,8 @@
   the session loop, unchanged, on `replay.strict.StrictReplayBench`: the recorded frames are
   located again, the task computes the states, the learner (the recorded one, with the
   recorded parameters and seed, unless `learner`) chooses, and the bench raises
-  `ReplayDivergence` at the first push that is not the recorded one. A sink compares every
+  `ReplayDivergence` at the first push that is not the recorded one (`divergence_at` gives
+  both actions and the learner's Q of each in the state it chose in). A sink compares every
   step the loop computes with the recorded one (`states_match`), and the final Q with the
   recording's snapshot of the same episode (`q_match`).
 - open-loop: no bench and no session loop: every recorded transition of every recording, in
@@ -257,9 +258,8 @@ def _strict_one(recording, *, learner=None, episodes=None, progress=False) -> di
         "partial_episode_steps": max(partial, 0),
         "steps": steps, "divergences": 0 if error is None else 1,
         "divergence": None if error is None else str(error),
-        "divergence_at": None if error is None else {
-            "episode": error.episode, "step": error.step, "global_step": error.global_step,
-            "recorded_action": error.recorded_action, "chosen_action": error.chosen_action},
+        "divergence_at": None if error is None else _divergence_at(
+            error, lrn, session.progress.state),
         "states_compared": comparer.compared, "state_mismatches": comparer.mismatches,
         "first_state_mismatch": comparer.first_mismatch,
         "states_match": comparer.mismatches == 0,
@@ -276,6 +276,23 @@ def _strict_one(recording, *, learner=None, episodes=None, progress=False) -> di
                  and out["q_match"] is not False and out["checkpoint_q_match"] is not False
                  and comparer.compared == steps == (sum(ends[:n]) + max(partial, 0)))
     return out
+
+
+def _divergence_at(error: ReplayDivergence, learner, state: int) -> dict:
+    """Where strict replay diverged (`error`'s episode, step, global step and both actions)
+    and, where the learner chose the push (a step of an episode whose recorded push is
+    known), the state it chose in and its Q there, before learning from the step, of the
+    recorded action and of its chosen one: `recorded_action_q`, `chosen_action_q`, floats
+    (how close the choice was). Where the learner did not choose (a reset push, the part no
+    longer located, the recording ended or reset), `state` and both Q are None."""
+    chose = (error.step >= 0 and error.recorded_action is not None
+             and error.chosen_action is not None)
+    q_row = learner.values()[state] if chose else None
+    return {"episode": error.episode, "step": error.step, "global_step": error.global_step,
+            "recorded_action": error.recorded_action, "chosen_action": error.chosen_action,
+            "state": int(state) if chose else None,
+            "recorded_action_q": float(q_row[error.recorded_action]) if chose else None,
+            "chosen_action_q": float(q_row[error.chosen_action]) if chose else None}
 
 
 def _truncated(recordings, *, read: bool = True) -> list[dict]:
@@ -498,6 +515,13 @@ def _summary(out: dict) -> list[str]:
                      + (f", {r['steps_per_s']} steps/s" if r.get("steps_per_s") else ""))
         if r.get("divergence"):
             lines.append(f"  DIVERGENCE: {r['divergence']}")
+            at = r.get("divergence_at") or {}
+            if at.get("state") is not None:
+                lines.append(f"  the learner's Q in state {at['state']}: recorded action "
+                             f"{at['recorded_action']} {at['recorded_action_q']:.6g}, chosen "
+                             f"action {at['chosen_action']} {at['chosen_action_q']:.6g} "
+                             f"(chosen minus recorded "
+                             f"{at['chosen_action_q'] - at['recorded_action_q']:.6g})")
         lines.append(f"  states match: {r['states_match']}"
                      + (f" ({r['state_mismatches']} mismatches, first {r['first_state_mismatch']})"
                         if r.get("state_mismatches") else ""))

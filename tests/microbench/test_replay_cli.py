@@ -50,6 +50,10 @@ def test_strict_with_another_learner_exits_one():
     assert out["divergences"] == 1 and out["divergence_at"]["recorded_action"] is not None
     result, _ = invoke(LEARNING, "--learner", "qlearning")
     assert result.exit_code == 1 and "DIVERGENCE: " in result.output
+    at = out["divergence_at"]  # and how close the learner's choice was
+    assert (f"the learner's Q in state {at['state']}: recorded action {at['recorded_action']} "
+            f"{at['recorded_action_q']:.6g}, chosen action {at['chosen_action']} "
+            f"{at['chosen_action_q']:.6g}") in result.output
     # the Q printed is of the step the replay stopped at, not of the last recorded episode
     stop = out["divergence_at"]["global_step"]
     assert f"Q sha256 where the replay stopped (global step {stop}): {out['q_sha256']}" \

@@ -14,7 +14,7 @@ from drivers.errors import BackendError
 from replay_fixtures import LEARNING, QLEARNING, tiny_config
 
 from microbench.learn import learn
-from microbench.replay_cmd import run_replay
+from microbench.replay_cmd import _divergence_at, _summary, run_replay
 
 
 def test_fresh_recording_replays_with_the_same_q(tmp_path):
@@ -29,8 +29,15 @@ def test_fresh_recording_replays_with_the_same_q(tmp_path):
 
 
 def first_differing_choice(path, learner_name):
-    """The global step at which `learner_name`, fed the recorded transitions, would first
+    """The recorded step at which `learner_name`, fed the recorded transitions, would first
     choose another action than the recorded one (computed without the session loop)."""
+    found = first_differing_choice_and_q(path, learner_name)
+    return None if found is None else found[0]
+
+
+def first_differing_choice_and_q(path, learner_name):
+    """(the recorded step of `first_differing_choice`, the action chosen there, a copy of
+    the learner's Q row of its state then), or None."""
     recording = open_recording(path)
     from microbench.learn import build_learner
     from microbench.replay_cmd import recording_config
@@ -40,8 +47,9 @@ def first_differing_choice(path, learner_name):
     task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
     learner = build_learner(config, task)
     for rec in recording.steps():
-        if learner.act(rec.state) != rec.action:
-            return rec
+        chosen = learner.act(rec.state)
+        if chosen != rec.action:
+            return rec, chosen, learner.values()[rec.state].copy()
         learner.observe(rec.state, rec.action, rec.reward, rec.next_state, rec.terminal)
         learner.plan()
     return None
@@ -61,6 +69,42 @@ def test_another_learner_diverges_at_its_first_different_choice():
     message = out["divergence"]
     assert f"episode {expected.episode}, step {expected.step}" in message
     assert f"action {expected.action}" in message and f"action {at['chosen_action']}" in message
+
+
+def test_divergence_reports_the_learners_q_of_both_actions():
+    """A user sees how close the learner's choice was: its Q, in the state it chose in, of
+    the recorded action and of its own (prioritized sweeping on the STM-Q recording diverges
+    where both are learnt and differ)."""
+    rec, chosen, q_row = first_differing_choice_and_q(LEARNING, "prioritized")
+    assert q_row[chosen] != q_row[rec.action]  # not a tie at the initial values
+    out = run_replay([LEARNING], learner="prioritized")
+    at = out["divergence_at"]
+    assert (at["global_step"], at["state"], at["chosen_action"]) == (
+        rec.global_step, rec.state, chosen)
+    assert at["recorded_action_q"] == q_row[rec.action]
+    assert at["chosen_action_q"] == q_row[chosen]
+    line = next(line for line in _summary(out) if "the learner's Q" in line)
+    assert (f"in state {rec.state}: recorded action {rec.action} {q_row[rec.action]:.6g}, "
+            f"chosen action {chosen} {q_row[chosen]:.6g}") in line
+
+
+def test_a_divergence_the_learner_did_not_choose_has_no_q():
+    """Where no recorded push is compared with the learner's (here the recording ended) or
+    the learner did not push (a reset push, step < 0), the state and both Q are None and the
+    summary prints no Q line."""
+    ended = ReplayDivergence(episode=3, step=0, global_step=40, recorded_action=None,
+                             chosen_action=2, path=str(QLEARNING), detail="the recording ends")
+    reset = ReplayDivergence(episode=3, step=-2, global_step=None, recorded_action=1,
+                             chosen_action=2, path=str(QLEARNING))
+    for error in (ended, reset):
+        at = _divergence_at(error, None, 7)
+        assert at["state"] is None and at["recorded_action_q"] is None is at["chosen_action_q"]
+        assert (at["recorded_action"], at["chosen_action"]) == (
+            error.recorded_action, error.chosen_action)
+    out = {"mode": "strict", "steps": 40, "learner": "stmq", "divergence": str(ended),
+           "divergence_at": _divergence_at(ended, None, 7), "states_match": True,
+           "q_sha256": "0" * 64}
+    assert not any("the learner's Q" in line for line in _summary(out))
 
 
 def test_divergence_exception_carries_both_actions():
