@@ -558,7 +558,9 @@ def _summary(out: dict) -> list[str]:
             c = r["coverage"]
             lines.append(f"  coverage: {c['pairs_covered']} of {c['pairs_total']} state-action "
                          f"pairs ({100 * c['fraction']:.1f} %), visits per pair "
-                         f"{c['visits_histogram']}; {r['model_pushes']} pushes from the "
+                         f"{c['visits_histogram']}, {c['pairs_with_several_outcomes']} "
+                         "recorded with several distinct next states (sampled at random); "
+                         f"{r['model_pushes']} pushes from the "
                          f"recordings, {r['fallback_pushes']} from the fallback")
             lines.append(f"  episodes: {r['steps_per_episode']}")
     return lines

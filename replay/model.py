@@ -5,7 +5,8 @@ one geometry) and keeps, for every (state, action) pair, every outcome recorded 
 push report, the frame after the push, the located centroid and the next state, in recording
 order. `sample(state, action, rng)` draws one uniformly (so each outcome comes back with the
 frequency it was recorded with); `coverage()` reports how many of the n_states x n_actions
-pairs the recordings cover and how often each was seen.
+pairs the recordings cover, how often each was seen, and how many were recorded with several
+distinct next states.
 
 States are numbered as `microbench.task.PushTask` numbers them, by the device layer's
 `drivers.pixel_grid.PixelGrid`: the reachable pixels of the geometry, row by row; a centroid is
@@ -187,8 +188,16 @@ class EmpiricalModel:
         return int(candidates[int(np.argmin(d))])
 
     def coverage(self) -> dict:
-        """How many state-action pairs the recordings cover, and how often each was seen."""
+        """How many state-action pairs the recordings cover, and how often each was seen.
+
+        `visits_histogram` buckets the pairs by how often each was recorded (revisits);
+        `pairs_with_several_outcomes` counts the pairs recorded with at least two distinct
+        next states: those whose pushes the bench answers at random (`sample`), the
+        stochasticity of the pool (a pair revisited with the same next state every time is
+        answered as one outcome would be)."""
         counts = [len(v) for v in self.outcomes.values() if v]
+        stochastic = sum(1 for v in self.outcomes.values()
+                         if len({o.next_state for o in v}) > 1)
         total = self.n_states * self.n_actions
         states = {s for (s, _), v in self.outcomes.items() if v}
         return {"recordings": len(self.paths), "transitions": self.steps,
@@ -196,6 +205,6 @@ class EmpiricalModel:
                 "pairs_total": total, "pairs_covered": len(counts),
                 "fraction": round(len(counts) / total, 6) if total else 0.0,
                 "states_covered": len(states),
-                "pairs_with_several_outcomes": sum(1 for n in counts if n > 1),
+                "pairs_with_several_outcomes": stochastic,
                 "max_visits": max(counts) if counts else 0,
                 "visits_histogram": visits_histogram(counts)}

@@ -89,6 +89,8 @@ def test_counterfactual_reports_coverage():
     result, _ = invoke(SHORT, LEARNING, "--mode", "counterfactual", "--fallback", "sim",
                        "--episodes", "2")
     assert result.exit_code == 0 and "coverage:" in result.output
+    assert (f", {cov['pairs_with_several_outcomes']} recorded with several distinct next "
+            "states (sampled at random);") in result.output
 
 
 def test_counterfactual_without_fallback_names_the_pair():

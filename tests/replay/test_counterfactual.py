@@ -35,6 +35,22 @@ def test_coverage_report(pool):
     assert cov["pairs_covered"] == len(counts)
 
 
+def test_pairs_with_several_outcomes_are_those_recorded_with_distinct_next_states(pool):
+    """The coverage figure of stochasticity: a pair revisited that landed in the same state
+    every time is not one (the shipped sim recordings revisit many pairs that way)."""
+    next_states: dict[tuple[int, int], set[int]] = {}
+    visits = Counter()
+    for recording in pool:
+        for step in recording.steps():
+            next_states.setdefault((step.state, step.action), set()).add(step.next_state)
+            visits[(step.state, step.action)] += 1
+    stochastic = sum(1 for found in next_states.values() if len(found) > 1)
+    revisited = sum(1 for n in visits.values() if n > 1)
+    cov = EmpiricalModel.from_recordings(pool).coverage()
+    assert cov["pairs_with_several_outcomes"] == stochastic
+    assert 0 < stochastic < revisited  # the figure tells the two apart on these recordings
+
+
 def test_sampled_outcomes_follow_the_recorded_frequencies(pool):
     """A push in a state samples the outcomes recorded for (state, action) with their
     recorded frequencies: a chi-square test on the most-visited pair with several outcomes."""
