@@ -233,8 +233,9 @@ def _strict_one(recording, *, learner=None, episodes=None, progress=False) -> di
             raise RecordingError(f"the recording holds no complete episode; replay it without "
                                  f"--episodes to replay its {recorded_steps} recorded steps",
                                  path=recording.paths[0])
-        raise RecordingError("the recording holds no step: nothing to replay",
-                             path=recording.paths[0])
+        raise RecordingError("the recording holds no step (its session stopped, or the file "
+                             "was cut, before its first push): nothing to replay; check the "
+                             "path, or delete the file", path=recording.paths[0])
     spec = replay_backend.make_spec(recording.paths, mode="strict")
     config = recording_config(recording, learner=learner, episodes=n + (partial > 0),
                               backend=spec)

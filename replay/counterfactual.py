@@ -43,7 +43,7 @@ from drivers.geometry import BenchGeometry
 from drivers.locator import PartLocator
 from drivers.types import Action, Frame, Location, Observation, PushReport
 
-from .errors import ReplayError, ReplaySpecError, UnrecordedTransition
+from .errors import ReplayError, ReplaySpecError, UnrecordedTransition, listed_paths
 from .model import EmpiricalModel
 from .reader import Recording
 from .settings import bench_settings_from_toml
@@ -175,7 +175,11 @@ class CounterfactualBench:
         if not views:
             near = self.model.nearest_viewed_state(state)
             if near is None:
-                raise ReplayError(f"{self.name}: the recordings hold no step to start from")
+                raise ReplayError(f"{self.name}: the recordings {listed_paths(self.model.paths)} "
+                                  "hold no step to start an episode from (their sessions stopped, or the files "
+                                  "were cut, before a first push): give recordings that hold "
+                                  "steps, or answer every push with the simulator (fallback "
+                                  "sim: `microbench replay --fallback sim`)")
             self.resets_substituted += 1
             views = self.model.views[near]
         view = views[int(self.rng.integers(len(views)))] if len(views) > 1 else views[0]

@@ -96,15 +96,18 @@ class UnrecordedTransition(ReplayError, LookupError):
         self.action = int(action)
         self.recordings = [str(p) for p in recordings]
         at = f" (pixel {pixel[0]}, {pixel[1]})" if pixel is not None else ""
-        where = ""
-        if self.recordings:
-            shown = ", ".join(self.recordings[:3])
-            more = len(self.recordings) - 3
-            where = f" in {shown}" + (f" and {more} more" if more > 0 else "")
+        where = f" in {listed_paths(self.recordings)}" if self.recordings else ""
         super().__init__(
             f"state {state}{at}, {_action_text(action)} was never recorded{where}: "
             "add recordings that cover it, or answer unrecorded pushes with the simulator "
             "(backend 'replay:PATH?fallback=sim', or `microbench replay --fallback sim`)")
+
+
+def listed_paths(paths: Sequence[str | Path]) -> str:
+    """The files for a message: the first three, then how many more ('a, b, c and 2 more')."""
+    shown = ", ".join(str(p) for p in paths[:3])
+    more = len(paths) - 3
+    return shown + (f" and {more} more" if more > 0 else "")
 
 
 def _action_text(action: int | None) -> str:

@@ -342,23 +342,37 @@ def holds_steps(path: str | Path) -> bool:
     return False
 
 
-def _read_head(path: Path) -> Segment:
-    """Header and metadata of a file, read up to the first record that is none of header,
-    metadata and attachment (the writer puts its metadata first)."""
+def _scan_head(path: Path) -> tuple[dict[str, dict[str, str]], tuple | None]:
+    """({name: {key: value}} of the metadata records at the head of the file, the scan
+    event that ended the head: the first record that is none of header, metadata and
+    attachment, or the file's cut or damage; None if the file holds nothing else).
+    RecordingError naming the file if it cannot be read."""
     metadata: dict[str, dict[str, str]] = {}
-    terminal = None
     try:
         for event in _scan.scan(path):
             kind = event[0]
             if kind == "metadata":
                 metadata[event[2]] = event[3]
-            elif kind in ("header", "attachment"):
-                continue
-            else:
-                terminal = event
-                break
+            elif kind not in ("header", "attachment"):
+                return metadata, event
     except OSError as exc:
         raise RecordingError(f"cannot read the file ({exc})", path=path) from None
+    return metadata, None
+
+
+def head_cut(path: str | Path) -> tuple[int, str] | None:
+    """(offset, reason) of the cut when the file ends within its head (its header and
+    metadata, which the writer puts first: a session stopped as it started), else None."""
+    _, terminal = _scan_head(Path(path))
+    if terminal is not None and terminal[0] == "truncated":
+        return terminal[1], terminal[2]
+    return None
+
+
+def _read_head(path: Path) -> Segment:
+    """Header and metadata of a file, read up to the first record that is none of header,
+    metadata and attachment (the writer puts its metadata first)."""
+    metadata, terminal = _scan_head(path)
     if terminal is not None and terminal[0] == "foreign":
         raise RecordingError(
             f"{terminal[2]}; this is not a microbench recording, check the path", path=path, offset=0

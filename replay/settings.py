@@ -26,15 +26,33 @@ _TABLES = {"geometry": GeometryConfig, "push": PushConfig, "locator": LocatorCon
 
 
 def parse_config_toml(text: str, path: str | Path | None = None) -> dict:
-    """The recording's configuration as a dict; RecordingError if it is missing or not TOML."""
+    """The recording's configuration as a dict; RecordingError if it is missing or not TOML
+    (for a file `path` cut before its configuration, naming the cut)."""
     if not text.strip():
-        raise RecordingError("the recording holds no configuration (microbench.config metadata "
-                             "is empty): it cannot be replayed on its own bench", path=path)
+        raise _no_configuration(path)
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise RecordingError(f"its configuration is not valid TOML ({exc}); the file's "
                              "metadata is damaged", path=path) from None
+
+
+def _no_configuration(path: str | Path | None) -> RecordingError:
+    """The error of a recording without configuration: a file cut within its head (the
+    session stopped as it started) names the cut; otherwise its writer wrote none."""
+    from .reader import head_cut
+
+    cut = None if path is None or not Path(path).is_file() else head_cut(path)
+    if cut is not None:
+        offset, reason = cut
+        return RecordingError(
+            f"the file ends before its configuration metadata ({reason}): the session stopped "
+            "as it started and recorded no step, nothing to replay; delete it or check the path",
+            path=path, offset=offset)
+    return RecordingError(
+        "the recording holds no configuration (its microbench.config metadata is empty or "
+        "missing): it cannot be replayed on its own bench; check the path, a recording of "
+        "`microbench learn --record` holds one", path=path)
 
 
 def bench_settings_from_config(data: dict, path: str | Path | None = None) -> BenchSettings:

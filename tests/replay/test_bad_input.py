@@ -224,3 +224,15 @@ def test_a_missing_file_or_a_folder_is_named_with_what_to_do(tmp_path):
         with pytest.raises(RecordingError, match=r"recordings: a folder, not a recording file: "
                                                  r"give one of its \.mcap files"):
             call(folder)
+
+
+def test_a_whole_file_without_configuration_is_named_with_what_to_do(tmp_path):
+    """Not cut, but its writer wrote no microbench.config: the error names the file and
+    says where a configuration comes from, not a cut."""
+    from replay.settings import bench_settings_from_toml
+    path = foreign_mcap(tmp_path / "bare.mcap", session=SESSION_V1)
+    recording = open_recording(path)
+    with pytest.raises(RecordingError, match=r"bare.mcap: the recording holds no configuration "
+                                             r".*check the path, a recording of `microbench "
+                                             r"learn --record` holds one"):
+        bench_settings_from_toml(recording.config_toml, recording.paths[0])

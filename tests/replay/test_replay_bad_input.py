@@ -3,6 +3,7 @@ replay of what is intact), never another exception, never a hang."""
 
 from __future__ import annotations
 
+import re
 import warnings
 
 import numpy as np
@@ -53,3 +54,46 @@ def test_damaged_recordings(tmp_path, mode, kwargs):
                 assert isinstance(out["steps"], int)
                 outcomes["replayed"] += 1
     assert outcomes["error"] >= 1
+
+
+def cut_at(tmp_path, name, kind, metadata_name=None):
+    """QLEARNING cut 10 bytes into its first record of `kind` (of `metadata_name`)."""
+    from replay import _scan
+    offset = next(event[1] for event in _scan.scan(QLEARNING) if event[0] == kind
+                  and (metadata_name is None or event[2] == metadata_name))
+    path = tmp_path / name
+    path.write_bytes(QLEARNING.read_bytes()[: offset + 10])
+    return path
+
+
+@pytest.mark.parametrize("mode,kwargs", MODES, ids=[m for m, _ in MODES])
+def test_a_file_cut_before_its_configuration_is_named_with_what_to_do(tmp_path, mode, kwargs):
+    """A session killed as it started: its file holds the session metadata, and is cut in
+    the configuration's record. Every mode names the file and says there is nothing to
+    replay and what to do (before: open-loop and counterfactual said the configuration
+    metadata was empty, and nothing of the cut)."""
+    path = cut_at(tmp_path, "started.mcap", "metadata", "microbench.config")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(RecordingError) as info:
+            run_replay([path], mode=mode, **kwargs)
+    message = str(info.value)
+    assert message.startswith(f"{path}") and "nothing to replay" in message
+    assert "delete" in message and "check the path" in message
+    if mode != "strict":  # strict counts the steps first: none
+        assert f"{path}, offset " in message and "ends before its configuration" in message
+
+
+def test_a_file_cut_before_its_first_step_is_named_with_what_to_do(tmp_path):
+    """Cut among its schemas, after the configuration: strict replay names the file and
+    says what to do, and so does a counterfactual replay without fallback (before: "the
+    recordings hold no step to start from", naming no file)."""
+    path = cut_at(tmp_path, "no-step.mcap", "schema")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(RecordingError, match=rf"{re.escape(str(path))}: the recording holds no step .*"
+                                                 "nothing to replay; check the path"):
+            run_replay([path])
+        with pytest.raises(ReplayError, match=rf"the recordings {re.escape(str(path))} hold no step to start "
+                                              r"an episode from .*--fallback sim"):
+            run_replay([path], mode="counterfactual", episodes=1, seed=0)
