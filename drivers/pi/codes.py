@@ -107,9 +107,10 @@ def meaning(code: int) -> str:
     return MEANINGS.get(int(code), f"PI controller error {int(code)} (see the controller manual)")
 
 
-def controller_error(code: int, context: str = "") -> ControllerError:
-    """A `ControllerError` for `code` with its meaning and, where known, what to do."""
+def controller_error(code: int, context: str = "",
+                     cls: type[ControllerError] = ControllerError) -> ControllerError:
+    """A `cls` (a `ControllerError`) for `code` with its meaning and, where known, what to do."""
     advice = ADVICE.get(int(code))
     if advice:
         context = f"{context}; {advice}" if context else advice
-    return ControllerError(int(code), meaning(code), context)
+    return cls(int(code), meaning(code), context)

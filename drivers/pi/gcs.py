@@ -27,7 +27,11 @@ handshake, 115200 baud by default. What this module relies on, checked against P
 
 Safety: any timeout or garbled answer stops every axis that can be reached (0x18, or `STP`
 to each known controller of a daisy chain) before the typed error propagates; the error 10
-that this stop sets on the controllers is cleared before their next checked command. A port
+that this stop sets on the controllers is cleared before their next checked command. A query
+that gets no answer at all is followed by `ERR?` before the stop (a controller refuses a query
+by setting an error code instead of answering, and the stop's error 10 would replace that
+code): a nonzero code raises `QueryRefused` (a `ControllerError` and a `DeviceTimeout`) with
+the code and its meaning; the stop still follows. A port
 that vanishes raises `DeviceConnectionError` and stays failed until reopened. After a
 timeout the controller's answer may still come, late; the next exchange first asks `*IDN?`
 and drops everything before its known answer, so a late `POS?` answer is never taken for the
@@ -56,7 +60,7 @@ from typing import TypeVar
 
 import serial
 
-from ..errors import DeviceConnectionError, DeviceError, DeviceTimeout
+from ..errors import ControllerError, DeviceConnectionError, DeviceError, DeviceTimeout
 from .codes import STOPPED_BY_COMMAND, controller_error
 from .ports import port_open_error
 
@@ -76,6 +80,10 @@ BUSY_BYTE = 0xB0
 _POLL_S = 0.01
 #: Without a known identity, a resynchronisation waits for the line to be this long quiet.
 _RESYNC_QUIET_S = 0.05
+#: How long a query that got no answer waits for the `ERR?` that asks whether the controller
+#: refused it, before the fault stop: a controller answers `ERR?` at once, and a silent one
+#: delays the stop by this much at most.
+_REFUSAL_CHECK_S = 0.2
 _T = TypeVar("_T")
 #: Why a connection whose write timed out refuses every later exchange.
 _HALF_SENT = ("a write timed out, and the controller may hold half a command line that the "
@@ -113,6 +121,13 @@ class GCSProtocolError(DeviceError):
     """An answer that is not valid GCS: garbage bytes, a wrong daisy-chain prefix, or an
     unparsable value. Every reachable axis was stopped; check the baud rate and cabling
     (garbage usually means a baud mismatch or noise), then retry."""
+
+
+class QueryRefused(ControllerError, DeviceTimeout):
+    """A query the controller did not answer, whose error code `ERR?` then gave: it refused
+    the query (an unknown command, an axis it lacks), as PI controllers do, setting the code
+    instead of answering. A `DeviceTimeout` too (the answer did not come); every axis was
+    stopped, as after any timeout."""
 
 
 class GCSEchoError(GCSProtocolError):
@@ -161,7 +176,9 @@ class GCSConnection:
     of one controller, or controllers of one daisy chain) share one connection safely. Hold
     `lock` to make several exchanges atomic (a command and its `ERR?` check).
 
-    Every call ends within its timeout (default `timeout_s`): silence raises `DeviceTimeout`,
+    Every call ends within its timeout (default `timeout_s`; a query that got no answer at
+    all within `_REFUSAL_CHECK_S` more, asking `ERR?` whether it was refused, which raises
+    `QueryRefused` with the code): silence raises `DeviceTimeout`,
     garbage `GCSProtocolError` (both after stopping every reachable axis, unless
     `stop_on_fault` is False), a vanished port
     `DeviceConnectionError`.
@@ -551,6 +568,35 @@ class GCSConnection:
                 self._unanswered.add(target)
             raise
 
+    def _raise_if_refused(self, data: bytes, target: int | None, timeout: float) -> None:
+        """After the query `data` got no answer at all within `timeout`, ask `ERR?` (before
+        the fault stop, whose error 10 would replace the code) and raise `QueryRefused` when
+        the controller answers it with a nonzero code: it refused the query. Returns when it
+        is not a line query, a probe's (which may be no controller: nothing more is sent),
+        `ERR?` itself, when `ERR?` gets no single code within `_REFUSAL_CHECK_S` (then the
+        target stays unanswered: the next exchange resynchronises), or says 0 or the error 10
+        of an earlier fault stop. PI controllers keep only the last error, so the code is the
+        query's."""
+        if not self.stop_on_fault or len(data) <= 1 or data[-2] in _SINGLE_BYTES:
+            return
+        if data.split(b" ")[-1].strip() == b"ERR?":
+            return
+        err = frame_line("ERR?", target)
+        self._write(err)
+        try:
+            lines = self._read_answer(err, target, min(timeout, _REFUSAL_CHECK_S), False)
+            code = int(lines[0]) if len(lines) == 1 else 0
+        except (DeviceError, ValueError):
+            return
+        own_stop = code == STOPPED_BY_COMMAND and target in self._stale_error
+        self._stale_error.discard(target)  # read: the fault stop marks its own 10 again
+        if code and not own_stop:  # an error 10 this layer's earlier stop left is not why
+            self._unanswered.discard(target)  # it answered ERR? in order: nothing is late
+            raise controller_error(code, (
+                f"{self.port}: {_who(target)} did not answer {data.decode('latin-1').strip()!r} "
+                f"within {timeout:g} s and ERR? then gave this code: it refused the query; "
+                f"{self._stop_text}"), QueryRefused)
+
     def _read_answer(self, data: bytes, target: int | None, timeout: float, ready: bool) -> list[str]:
         """The answer to `data`, just sent (see `_exchange`)."""
         deadline = time.monotonic() + timeout
@@ -562,6 +608,8 @@ class GCSConnection:
                 break
             if time.monotonic() >= deadline:
                 self._unanswered.add(target)  # its answer may still come
+                if not buf:
+                    self._raise_if_refused(data, target, timeout)
                 raise DeviceTimeout(
                     f"{self.port}: no complete answer to {data!r} within {timeout:g} s "
                     f"(got {bytes(buf)!r}); {self._stop_text}. Check that the controller "

@@ -14,6 +14,7 @@ import pkgutil
 import pytest
 
 from drivers.errors import ControllerError, PartNotFound, PushAborted, StageSettingError
+from drivers.pi.gcs import QueryRefused
 from drivers.pi.ports import PortOpenError
 from drivers.settings import SettingError
 from learners.errors import LearnerConfigError, LearnerPluginError
@@ -26,6 +27,7 @@ from replay.errors import RecordingError, ReplayDivergence, UnrecordedTransition
 #: One instance of every exception class whose __init__ is its own (not its message alone).
 SAMPLES = {
     ControllerError: ControllerError(10, "controller was stopped by command", "axis 1"),
+    QueryRefused: QueryRefused(15, "Invalid axis identifier", "/dev/ttyUSB0: 'POS? 9'"),
     PartNotFound: PartNotFound("no blob of the part's area", report=None),
     PushAborted: PushAborted("aborted on request"),
     StageSettingError: StageSettingError("pi:/dev/ttyUSB0:A: no axis 'A'", "axis"),

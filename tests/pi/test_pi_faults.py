@@ -8,7 +8,7 @@ import time
 import pytest
 
 from drivers.errors import DeviceConnectionError, DeviceTimeout
-from drivers.pi.gcs import GCSProtocolError
+from drivers.pi.gcs import _REFUSAL_CHECK_S, GCSProtocolError
 from drivers.pi.stage import PIStage
 from pi_helpers import LINE_TIMEOUT_S, wait_until
 
@@ -87,7 +87,8 @@ def test_garbage_without_line_end(server, conn, moving):
 def test_a_hang(server, conn, moving):
     server.hang()
     elapsed_s, _ = timed(lambda: moving[0].position_mm, DeviceTimeout)
-    assert LINE_TIMEOUT_S * 0.9 < elapsed_s < LINE_TIMEOUT_S + MARGIN_S
+    # the timeout, then the ERR? that asks whether the query was refused (no answer either)
+    assert LINE_TIMEOUT_S * 0.9 < elapsed_s < LINE_TIMEOUT_S + _REFUSAL_CHECK_S + MARGIN_S
     assert server.controller().is_moving()  # the hung controller read nothing yet
     server.resume()  # it then reads the queued query and the driver's #24
     assert wait_until(lambda: not server.any_moving())

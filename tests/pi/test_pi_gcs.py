@@ -14,6 +14,7 @@ from drivers.pi.emulator import _lines
 from drivers.pi.gcs import (
     GCSConnection,
     GCSProtocolError,
+    QueryRefused,
     answer_complete,
     frame_line,
     open_shared,
@@ -133,15 +134,38 @@ def test_a_missing_daisy_chain_address_times_out(chain, chain_conn):
     assert chain_conn.query_one("*IDN?", 1)  # the line still works
 
 
-def test_an_unanswered_query_times_out_and_stops_every_axis(server, conn):
-    """An invalid query is not answered (the emulator sets error 15, see test_pi_emulator);
-    the driver's timeout sends #24, whose error 10 replaces the 15."""
-    with pytest.raises(DeviceTimeout):
+def test_a_refused_query_raises_its_own_error_code_then_stops_every_axis(server, conn):
+    """An invalid query is not answered (the emulator sets error 15, see test_pi_emulator).
+    The driver asks ERR? before its stop #24, whose error 10 would replace the 15: the error
+    names the code and its meaning, and is a timeout too (the answer did not come)."""
+    with pytest.raises(QueryRefused) as info:
         conn.query("POS? 9")
+    assert info.value.code == 15 and info.value.meaning == "Invalid axis identifier"
+    assert isinstance(info.value, DeviceTimeout)
+    assert "did not answer 'POS? 9'" in str(info.value)
+    assert "use an axis listed by SAI?" in str(info.value)  # the code's advice
     assert wait_until(lambda: server.controller().received[-1] == "#24")
-    assert server.controller().received[-2] == "POS? 9"
-    assert conn.read_error() == 10
+    assert server.controller().received[-3:] == ["POS? 9", "ERR?", "#24"]
+    assert conn.read_error() == 10  # the stop's
     assert conn.read_error() == 0  # reading clears it
+
+
+def test_a_refused_query_on_a_daisy_chain_names_the_controller(chain, chain_conn):
+    chain_conn.query_one("*IDN?", 1)
+    with pytest.raises(QueryRefused) as info:
+        chain_conn.query("FOO?", 2)
+    assert info.value.code == 2 and "controller 2 did not answer '2 FOO?'" in str(info.value)
+    assert chain_conn.query_one("*IDN?", 1)  # the line still works
+
+
+def test_a_lost_answer_is_a_timeout_not_a_refusal(server, conn):
+    """ERR? says 0 when the answer was lost on the line rather than refused."""
+    server.drop_answers(1)
+    with pytest.raises(DeviceTimeout) as info:
+        conn.query("POS? 1")
+    assert not isinstance(info.value, QueryRefused)
+    assert "does not answer a query it refuses" in str(info.value)
+    assert conn.query_one("POS? 1") == "1=0.0000000"
 
 
 def test_threads_share_one_daisy_chained_port_safely(chain, chain_conn):
@@ -223,12 +247,10 @@ def test_a_bad_answer_names_the_port_and_the_controller(ask, reply, names):
     assert str(info.value).startswith(f"{device.path}: ") and names in str(info.value)
 
 
-def test_a_query_timeout_says_a_controller_does_not_answer_a_query_it_refuses(conn):
-    with pytest.raises(DeviceTimeout, match="does not answer a query it refuses"):
-        conn.query("POS? 9")
-    with pytest.raises(DeviceTimeout) as info:  # a single-byte command: no such hint
+def test_a_single_byte_timeout_has_no_hint_of_a_refused_query(conn):
+    with pytest.raises(DeviceTimeout) as info:
         conn.single_byte(0x07, 5)  # no controller at address 5 on this line
-    assert "refuses" not in str(info.value)
+    assert "refuses" not in str(info.value) and not isinstance(info.value, QueryRefused)
 
 
 @pytest.mark.parametrize(("ask", "reply"), [
