@@ -113,6 +113,8 @@ class GenericBench:
         self._closed = False
         self._stale = False
         self.unstopped_axes: tuple[str, ...] = ()  # those the last stop() could not stop
+        #: The stages whose failed stop has been warned about (`stop_stages`), by name.
+        self._stop_failed_warned: set[str] = set()
         self._tips_unchecked = True  # until the first push: where did the last session leave them?
         self._aborted = threading.Event()
         # Held while a move is checked against the abort flag and commanded, and by abort()
@@ -351,8 +353,11 @@ class GenericBench:
     def stop(self) -> None:
         """Stop every axis; one that cannot be stopped (its port gone) does not keep the
         others moving: the failure is logged as a warning, naming the stage, and the next
-        stage is stopped. `unstopped_axes` names the stages this call could not stop."""
-        self.unstopped_axes = stop_stages(self.stages, self.name)
+        stage is stopped. `unstopped_axes` names the stages this call could not stop. Every
+        call tries every stage; a stage whose stop failed is warned about once (not by each
+        of the stops an error passes through: the push's, then the session's) until a stop
+        of it succeeds."""
+        self.unstopped_axes = stop_stages(self.stages, self.name, self._stop_failed_warned)
 
     def close(self) -> None:
         """Close every stage (each stops its axis first) and the camera. Idempotent."""
@@ -378,20 +383,32 @@ class GenericBench:
         self.close()
 
 
-def stop_stages(stages, name: str = "bench") -> tuple[str, ...]:
+def _stage_name(stage) -> str:
+    """How messages name `stage`: its `name`, else its repr."""
+    return str(getattr(stage, "name", stage))
+
+
+def stop_stages(stages, name: str = "bench", warned: set[str] | None = None) -> tuple[str, ...]:
     """Stop every one of `stages` (`GenericBench.stop`, for stages not yet in a bench: those of
     one that is being opened); a stage that cannot be stopped (its port gone) is logged as a
     warning naming it and `name`, and does not keep the others moving. Returns the names of
-    the stages that could not be stopped."""
+    the stages that could not be stopped.
+
+    `warned`, kept by the caller across calls, holds the names of the stages already warned
+    about: such a stage is tried again, and its failure logged at debug level only, until a
+    stop of it succeeds (which takes it out)."""
     unstopped = []
+    warned = set() if warned is None else warned
 
     def attempt(stage, step) -> bool:
+        stage_name = _stage_name(stage)
         try:
             step()
             return True
         except Exception as exc:  # noqa: BLE001 - stopping must reach every axis
-            stage_name = str(getattr(stage, "name", stage))
-            log.warning("%s: could not stop %s: %s", name, stage_name, exc)
+            level = logging.DEBUG if stage_name in warned else logging.WARNING
+            log.log(level, "%s: could not stop %s: %s", name, stage_name, exc)
+            warned.add(stage_name)
             unstopped.append(stage_name)
             return False
 
@@ -407,6 +424,8 @@ def stop_stages(stages, name: str = "bench") -> tuple[str, ...]:
             checks.append(stage)
     for stage in checks:
         attempt(stage, stage.check_halt)
+    warned.difference_update(_stage_name(stage) for stage in stages
+                             if _stage_name(stage) not in unstopped)
     return tuple(unstopped)
 
 

@@ -465,3 +465,62 @@ def test_a_cable_pulled_while_the_bench_references_says_the_axes_were_not_stoppe
     assert line.startswith("error: DeviceConnectionError: ") and servers[-1].port() in line
     assert "every axis was stopped" not in line
     assert "hil stage 0, hil stage 1, hil stage 2 could not be stopped from here" in line
+
+
+@pytest.mark.parametrize("argument", [None, "daisy"], ids=["controller", "daisy"])
+def test_a_cable_pulled_during_a_session_warns_once_per_axis_and_tries_every_stop(
+        monkeypatch, argument):
+    """The line lost in a push: the push's stop and then the session's each tried every
+    axis, and each printed every 'could not stop' warning, so the user read each twice."""
+    from click.testing import CliRunner
+
+    from drivers.bench import GenericBench
+    from microbench.cli import main
+
+    push, send_halt = GenericBench.push, PIStage.send_halt
+    pushes, halts = [], []
+
+    def pulled(self, action):
+        pushes.append(action)
+        if len(pushes) == 2:
+            self.emulator.disconnect()
+        return push(self, action)
+
+    def halting(self):
+        halts.append(self.name)
+        return send_halt(self)
+    monkeypatch.setattr(GenericBench, "push", pulled)
+    monkeypatch.setattr(PIStage, "send_halt", halting)
+    backend = "hil" if argument is None else f"hil:{argument}"
+    result = CliRunner().invoke(main, ["learn", "--backend", backend, "--episodes", "1"])
+    assert result.exit_code == 3, result.output
+    names = [f"hil stage {i}" for i in range(3)]
+    warned = [line for line in result.stderr.splitlines() if "could not stop" in line]
+    assert sorted(line.split("could not stop ")[1].split(":")[0] for line in warned) == names
+    assert all(halts.count(name) >= 2 for name in names), halts  # both stops tried each axis
+
+
+def test_an_axis_whose_stop_fails_again_after_one_that_worked_is_warned_about_again(
+        bench, monkeypatch, caplog):
+    from drivers.errors import DeviceConnectionError
+
+    stage = bench.stages[0]
+    failing = [True]
+    send_halt = stage.send_halt
+
+    def halt():
+        if failing[0]:
+            raise DeviceConnectionError(f"{stage.name}: the port vanished")
+        send_halt()
+    monkeypatch.setattr(stage, "send_halt", halt)
+    with caplog.at_level("WARNING", logger="drivers.bench"):
+        bench.stop()
+        bench.stop()
+        assert caplog.text.count(f"could not stop {stage.name}") == 1
+        assert bench.unstopped_axes == (stage.name,)  # the second stop still names it
+        failing[0] = False
+        bench.stop()
+        assert bench.unstopped_axes == ()
+        failing[0] = True
+        bench.stop()
+    assert caplog.text.count(f"could not stop {stage.name}") == 2
