@@ -35,7 +35,9 @@ the code and its meaning; the stop still follows. A port
 that vanishes raises `DeviceConnectionError` and stays failed until reopened. After a
 timeout the controller's answer may still come, late; the next exchange first asks `*IDN?`
 and drops everything before its known answer, so a late `POS?` answer is never taken for the
-next query's (the same form, another value); so is the rest of a garbled answer. A write
+next query's (the same form, another value); so is the rest of a garbled answer. A warning
+shows what was dropped, except the one answer to an exchange cut short on purpose (Ctrl-C while
+its answer was on its way), which was expected. A write
 that times out (the controller not reading) may leave half a command line in the controller,
 which the next line end would complete into another command: the connection then refuses
 every later exchange (`DeviceConnectionError`) until reopened. A port that
@@ -115,6 +117,16 @@ def _marker_line(buf: bytes, marker: bytes) -> int | None:
             return start + skip
         start = end + 1
     return None
+
+
+def _one_answer_tail(dropped: bytes) -> bool:
+    """True when `dropped` is (the end of) one answer: a bare `#7` byte, or bytes whose only
+    answer end (a LF not preceded by a space) is their last byte."""
+    if _BARE_READY.fullmatch(dropped):
+        return True
+    ends = [i for i, byte in enumerate(dropped)
+            if byte == 0x0A and (i == 0 or dropped[i - 1] != 0x20)]
+    return ends == [len(dropped) - 1]
 
 
 class GCSProtocolError(DeviceError):
@@ -217,6 +229,10 @@ class GCSConnection:
         #: Controllers whose last exchange timed out: their answer may still come, late, and
         #: would be read as the next one's. The next exchange resynchronises first (`_resync`).
         self._unanswered: set[int | None] = set()
+        #: Those of `_unanswered` whose exchange this side abandoned (Ctrl-C while its answer
+        #: was on its way), none of which timed out: one late answer is expected from each and
+        #: dropped without a warning.
+        self._abandoned: set[int | None] = set()
         #: Each controller's `*IDN?` answer, the marker `_resync` waits for.
         self._identity: dict[int | None, str] = {}
         #: Why the line failed for good (a vanished port, a half-sent command); None while
@@ -513,6 +529,8 @@ class GCSConnection:
         still does not answer, `GCSProtocolError` when only garbage came (garbage before the
         known answer is dropped with the rest: a garbled answer's tail may be garbled too)."""
         identity = self._identity.get(target)
+        expected = target in self._abandoned  # once: a resync that fails expects nothing more
+        self._abandoned.discard(target)
         self._ser.reset_input_buffer()
         if identity is None:  # nothing to recognise: take what is waiting, then go on
             self._drain_until_quiet(time.monotonic() + self.timeout_s)
@@ -529,7 +547,10 @@ class GCSConnection:
                 at = _marker_line(bytes(buf), marker)
                 if at is not None:
                     dropped = bytes(buf[:at])
-                    if dropped:
+                    if dropped and expected and _one_answer_tail(dropped):
+                        log.debug("%s: dropped the late answer %r to an exchange abandoned "
+                                  "(interrupted), before the next one", self.port, dropped)
+                    elif dropped:
                         log.warning("%s: dropped a late answer %r to an exchange that had timed "
                                     "out, before the next one", self.port, dropped)
                     # When the exchange that timed out was `*IDN?` itself, the marker seen may
@@ -564,7 +585,10 @@ class GCSConnection:
             if not isinstance(exc, DeviceError):
                 # Ctrl-C / SIGTERM (`Interrupted`) or any other exception raised while the
                 # answer was on its way: it is still coming and would be read as the next
-                # exchange's (the `ERR?` of the stop that follows at once). Resynchronise first.
+                # exchange's (the `ERR?` of the stop that follows at once). Resynchronise first,
+                # expecting that answer (unless this exchange had already timed out).
+                if target not in self._unanswered:
+                    self._abandoned.add(target)
                 self._unanswered.add(target)
             raise
 

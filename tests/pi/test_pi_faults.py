@@ -470,3 +470,53 @@ def test_an_answer_cut_short_by_ctrl_c_is_not_taken_for_the_next_querys():
         conn.query_one("POS? 1")
     assert conn.read_error() == 0  # not the late "1=5.000000" (a GCSProtocolError)
     assert conn.query_one("POS? 1") == "1=5.000000"
+
+
+def _ctrl_c_during(conn, line, query: bytes) -> None:
+    """`query` sent and then cut short by Ctrl-C while its answer is on its way."""
+    read = line.read
+
+    def interrupted(size=1):
+        line.read = read
+        raise KeyboardInterrupt
+
+    line.read = interrupted
+    with pytest.raises(KeyboardInterrupt):
+        conn.query_one(query.decode())
+
+
+def test_the_late_answer_to_a_query_cut_short_by_ctrl_c_is_dropped_without_a_warning(caplog):
+    """The driver abandoned that query itself: its answer is expected, and dropping it is no
+    news. After Ctrl-C while referencing, the stop's `ERR?` warned 'dropped a late answer ...
+    to an exchange that had timed out', though nothing had timed out."""
+    line, conn = scripted_connection()
+    conn.query_one("*IDN?")
+    line.late[b"POS? 1"] = 0.1
+    _ctrl_c_during(conn, line, b"POS? 1")
+    with caplog.at_level("WARNING", logger="drivers.pi.gcs"):
+        assert conn.read_error() == 0
+        assert conn.query_one("POS? 1") == "1=5.000000"
+    assert "dropped" not in caplog.text
+
+
+def test_bytes_beyond_the_late_answer_of_a_query_cut_short_are_warned_about(caplog):
+    line, conn = scripted_connection()
+    conn.query_one("*IDN?")
+    line.late[b"POS? 1"] = 0.1
+    _ctrl_c_during(conn, line, b"POS? 1")
+    line._last_s += 0.01
+    line._pending.append((line._last_s, b"1=6.000000\n"))  # an answer nothing asked for
+    with caplog.at_level("WARNING", logger="drivers.pi.gcs"):
+        assert conn.read_error() == 0
+    assert "dropped a late answer b'1=5.000000\\n1=6.000000\\n'" in caplog.text
+
+
+def test_the_late_answer_to_a_query_that_timed_out_is_warned_about(caplog):
+    line, conn = scripted_connection()
+    conn.query_one("*IDN?")
+    line.late[b"POS? 1"] = LINE_TIMEOUT_S + _REFUSAL_CHECK_S + 0.1  # after the ERR? check
+    with pytest.raises(DeviceTimeout):
+        conn.query_one("POS? 1")
+    with caplog.at_level("WARNING", logger="drivers.pi.gcs"):
+        assert conn.query_one("TMX? 1") == "1=15.000000"
+    assert "dropped a late answer b'1=5.000000\\n" in caplog.text
