@@ -323,7 +323,8 @@ class GCSConnection:
         """Send a query and return the lines of its answer (prefix and line ends removed).
 
         Reads until a LF that is not preceded by a space. Raises `DeviceTimeout` when the
-        answer is not complete within `timeout_s` (default: the connection's).
+        answer is not complete within `timeout_s` (default: the connection's), `QueryRefused`
+        (a `DeviceTimeout`) when none came and `ERR?` then gave the code of a refusal.
         """
         data = frame_line(cmd, target)
         self.register_target(target)
