@@ -53,6 +53,7 @@ from .errors import BackendError, ControllerError, DeviceError, DeviceTimeout, S
 from .geometry import BenchGeometry
 from .locator import PartLocator
 from .opencv_camera import OpenCVCamera
+from .pi.gcs import QueryRefused
 from .pi.ports import PortOpenError
 from .pi.stage import PIStage
 from .protocols import Camera, Stage
@@ -227,7 +228,8 @@ def open_stage(cfg: RealConfig, pusher: int, p: PusherConfig, settings) -> Bench
     that does not open raises `PortOpenError` (its reason and errno kept: permission, busy,
     no such device) whose message names the configuration's key (`real.ports[i].port`), not a
     command-line option. A controller that does not answer (a wrong daisy-chain address or
-    baud rate) raises `DeviceTimeout` naming `real.pushers[i]`; a velocity the controller
+    baud rate) raises `DeviceTimeout` naming `real.pushers[i]`, one that refuses a query
+    `QueryRefused` naming it with the controller's code and advice; a velocity the controller
     refuses raises `BackendError` naming `push.fast_velocity_mm_s` or
     `push.push_velocity_mm_s`, before anything moves (not in the middle of the first push);
     an axis the controller lacks or soft limits off its travel raise `StageSettingError`
@@ -239,10 +241,12 @@ def open_stage(cfg: RealConfig, pusher: int, p: PusherConfig, settings) -> Bench
         keys = {"axis": "axis", "soft_limits": "low_mm / high_mm"}[exc.setting]
         raise StageSettingError(f"{exc}; fix real.pushers[{pusher}].{keys} in the configuration",
                                 exc.setting) from exc
+    except QueryRefused as exc:  # it answers, so address, baud and cable are fine
+        raise QueryRefused(exc.code, exc.meaning, f"pusher {pusher} (real.pushers[{pusher}], "
+                           f"{_where(p)}): {exc.context}") from exc
     except DeviceTimeout as exc:
-        where = f"address {p.address} on {p.port}" if p.address else p.port
         raise DeviceTimeout(
-            f"pusher {pusher} (real.pushers[{pusher}], {where}): {exc}; check the controller's "
+            f"pusher {pusher} (real.pushers[{pusher}], {_where(p)}): {exc}; check the controller's "
             f"address (real.pushers[{pusher}].address), the baud rate and the cable") from exc
     except PortOpenError as exc:
         index = next(i for i, q in enumerate(cfg.ports) if q.port == p.port)
@@ -252,6 +256,11 @@ def open_stage(cfg: RealConfig, pusher: int, p: PusherConfig, settings) -> Bench
             exc.port, exc.reason, exc.errno, exc.detail,
             f"pusher {pusher}: cannot open {key} {p.port!r} at {port.baud} baud: {advice} "
             f"({exc.detail})") from exc.__cause__
+
+
+def _where(p: PusherConfig) -> str:
+    """Where pusher `p`'s controller is: its port, and its daisy-chain address if it has one."""
+    return f"address {p.address} on {p.port}" if p.address else p.port
 
 
 def _open_stage(cfg: RealConfig, pusher: int, p: PusherConfig, port, settings) -> BenchStage:

@@ -254,3 +254,23 @@ def test_a_pusher_that_does_not_fit_its_controller_names_its_key(chain, video, c
         open_bench("real", settings)
     assert moves(chain) == [] and not chain.any_moving()
     open_bench("real", settings_for(chain, video)).close()  # the ports were given back
+
+
+def test_a_query_the_controller_refuses_at_opening_names_the_pusher_and_the_code(
+        chain, video, monkeypatch):
+    """A controller that answers but refuses a query (here a model without TMN?, error 2) is
+    at the right address, baud rate and cable: the error names the pusher, the code and its
+    meaning, not the advice to check the address that a silent controller gets."""
+    from drivers.pi import emulator
+    from drivers.pi.gcs import QueryRefused
+    commands = dict(emulator._COMMANDS)
+    del commands["TMN?"]
+    monkeypatch.setattr(emulator, "_COMMANDS", commands)
+    with pytest.raises(QueryRefused) as info:
+        open_bench("real", settings_for(chain, video))
+    assert info.value.code == 2
+    message = str(info.value)
+    assert message.startswith("controller error 2: Unknown command (pusher 0 (real.pushers[0], ")
+    assert "did not answer" in message and "TMN?" in message
+    assert "check the controller's address" not in message
+    assert moves(chain) == []
