@@ -11,6 +11,7 @@ from .errors import (
     DeviceTimeout,
     FrameSizeChanged,
     LimitError,
+    NotFoundKind,
     NotReferencedError,
     PartNotFound,
 )
@@ -20,5 +21,5 @@ from .types import N_ACTIONS, N_PUSHERS, Action, Frame, Location, Observation, P
 __all__ = [
     "Action", "BackendError", "Bench", "Camera", "ControllerError", "DeviceConnectionError",
     "DeviceError", "DeviceTimeout", "Frame", "FrameSizeChanged", "LimitError", "Location", "N_ACTIONS", "N_PUSHERS",
-    "NotReferencedError", "Observation", "PartNotFound", "PushReport", "Stage",
+    "NotFoundKind", "NotReferencedError", "Observation", "PartNotFound", "PushReport", "Stage",
 ]

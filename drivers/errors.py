@@ -6,6 +6,7 @@ Every message says what happened and what to do about it. Callers catch the base
 
 from __future__ import annotations
 
+from enum import Enum
 from typing import Any
 
 
@@ -78,8 +79,26 @@ class NotReferencedError(DeviceError):
     """A stage was asked to move before it was referenced and servoed."""
 
 
+class NotFoundKind(str, Enum):
+    """Why the part was not located, as `PartNotFound.kind`: the locator's tests, in the order
+    it makes them (`drivers.locator.PartLocator.locate`), and the causes that are not the
+    locator's."""
+
+    NOT_MONO8 = "not-mono8"  # the frame is not 8-bit grey
+    NO_CONTRAST = "no-contrast"  # its grey levels span less than locator.min_contrast
+    NO_BLOB = "no-blob"  # no dark blob larger than locator.speck_area_px
+    SEVERAL_BLOBS = "several-blobs"  # more than one blob of the part's area
+    CUT_BY_EDGE = "cut-by-edge"  # the part's blob touches the frame's edge
+    TOO_SMALL = "too-small"  # the largest blob's area is under locator.min_area_fraction's
+    TOO_LARGE = "too-large"  # every blob's area is over locator.max_area_fraction's
+    NO_DARKNESS = "no-darkness"  # the blob holds no grey level below the threshold
+    RECORDED = "recorded"  # a replayed recording lost the part there
+    OTHER = "other"  # a backend's own reason (a plugin's)
+
+
 class PartNotFound(DeviceError):
-    """The part could not be located in a frame; `reason` says why.
+    """The part could not be located in a frame; `reason` says why, in words (with what to
+    do), and `kind` which case it is (`NotFoundKind`), for a caller that acts on it.
 
     Raised by a push, `report` is that push's `PushReport` (its `moved_px` NaN): after it, the
     part not found in the frame and the stages did move; before it (the bench looking again
@@ -87,9 +106,10 @@ class PartNotFound(DeviceError):
     duration) and nothing moved. None when raised by `observe` alone.
     """
 
-    def __init__(self, reason: str, report=None) -> None:
+    def __init__(self, reason: str, report=None, kind: NotFoundKind = NotFoundKind.OTHER) -> None:
         self.reason = reason
         self.report = report
+        self.kind = NotFoundKind(kind)
         super().__init__(f"part not found: {reason}")
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .errors import PartNotFound
+from .errors import NotFoundKind, PartNotFound
 from .geometry import BenchGeometry
 from .settings import check_ranges, setting
 from .types import Frame, Location
@@ -36,7 +36,7 @@ class LocatorConfig:
 
 
 class PartLocator:
-    """Frame -> `Location`; raises `PartNotFound` with the reason."""
+    """Frame -> `Location`; raises `PartNotFound` with the reason and its `NotFoundKind`."""
 
     def __init__(self, geometry: BenchGeometry, config: LocatorConfig | None = None) -> None:
         self.geometry = geometry
@@ -49,7 +49,7 @@ class PartLocator:
         image = frame.image
         if image.ndim != 2 or image.dtype != np.uint8:
             raise PartNotFound(f"frame {frame.sequence} is not mono8 (shape {image.shape}, "
-                               f"dtype {image.dtype})")
+                               f"dtype {image.dtype})", kind=NotFoundKind.NOT_MONO8)
         cfg = self.config
         if cfg.threshold:
             threshold = float(cfg.threshold)
@@ -60,7 +60,8 @@ class PartLocator:
         if high - low < cfg.min_contrast:
             raise PartNotFound(f"frame {frame.sequence} has no dark part: grey levels span "
                                f"{low}..{high}, less than the {cfg.min_contrast} levels of contrast "
-                               "expected (check the back light and exposure)")
+                               "expected (check the back light and exposure)",
+                               kind=NotFoundKind.NO_CONTRAST)
         # The outer boundary of every dark region, also of one inside another's hole: the part
         # within the dark outline of a barrier wholly in view (RETR_EXTERNAL lost it there).
         contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
@@ -88,28 +89,31 @@ class PartLocator:
             return PartNotFound(
                 f"frame {frame.sequence}: the part is cut by the image edge (bounding box x={x}, "
                 f"y={y}, w={w}, h={h}); move it into the field of view, or move or widen "
-                "real.camera.roi")
+                "real.camera.roi", kind=NotFoundKind.CUT_BY_EDGE)
 
         if not blobs:
             raise PartNotFound(f"frame {frame.sequence}: no dark blob larger than "
                                f"{cfg.speck_area_px} px; put the part in view (the field is "
-                               "bright, the part dark)")
+                               "bright, the part dark)", kind=NotFoundKind.NO_BLOB)
         plausible = [b for b in blobs if self.min_area_px <= b[0] <= self.max_area_px]
         if len(plausible) > 1:
             where = ", ".join(f"({bx + bw / 2:.0f}, {by + bh / 2:.0f})"
                               for _, (bx, by, bw, bh), _ in plausible)
             raise PartNotFound(f"frame {frame.sequence}: {len(plausible)} part-sized blobs, at "
-                               f"{where} px (expected one); remove the dust or the second part")
+                               f"{where} px (expected one); remove the dust or the second part",
+                               kind=NotFoundKind.SEVERAL_BLOBS)
         if not plausible:
             area, box, _ = max(blobs, key=lambda b: b[0])
             if area < self.min_area_px and at_edge(box):  # most of the part outside the frame
                 raise cut_by_edge(box)
-            size = "small" if area < self.min_area_px else "large"
+            too_small = area < self.min_area_px
+            size = "small" if too_small else "large"
             raise PartNotFound(
                 f"frame {frame.sequence}: implausible blob area {area:.0f} px, too {size} for "
                 f"the part (expected {self.min_area_px:.0f}..{self.max_area_px:.0f} px); "
                 "check that the part is in view and alone, the back light, and [geometry] "
-                "part_radius_mm and px_per_mm (or the calibration's)")
+                "part_radius_mm and px_per_mm (or the calibration's)",
+                kind=NotFoundKind.TOO_SMALL if too_small else NotFoundKind.TOO_LARGE)
         area, (x, y, w, h), contour = plausible[0]
         if at_edge((x, y, w, h)):
             raise cut_by_edge((x, y, w, h))
@@ -127,7 +131,8 @@ class PartLocator:
             weights[labels != labels[cy - y0, cx - x0]] = 0.0
         m = cv2.moments(weights)
         if m["m00"] <= 0:
-            raise PartNotFound(f"frame {frame.sequence}: blob without darkness below threshold")
+            raise PartNotFound(f"frame {frame.sequence}: blob without darkness below threshold",
+                               kind=NotFoundKind.NO_DARKNESS)
         x_px = x0 + m["m10"] / m["m00"]
         y_px = y0 + m["m01"] / m["m00"]
         x_mm, y_mm = self.geometry.px_to_mm(x_px, y_px)

@@ -468,7 +468,7 @@ def _check_part_located(config: Config, where: str) -> None:
     pi (r - 0.5)^2 of the nominal pi r^2)."""
     import numpy as np
 
-    from drivers.errors import PartNotFound
+    from drivers.errors import NotFoundKind, PartNotFound
     from drivers.geometry import BenchGeometry
     from drivers.locator import PartLocator
     from drivers.sim.camera import PartRenderer
@@ -480,7 +480,7 @@ def _check_part_located(config: Config, where: str) -> None:
     rng = np.random.default_rng(config.seed)
     shape = (design.frame_height_px, design.frame_width_px)
     cx, cy = geometry.centre_px
-    first = ""
+    first, first_kind = "", None
     for i in range(LOCATOR_CHECK_FRAMES):
         noise = rng.standard_normal(shape, dtype=np.float32) * np.float32(sim.noise_sigma)
         field = np.clip(np.rint(noise + np.float32(sim.background_level)), 0, 255)
@@ -491,20 +491,18 @@ def _check_part_located(config: Config, where: str) -> None:
             finder.locate(Frame(image=image, time_ns=0, sequence=i))
             return
         except PartNotFound as exc:
-            first = first or (str(exc).split(";")[0].split(" (check")[0]
-                              .removeprefix("part not found: "))
-            if len(first) > 200:  # a list of every blob's position
-                first = first[:first.index(", at ")] if ", at " in first else first[:200]
-    if "too small for the part" in first:
+            if first_kind is None:
+                first, first_kind = _reason_summary(exc), exc.kind
+    if first_kind is NotFoundKind.TOO_SMALL:
         fix = (f"lower locator.min_area_fraction = {locator.min_area_fraction:g} (the blob's "
                "contour, through its edge pixels' centres, encloses less than the disc)")
-    elif "too large for the part" in first:
+    elif first_kind is NotFoundKind.TOO_LARGE:
         fix = (f"raise locator.max_area_fraction = {locator.max_area_fraction:g} or lower "
                f"sim.blur_sigma_px = {sim.blur_sigma_px:g} (the blur widens the blob)")
-    elif "no dark part" in first:
+    elif first_kind is NotFoundKind.NO_CONTRAST:
         fix = (f"lower sim.blur_sigma_px = {sim.blur_sigma_px:g} (it spreads the part's darkness "
                f"thin) or locator.min_contrast = {locator.min_contrast}")
-    elif "part-sized blobs" in first and not locator.threshold:
+    elif first_kind is NotFoundKind.SEVERAL_BLOBS and not locator.threshold:
         fix = (f"the per-frame (Otsu) threshold cuts the sensor noise (sim.noise_sigma = "
                f"{sim.noise_sigma:g}) of a field this large into blobs; set locator.threshold "
                f"to a level between sim.part_level = {sim.part_level} and sim.background_level = "
@@ -520,6 +518,15 @@ def _check_part_located(config: Config, where: str) -> None:
         f"{LOCATOR_CHECK_FRAMES} frames ({first}; the other frames failed too): a session's "
         "observations would fail, most or all of them, and an episode's first is not retried; "
         f"{fix}")
+
+
+def _reason_summary(exc) -> str:
+    """What a `PartNotFound` says happened, without its advice (after "; " or in " (check
+    ...)"), and a list of every blob's position cut off, to quote in a sentence of one's own."""
+    summary = exc.reason.split(";")[0].split(" (check")[0]
+    if len(summary) > 200:  # a list of every blob's position
+        summary = summary[:summary.index(", at ")] if ", at " in summary else summary[:200]
+    return summary
 
 
 def _check_move_timeout(push, far_mm: float, where: str, time_scale: float | None = None) -> None:

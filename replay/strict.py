@@ -43,7 +43,7 @@ import math
 
 import numpy as np
 
-from drivers.errors import PartNotFound
+from drivers.errors import NotFoundKind, PartNotFound
 from drivers.locator import PartLocator
 from drivers.types import Action, Frame, Location, Observation, PushReport
 
@@ -207,7 +207,8 @@ class StrictReplayBench:
         self._time_ns = max(self._time_ns, int(push.report.end_time_ns))
         if isinstance(item, LostPush):
             self._handout = self._locate(item.frame, None, push.episode, push.step)
-            raise PartNotFound("the recording lost the part after this push", report=push.report)
+            raise PartNotFound("the recording lost the part after this push", report=push.report,
+                               kind=NotFoundKind.RECORDED)
         if isinstance(item, Step):
             after = self._locate(item.frame, (item.record.next_x_px, item.record.next_y_px),
                                  push.episode, push.step)

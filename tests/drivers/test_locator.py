@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from drivers.backends import open_bench
-from drivers.errors import PartNotFound
+from drivers.errors import NotFoundKind, PartNotFound
 from drivers.locator import PartLocator
 from drivers.types import Frame
 
@@ -143,6 +143,31 @@ def test_each_refusal_says_what_to_do(bench):
         locator.locate(_frame(_render(bench, (35.0, 64.0), (92.0, 64.0))))
     with pytest.raises(PartNotFound, match="too large for the part"):
         locator.locate(_frame(_render(bench, (50.0, 64.0), (80.0, 64.0))))  # two touching
+
+
+def _dust_only():
+    image = np.full((128, 128), 210, np.uint8)
+    image[60:66, 60:66] = 40
+    return image
+
+
+@pytest.mark.parametrize("image, kind", [
+    (lambda bench: np.zeros((128, 128, 3), np.uint8), NotFoundKind.NOT_MONO8),
+    (lambda bench: np.full((128, 128), 210, np.uint8), NotFoundKind.NO_CONTRAST),
+    (lambda bench: np.where(np.arange(128) % 2, 40, 210).astype(np.uint8)[None, :].repeat(128, 0),
+     NotFoundKind.NO_BLOB),  # dark columns one pixel wide: specks only
+    (lambda bench: _render(bench, (35.0, 64.0), (92.0, 64.0)), NotFoundKind.SEVERAL_BLOBS),
+    (lambda bench: _render(bench, (0.0, 64.0)), NotFoundKind.CUT_BY_EDGE),
+    (lambda bench: _render(bench, (64.0, 19.6)), NotFoundKind.CUT_BY_EDGE),
+    (lambda bench: _dust_only(), NotFoundKind.TOO_SMALL),
+    (lambda bench: _render(bench, (50.0, 64.0), (80.0, 64.0)), NotFoundKind.TOO_LARGE),
+])
+def test_each_refusal_has_the_kind_a_caller_acts_on(bench, image, kind):
+    """A caller picks its advice from `kind` (the load check of a simulated design does), not
+    from the words of the reason, which may change."""
+    with pytest.raises(PartNotFound) as info:
+        PartLocator(bench.geometry).locate(_frame(image(bench)))
+    assert info.value.kind is kind
 
 
 def test_a_part_within_the_dark_outline_of_a_barrier_wholly_in_view_is_found(bench):

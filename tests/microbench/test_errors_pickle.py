@@ -13,7 +13,7 @@ import pkgutil
 
 import pytest
 
-from drivers.errors import ControllerError, PartNotFound, PushAborted, StageSettingError
+from drivers.errors import ControllerError, NotFoundKind, PartNotFound, PushAborted, StageSettingError
 from drivers.pi.gcs import QueryRefused
 from drivers.pi.ports import PortOpenError
 from drivers.settings import SettingError
@@ -28,7 +28,8 @@ from replay.errors import RecordingError, ReplayDivergence, UnrecordedTransition
 SAMPLES = {
     ControllerError: ControllerError(10, "controller was stopped by command", "axis 1"),
     QueryRefused: QueryRefused(15, "Invalid axis identifier", "/dev/ttyUSB0: 'POS? 9'"),
-    PartNotFound: PartNotFound("no blob of the part's area", report=None),
+    PartNotFound: PartNotFound("no blob of the part's area", report=None,
+                               kind=NotFoundKind.NO_BLOB),
     PushAborted: PushAborted("aborted on request"),
     StageSettingError: StageSettingError("pi:/dev/ttyUSB0:A: no axis 'A'", "axis"),
     PortOpenError: PortOpenError("/dev/ttyUSB0", "busy", 16, "[Errno 16] busy", "cannot open"),
