@@ -19,6 +19,12 @@ from .settings import check_ranges, setting
 from .types import Frame, Location
 
 
+#: What to do about a part cut by the frame's edge, for a camera that has no advice of its own
+#: (a recording's frames, a plugin's camera); each backend's camera gives its own, naming the
+#: keys that place the part in its frame (`PartLocator`'s `edge_advice`).
+EDGE_ADVICE = "move it into the field of view"
+
+
 @dataclass(frozen=True)
 class LocatorConfig:
     threshold: int = setting(
@@ -36,11 +42,17 @@ class LocatorConfig:
 
 
 class PartLocator:
-    """Frame -> `Location`; raises `PartNotFound` with the reason and its `NotFoundKind`."""
+    """Frame -> `Location`; raises `PartNotFound` with the reason and its `NotFoundKind`.
 
-    def __init__(self, geometry: BenchGeometry, config: LocatorConfig | None = None) -> None:
+    `edge_advice` is what the reason of a part cut by the frame's edge says to do, for the
+    camera the frames come from (`drivers.real_config.EDGE_ADVICE`,
+    `drivers.sim.camera.EDGE_ADVICE`)."""
+
+    def __init__(self, geometry: BenchGeometry, config: LocatorConfig | None = None,
+                 edge_advice: str = EDGE_ADVICE) -> None:
         self.geometry = geometry
         self.config = config or LocatorConfig()
+        self.edge_advice = edge_advice
         area = geometry.part_area_px()
         self.min_area_px = self.config.min_area_fraction * area
         self.max_area_px = self.config.max_area_fraction * area
@@ -88,8 +100,7 @@ class PartLocator:
             x, y, w, h = box
             return PartNotFound(
                 f"frame {frame.sequence}: the part is cut by the image edge (bounding box x={x}, "
-                f"y={y}, w={w}, h={h}); move it into the field of view, or move or widen "
-                "real.camera.roi", kind=NotFoundKind.CUT_BY_EDGE)
+                f"y={y}, w={w}, h={h}); {self.edge_advice}", kind=NotFoundKind.CUT_BY_EDGE)
 
         if not blobs:
             raise PartNotFound(f"frame {frame.sequence}: no dark blob larger than "

@@ -57,7 +57,7 @@ from .pi.gcs import QueryRefused
 from .pi.ports import PortOpenError
 from .pi.stage import PIStage
 from .protocols import Camera, Stage
-from .real_config import PusherConfig, RealConfig
+from .real_config import EDGE_ADVICE, PusherConfig, RealConfig
 from .types import N_PUSHERS, Observation
 
 log = logging.getLogger(__name__)
@@ -347,7 +347,7 @@ def build_real_bench(settings, seed: int, argument: str | None = None, *,
         raise
 
     bench = RealBench(camera, stages, geometry, settings.push,
-                      PartLocator(geometry, settings.locator), clock_ns=clock,
+                      PartLocator(geometry, settings.locator, EDGE_ADVICE), clock_ns=clock,
                       name="real bench")
     bench.config = cfg
     if cfg.reference_on_start:

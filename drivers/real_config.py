@@ -132,6 +132,10 @@ class PusherConfig:
         return _toml_inline(self)
 
 
+#: What a real camera's part cut by the frame's edge needs (`drivers.locator.PartLocator`).
+EDGE_ADVICE = "move it into the field of view, or move or widen real.camera.roi"
+
+
 @dataclass(frozen=True)
 class CameraConfig:
     """The OpenCV camera (see drivers.opencv_camera)."""

@@ -42,6 +42,7 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
 
     from drivers.locator import PartLocator
     from drivers.opencv_camera import OpenCVCamera
+    from drivers.real_config import EDGE_ADVICE
 
     from .config import ConfigError, load_config
     try:
@@ -70,7 +71,7 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
                    f"geometry expects {geometry.frame_width_px}x{geometry.frame_height_px} px: "
                    "the real backend refuses them; set real.camera.roi or [geometry] "
                    "frame_width_px / frame_height_px", err=True)
-    locator = PartLocator(geometry, config.locator)
+    locator = PartLocator(geometry, config.locator, EDGE_ADVICE)
     positions, errors = [], []
     last = None
     ended = lost = misfit = None

@@ -471,12 +471,12 @@ def _check_part_located(config: Config, where: str) -> None:
     from drivers.errors import NotFoundKind, PartNotFound
     from drivers.geometry import BenchGeometry
     from drivers.locator import PartLocator
-    from drivers.sim.camera import PartRenderer
+    from drivers.sim.camera import EDGE_ADVICE, PartRenderer
     from drivers.types import Frame
     design, sim, locator = config.geometry, config.sim, config.locator
     geometry = BenchGeometry.from_design(design)
     renderer = PartRenderer(geometry, sim)
-    finder = PartLocator(geometry, locator)
+    finder = PartLocator(geometry, locator, EDGE_ADVICE)
     rng = np.random.default_rng(config.seed)
     shape = (design.frame_height_px, design.frame_width_px)
     cx, cy = geometry.centre_px

@@ -67,7 +67,7 @@ from ..clocks import UNIX_EPOCH_TIMES_FROM_NS
 from ..errors import BackendError, DeviceConnectionError, DeviceError
 from ..locator import PartLocator
 from ..motion import NS_PER_S, Motion
-from ..sim.camera import SimCamera
+from ..sim.camera import EDGE_ADVICE, SimCamera
 from ..sim.world import SimWorld
 from ..types import Frame, N_PUSHERS
 from .config import HilConfig
@@ -390,7 +390,7 @@ def build_hil_bench(settings, seed: int, argument: str | None = None, *,
         coupling.place_part(*state["part_mm"])
 
     bench = GenericBench(camera, stages, world.geometry, push,
-                         PartLocator(world.geometry, settings.locator),
+                         PartLocator(world.geometry, settings.locator, EDGE_ADVICE),
                          clock_ns=clock, placer=coupling.place_part, on_close=on_close, name=label,
                          device_state=(save_devices, restore_devices))
     bench.world = world

@@ -7,7 +7,7 @@ import numpy as np
 from ..bench import GenericBench
 from ..errors import BackendError
 from ..locator import PartLocator
-from .camera import SimCamera
+from .camera import EDGE_ADVICE, SimCamera
 from .stage import SimStage
 from .world import SimWorld
 
@@ -29,7 +29,7 @@ def build_sim_bench(settings, seed: int, argument: str | None = None) -> Generic
         stage.reference()
     camera = SimCamera(world, int(camera_seed))
     bench = GenericBench(camera, stages, world.geometry, settings.push,
-                         PartLocator(world.geometry, settings.locator),
+                         PartLocator(world.geometry, settings.locator, EDGE_ADVICE),
                          clock_ns=lambda: world.time_ns, placer=world.place_part,
                          on_close=world.close, name="sim bench",
                          virtual_time=True, device_state=(

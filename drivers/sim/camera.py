@@ -27,6 +27,15 @@ _NOISE_BANK_FRAMES = 4
 _RANDOM_BATCH = 1024
 
 
+#: What a simulated camera's part cut by the frame's edge needs (`drivers.locator.PartLocator`):
+#: the part stays inside the barrier, and the frame, centred on it, holds it whole (as
+#: `microbench.config.check_sim_design` checks), so what reaches the edge is the part's blur, or
+#: dark sensor noise joined to it.
+EDGE_ADVICE = ("widen geometry.frame_width_px x geometry.frame_height_px (the simulated camera "
+               "centres the barrier in its frame), or lower sim.noise_sigma or sim.blur_sigma_px "
+               "(the part's blur and dark noise joined to it reach the edge)")
+
+
 class PartRenderer:
     """The part as the simulated camera draws it: a dark disc with an anti-aliased edge and
     optical blur, added onto a field of `geometry`'s frame size (`render_onto`)."""

@@ -133,6 +133,25 @@ def test_a_part_mostly_outside_the_frame_is_said_cut_by_the_edge(bench, x):
         locator.locate(_frame(_render(bench, (x, 64.0))))
 
 
+@pytest.mark.parametrize("backend", ["sim", "hil"])
+def test_a_simulated_part_cut_by_the_edge_is_told_the_simulators_keys(bench, backend):
+    """The simulated camera has no real.camera.roi, which the advice named on every backend:
+    its frame, centred on the barrier, is the geometry's frame size, and what reaches the edge
+    is the part's blur or noise joined to it."""
+    image = _render(bench, (0.0, 64.0))
+    simulated = open_bench(backend, seed=2)
+    try:
+        with pytest.raises(PartNotFound) as info:
+            simulated.locator.locate(_frame(image))
+    finally:
+        simulated.close()
+    assert info.value.kind is NotFoundKind.CUT_BY_EDGE
+    reason = info.value.reason
+    assert "real.camera.roi" not in reason
+    assert "widen geometry.frame_width_px x geometry.frame_height_px" in reason
+    assert "sim.noise_sigma" in reason and "sim.blur_sigma_px" in reason
+
+
 def test_each_refusal_says_what_to_do(bench):
     locator = PartLocator(bench.geometry)
     image = np.full((128, 128), 210, np.uint8)

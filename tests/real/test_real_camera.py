@@ -332,6 +332,15 @@ def test_frames_of_another_size_than_the_geometry_are_warned_about(tmp_path):
     assert "real.camera.roi" in result.stderr
 
 
+def test_a_part_cut_by_the_frames_edge_is_told_to_move_the_roi(tmp_path):
+    """A real camera's part cut by the edge: the advice names the camera's region of interest
+    (the simulated backends' names their frame keys instead)."""
+    src = write_sequence(tmp_path / "frames", [(0.0, 64.0)])
+    result = CliRunner().invoke(camera_cmd, [src, "--frames", "1"])
+    assert "cut by the image edge" in result.output, result.output
+    assert "move it into the field of view, or move or widen real.camera.roi" in result.output
+
+
 def test_an_unreadable_image_in_a_folder_is_named(tmp_path):
     import cv2
 
