@@ -601,6 +601,25 @@ def ignored_learner_keys(path: str | Path, config: Config) -> list[str]:
             if key in table and key not in accepted]
 
 
+def _check_one_goal(task_table: dict, where: str) -> None:
+    """A file's `[task]` gives `goal_mm` or `goal_px`, not both: with both, `goal_px` placed the
+    goal and `goal_mm` was ignored without a word. Checked for a file a user gives, not for the
+    configuration a recording or checkpoint keeps (`config_to_toml` wrote both keys before it
+    left out the unused one)."""
+    if "goal_mm" in task_table and "goal_px" in task_table and task_table["goal_px"]:
+        raise ConfigError(
+            f"{where}: task.goal_mm = {toml_value(task_table['goal_mm'])} and task.goal_px = "
+            f"{toml_value(task_table['goal_px'])} both place the goal; give one of them "
+            "(goal_mm in mm from the barrier centre, or goal_px, a pixel of the camera image)")
+
+
+def _unused_goal_key(obj: Any, section: str, name: str) -> bool:
+    """Whether `section.name` is `task.goal_mm` of a task whose `goal_px` places the goal
+    instead: left out of the TOML a configuration is written as, which would be refused on
+    load with both keys (`_check_one_goal`)."""
+    return section == "task" and name == "goal_mm" and bool(obj.goal_px)
+
+
 def load_config(path: str | Path | None, *, given_checks: bool = True) -> Config:
     """Read and validate a TOML file (None: the defaults); `given_checks` False leaves out
     `check_given_config` (the backend's own checks), for a caller that changes the backend
@@ -627,6 +646,7 @@ def load_config(path: str | Path | None, *, given_checks: bool = True) -> Config
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     config = config_from_dict(data, str(path))
+    _check_one_goal(data["task"] if "task" in data else {}, str(path))
     if given_checks:
         check_given_config(config, str(path))
     backend = absolute_backend(config.backend, path.parent)
@@ -702,7 +722,7 @@ def _beside(config_path: Path, source: str) -> str:
 def config_to_toml(config: Config) -> str:
     """The configuration as TOML text, every key written (the recording keeps this) except
     the unset ones (None: "the learner's own default"), which TOML cannot spell and which
-    read back as unset when absent."""
+    read back as unset when absent, and `task.goal_mm` when `task.goal_px` places the goal."""
     lines = [f"backend = {toml_value(config.backend)}", f"seed = {config.seed}"]
     for section in _SECTIONS:
         obj = getattr(config, section)
@@ -710,7 +730,7 @@ def config_to_toml(config: Config) -> str:
         lines.append(f"[{section}]")
         for f in dataclasses.fields(obj):
             value = getattr(obj, f.name)
-            if value is not None:
+            if value is not None and not _unused_goal_key(obj, section, f.name):
                 lines.append(f"{f.name} = {toml_value(value)}")
     return "\n".join(lines) + "\n"
 
@@ -735,6 +755,9 @@ def config_docs(config: Config) -> str:
                              f"{config.learner.name}")
             elif value is None:
                 lines.append(f"# {f.name} = (unset)   # {doc}; {allowed_text(f, f'{section}.{f.name}')}")
+            elif _unused_goal_key(obj, section, f.name):
+                lines.append(f"# {f.name} = {toml_value(value)}   # {doc}; not used: goal_px "
+                             "is given (give one of them)")
             else:
                 lines.append(f"{f.name} = {toml_value(value)}   # {doc}; "
                              f"{allowed_text(f, f'{section}.{f.name}')}")

@@ -254,6 +254,41 @@ def test_a_goal_pixel_that_is_not_a_whole_number_is_refused(tmp_path, value):
     assert mb("config", "--config", path).exit_code == 0
 
 
+def test_a_goal_given_both_in_mm_and_as_a_pixel_is_refused_naming_both_keys(tmp_path):
+    """With both, goal_px placed the goal and goal_mm was ignored without a word."""
+    path = tmp_path / "g.toml"
+    path.write_text("[task]\ngoal_mm = [0.5, 0.5]\ngoal_px = [70, 60]\n")
+    for command in (["config"], ["learn", "--episodes", "1"]):
+        assert_error(mb(*command, "--config", path), 2,
+                     f"{path}: task.goal_mm = [0.5, 0.5] and task.goal_px = [70, 60] both place "
+                     "the goal; give one of them")
+    path.write_text("[task]\ngoal_mm = [0.5, 0.5]\ngoal_px = []\n")  # [] uses goal_mm
+    assert mb("config", "--config", path).exit_code == 0
+
+
+def test_a_goal_pixel_is_written_and_printed_without_the_unused_goal_mm(tmp_path):
+    """What `config` prints and what a recording keeps load back: goal_mm, unused beside a
+    goal_px, is a comment in the one and left out of the other. A configuration kept with both
+    (before) still reads, as a recording's or checkpoint's."""
+    import tomllib
+
+    from microbench.config import config_from_dict, config_to_toml, load_config
+    given = tmp_path / "given.toml"
+    given.write_text("[task]\ngoal_px = [70, 60]\n")
+    printed = mb("config", "--config", given)
+    assert printed.exit_code == 0, printed.output
+    assert "# goal_mm = [0.975, 1.175]" in printed.stdout
+    path = tmp_path / "printed.toml"
+    path.write_text(printed.stdout)
+    assert load_config(path).task.goal_px == (70, 60)
+    written = config_to_toml(load_config(given))
+    assert "goal_mm" not in written and "goal_px = [70, 60]" in written
+    path.write_text(written)
+    assert load_config(path) == load_config(given)
+    kept = tomllib.loads(written.replace("[task]\n", "[task]\ngoal_mm = [0.975, 1.175]\n"))
+    assert config_from_dict(kept, "kept").task.goal_px == (70, 60)
+
+
 TINY_BENCH = ("[geometry]\npx_per_mm = 5.0\nframe_width_px = 32\nframe_height_px = 32\n"
               "[push]\nshort_push_mm = 0.2\n[task]\ngoal_px = [16, 16]\n")
 
