@@ -457,6 +457,13 @@ def check_sim_design(config: Config, where: str) -> None:
 #: each, seeded by the configuration's seed) before it calls the design one the locator cannot see.
 LOCATOR_CHECK_FRAMES = 4
 
+#: Frames `_check_part_located` renders next with the part against the barrier, in turn at each
+#: of the four points nearest the frame's edges, every one of which the locator must find: where
+#: noise joined to the part reaches the edge, it is lost in a share of frames that 4 frames at
+#: the centre do not see (a 32 x 32 px frame at sim.noise_sigma = 40: none at the centre, 12 %
+#: there), and an episode that starts there stops the session.
+LOCATOR_RIM_FRAMES = 32
+
 
 def _check_part_located(config: Config, where: str) -> None:
     """The locator finds the part the simulated camera renders, at the barrier centre, in one
@@ -465,59 +472,118 @@ def _check_part_located(config: Config, where: str) -> None:
     the part is placed, is not retried), for instance under a blur that widens the
     blob past `locator.max_area_fraction` or flattens it under `locator.min_contrast`, or a
     `locator.min_area_fraction` above the area the blob's contour encloses (about
-    pi (r - 0.5)^2 of the nominal pi r^2)."""
+    pi (r - 0.5)^2 of the nominal pi r^2). And it finds the part against the barrier, nearest
+    the frame's edges, in every one of `LOCATOR_RIM_FRAMES` frames: otherwise sessions stopped
+    at a random episode's start, for instance under a sensor noise that the per-frame threshold
+    joins to the part and to the frame's edge. The advice is chosen by the first failure's
+    `PartNotFound.kind`."""
     import numpy as np
 
-    from drivers.errors import NotFoundKind, PartNotFound
     from drivers.geometry import BenchGeometry
     from drivers.locator import PartLocator
-    from drivers.sim.camera import EDGE_ADVICE, PartRenderer
-    from drivers.types import Frame
-    design, sim, locator = config.geometry, config.sim, config.locator
+    from drivers.sim.camera import EDGE_ADVICE
+    design = config.geometry
     geometry = BenchGeometry.from_design(design)
-    renderer = PartRenderer(geometry, sim)
-    finder = PartLocator(geometry, locator, EDGE_ADVICE)
+    finder = PartLocator(geometry, config.locator, EDGE_ADVICE)
     rng = np.random.default_rng(config.seed)
-    shape = (design.frame_height_px, design.frame_width_px)
+    centre = [geometry.centre_px] * LOCATOR_CHECK_FRAMES
+    failures = _locator_failures(finder, _simulated_frames(config, geometry, centre, rng),
+                                 until_found=True)
+    if len(failures) == LOCATOR_CHECK_FRAMES:
+        raise ConfigError(
+            f"{where}: the locator finds no part in the simulated camera's frames, with "
+            f"geometry.part_radius_mm = {design.part_radius_mm:g} ({design.part_radius_mm * design.px_per_mm:.2f} px at "
+            f"geometry.px_per_mm = {design.px_per_mm:g}) at the barrier centre, in none of "
+            f"{LOCATOR_CHECK_FRAMES} frames ({_reason_summary(failures[0])}; the other frames "
+            "failed too): a session's observations would fail, most or all of them, and an "
+            f"episode's first is not retried; {_locator_fix(failures[0].kind, config)}")
+    reach_mm = geometry.centroid_radius_mm
+    rim = [geometry.mm_to_px(*point_mm) for point_mm in
+           ((reach_mm, 0.0), (-reach_mm, 0.0), (0.0, reach_mm), (0.0, -reach_mm))]
+    rim_centres = [rim[i % len(rim)] for i in range(LOCATOR_RIM_FRAMES)]
+    failures = _locator_failures(finder, _simulated_frames(config, geometry, rim_centres, rng))
+    if failures:
+        raise ConfigError(
+            f"{where}: the locator loses the part against the barrier, where it comes nearest "
+            f"the frame's edge, in {len(failures)} of {LOCATOR_RIM_FRAMES} simulated frames "
+            f"({_reason_summary(failures[0])}): an episode that starts there stops the session "
+            "(its first observation is not retried), and other observations fail at times; "
+            f"{_locator_fix(failures[0].kind, config)}")
+
+
+def _simulated_frames(config: Config, geometry, centres_px, rng):
+    """The simulated camera's frames of `config`, one per part centre (x, y) px of `centres_px`
+    moved by up to half a pixel (and kept in the disc the part's centre can reach), each with a
+    fresh sensor noise, drawn from `rng`."""
+    import numpy as np
+
+    from drivers.sim.camera import PartRenderer
+    from drivers.types import Frame
+    sim = config.sim
+    renderer = PartRenderer(geometry, sim)
+    shape = (geometry.frame_height_px, geometry.frame_width_px)
+    reach_px = geometry.centroid_radius_mm * geometry.px_per_mm
     cx, cy = geometry.centre_px
-    first, first_kind = "", None
-    for i in range(LOCATOR_CHECK_FRAMES):
+    for i, (x_px, y_px) in enumerate(centres_px):
         noise = rng.standard_normal(shape, dtype=np.float32) * np.float32(sim.noise_sigma)
         field = np.clip(np.rint(noise + np.float32(sim.background_level)), 0, 255)
-        field = renderer.render_onto(field.astype(np.int16), cx + float(rng.uniform(-0.5, 0.5)),
-                                     cy + float(rng.uniform(-0.5, 0.5)))
-        image = np.clip(field, 0, 255).astype(np.uint8)
+        x_px, y_px = x_px + float(rng.uniform(-0.5, 0.5)), y_px + float(rng.uniform(-0.5, 0.5))
+        off_px = math.hypot(x_px - cx, y_px - cy)
+        if off_px > reach_px:  # moved out of the barrier: back onto its rim
+            x_px, y_px = (cx + (x_px - cx) * reach_px / off_px,
+                          cy + (y_px - cy) * reach_px / off_px)
+        field = renderer.render_onto(field.astype(np.int16), x_px, y_px)
+        yield Frame(image=np.clip(field, 0, 255).astype(np.uint8), time_ns=0, sequence=i)
+
+
+def _locator_failures(finder, frames, until_found: bool = False) -> list:
+    """The `PartNotFound` errors of `finder` in `frames`, in order; with `until_found`, of the
+    frames before the first it locates the part in (the rest are not rendered)."""
+    from drivers.errors import PartNotFound
+    failures = []
+    for frame in frames:
         try:
-            finder.locate(Frame(image=image, time_ns=0, sequence=i))
-            return
+            finder.locate(frame)
         except PartNotFound as exc:
-            if first_kind is None:
-                first, first_kind = _reason_summary(exc), exc.kind
-    if first_kind is NotFoundKind.TOO_SMALL:
-        fix = (f"lower locator.min_area_fraction = {locator.min_area_fraction:g} (the blob's "
-               "contour, through its edge pixels' centres, encloses less than the disc)")
-    elif first_kind is NotFoundKind.TOO_LARGE:
-        fix = (f"raise locator.max_area_fraction = {locator.max_area_fraction:g} or lower "
-               f"sim.blur_sigma_px = {sim.blur_sigma_px:g} (the blur widens the blob)")
-    elif first_kind is NotFoundKind.NO_CONTRAST:
-        fix = (f"lower sim.blur_sigma_px = {sim.blur_sigma_px:g} (it spreads the part's darkness "
-               f"thin) or locator.min_contrast = {locator.min_contrast}")
-    elif first_kind is NotFoundKind.SEVERAL_BLOBS and not locator.threshold:
-        fix = (f"the per-frame (Otsu) threshold cuts the sensor noise (sim.noise_sigma = "
-               f"{sim.noise_sigma:g}) of a field this large into blobs; set locator.threshold "
-               f"to a level between sim.part_level = {sim.part_level} and sim.background_level = "
-               f"{sim.background_level}, or lower the noise or geometry.frame_width_px x "
-               "geometry.frame_height_px")
-    else:
-        fix = (f"check sim.noise_sigma = {sim.noise_sigma:g}, sim.blur_sigma_px = "
-               f"{sim.blur_sigma_px:g} and the [locator] keys")
-    raise ConfigError(
-        f"{where}: the locator finds no part in the simulated camera's frames, with "
-        f"geometry.part_radius_mm = {design.part_radius_mm:g} ({design.part_radius_mm * design.px_per_mm:.2f} px at "
-        f"geometry.px_per_mm = {design.px_per_mm:g}) at the barrier centre, in none of "
-        f"{LOCATOR_CHECK_FRAMES} frames ({first}; the other frames failed too): a session's "
-        "observations would fail, most or all of them, and an episode's first is not retried; "
-        f"{fix}")
+            failures.append(exc)
+            continue
+        if until_found:
+            break
+    return failures
+
+
+def _locator_fix(kind, config: Config) -> str:
+    """What to change in `config` when the locator fails on its simulated frames as `kind`."""
+    from drivers.errors import NotFoundKind
+    design, sim, locator = config.geometry, config.sim, config.locator
+    between = (f"set locator.threshold to a level between sim.part_level = {sim.part_level} and "
+               f"sim.background_level = {sim.background_level}")
+    if kind is NotFoundKind.TOO_SMALL:
+        return (f"lower locator.min_area_fraction = {locator.min_area_fraction:g} (the blob's "
+                "contour, through its edge pixels' centres, encloses less than the disc)")
+    if kind is NotFoundKind.TOO_LARGE:
+        return (f"raise locator.max_area_fraction = {locator.max_area_fraction:g} or lower "
+                f"sim.blur_sigma_px = {sim.blur_sigma_px:g} (the blur widens the blob)")
+    if kind is NotFoundKind.NO_CONTRAST:
+        return (f"lower sim.blur_sigma_px = {sim.blur_sigma_px:g} (it spreads the part's darkness "
+                f"thin) or locator.min_contrast = {locator.min_contrast}")
+    if kind is NotFoundKind.SEVERAL_BLOBS and not locator.threshold:
+        return (f"the per-frame (Otsu) threshold cuts the sensor noise (sim.noise_sigma = "
+                f"{sim.noise_sigma:g}) of a field this large into blobs; {between}, or lower "
+                "the noise or geometry.frame_width_px x geometry.frame_height_px")
+    if kind is NotFoundKind.CUT_BY_EDGE:
+        gap_px = ((min(design.frame_width_px, design.frame_height_px) - 1) / 2
+                  - design.barrier_radius_mm * design.px_per_mm)
+        otsu = ("" if locator.threshold else
+                f", or {between} (the per-frame threshold rises with the noise and takes more "
+                "of it in)")
+        return (f"dark sensor noise (sim.noise_sigma = {sim.noise_sigma:g}) or blur "
+                f"(sim.blur_sigma_px = {sim.blur_sigma_px:g}) joins the part to the frame's edge, "
+                f"{gap_px:.1f} px from the barrier; lower them, widen geometry.frame_width_px x "
+                f"geometry.frame_height_px = {design.frame_width_px} x {design.frame_height_px}"
+                f"{otsu}")
+    return (f"check sim.noise_sigma = {sim.noise_sigma:g}, sim.blur_sigma_px = "
+            f"{sim.blur_sigma_px:g} and the [locator] keys")
 
 
 def _reason_summary(exc) -> str:

@@ -319,12 +319,64 @@ def test_a_simulated_part_the_locator_cannot_find_is_refused_naming_the_keys(
 
 @pytest.mark.parametrize("text", ["", "[locator]\nmin_area_fraction = 0.8\n",
                                   "[sim]\nblur_sigma_px = 3.0\n",
-                                  "[sim]\nnoise_sigma = 50.0\n"])  # fails some frames, not all
+                                  "[sim]\nnoise_sigma = 30.0\n",
+                                  # a fixed threshold takes in less of the noise than Otsu's
+                                  "[sim]\nnoise_sigma = 40.0\n[locator]\nthreshold = 125\n"])
 def test_a_simulated_part_the_locator_finds_is_not_refused(tmp_path, text):
     path = tmp_path / "l.toml"
     path.write_text(TINY_BENCH + text)
     result = mb("config", "--config", path)
     assert result.exit_code == 0, result.output
+
+
+@pytest.mark.parametrize("sigma", ["40.0", "50.0"])
+def test_a_sensor_noise_that_loses_the_part_by_the_barrier_is_refused_naming_the_keys(
+        tmp_path, sigma):
+    """In range, sim.noise_sigma = 50 loaded on this 32 px frame (the check's frames at the
+    centre each found the part), and a session stopped at a random episode's start with
+    PartNotFound: the noise, joined to a part against the barrier, reaches the frame's edge."""
+    path = tmp_path / "n.toml"
+    path.write_text(TINY_BENCH + f"[sim]\nnoise_sigma = {sigma}\n")
+    for command in (["config"], ["learn", "--episodes", "1"]):
+        assert_error(mb(*command, "--config", path), 2,
+                     f"{path}: the locator loses the part against the barrier",
+                     "of 32 simulated frames", "the part is cut by the image edge",
+                     f"sim.noise_sigma = {float(sigma):g}", "2.8 px from the barrier",
+                     "widen geometry.frame_width_px x geometry.frame_height_px = 32 x 32",
+                     "set locator.threshold to a level between sim.part_level = 40")
+
+
+def test_the_refused_noise_does_lose_the_part_by_the_barrier_in_a_session(tmp_path):
+    """What the check refuses is what a session meets: the simulated bench, the part placed
+    against the barrier, loses it in some of its observations (and finds it in others)."""
+    import tomllib
+
+    from drivers.errors import NotFoundKind, PartNotFound
+    from drivers.geometry import BenchGeometry
+    from drivers.sim.backend import build_sim_bench
+    from microbench.config import config_from_dict
+    config = config_from_dict(tomllib.loads(TINY_BENCH + "[sim]\nnoise_sigma = 40.0\n"), "n")
+    reach_mm = BenchGeometry.from_design(config.geometry).centroid_radius_mm
+    bench = build_sim_bench(config, 5)
+    kinds = []
+    try:
+        for _ in range(60):
+            try:
+                bench.reset_part(reach_mm, 0.0)
+            except PartNotFound as exc:
+                kinds.append(exc.kind)
+    finally:
+        bench.close()
+    assert 0 < len(kinds) < 60
+    assert NotFoundKind.CUT_BY_EDGE in kinds
+
+
+def test_the_documented_noise_range_is_one_the_default_design_runs_at(tmp_path):
+    """sim.noise_sigma's range, up to 50, is not narrowed: on the default 128 px frame the part
+    against the barrier is 12.5 px from the edge, and a noise of 50 leaves it found."""
+    path = tmp_path / "n.toml"
+    path.write_text("[sim]\nnoise_sigma = 50.0\n")
+    assert mb("config", "--config", path).exit_code == 0
 
 
 def test_a_part_the_locator_finds_only_at_times_is_not_said_to_fail_every_observation(tmp_path):
