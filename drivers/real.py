@@ -58,6 +58,7 @@ from .pi.ports import PortOpenError
 from .pi.stage import PIStage
 from .protocols import Camera, Stage
 from .real_config import EDGE_ADVICE, PusherConfig, RealConfig
+from .settings import toml_value
 from .types import N_PUSHERS, Observation
 
 log = logging.getLogger(__name__)
@@ -298,7 +299,8 @@ def open_camera(cfg: RealConfig, clock_ns: Callable[[], int] = time.monotonic_ns
     except ValueError as exc:
         raise BackendError(f"real.camera: {exc}") from None
     except DeviceError as exc:
-        raise BackendError(f"real.camera.source = {cfg.camera.source!r}: {exc}") from None
+        raise BackendError(f"real.camera.source = {toml_value(cfg.camera.source)}: {exc}"
+                           ) from None
 
 
 def build_real_bench(settings, seed: int, argument: str | None = None, *,

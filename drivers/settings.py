@@ -16,13 +16,14 @@ from .errors import PicklesByState
 
 
 class SettingError(PicklesByState, ValueError):
-    """A setting has a value outside its allowed range or of the wrong kind."""
+    """A setting has a value outside its allowed range or of the wrong kind; the message shows
+    the value as TOML (`toml_value`), as the configuration file spells it."""
 
     def __init__(self, key: str, value: Any, allowed: str) -> None:
         self.key = key
         self.value = value
         self.allowed = allowed
-        super().__init__(f"{key} = {value!r} is not allowed; expected {allowed}")
+        super().__init__(f"{key} = {toml_value(value)} is not allowed; expected {allowed}")
 
 
 def setting(default: Any, low: float | None = None, high: float | None = None, doc: str = "",
@@ -41,7 +42,7 @@ def allowed_text(f: dataclasses.Field, key: str = "") -> str:
     if meta.get("allowed"):
         return meta["allowed"]
     if meta.get("choices"):
-        return "one of " + ", ".join(repr(c) for c in meta["choices"])
+        return "one of " + ", ".join(toml_value(c) for c in meta["choices"])
     kind = (f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type)))
     kind = kind.removesuffix(" | None")
     many = kind.startswith("tuple[")
@@ -99,7 +100,9 @@ _TOML_ESCAPES = {"\\": "\\\\", '"': '\\"', "\b": "\\b", "\t": "\\t", "\n": "\\n"
 
 def toml_value(value: Any) -> str:
     """A setting's value as TOML text (booleans, strings, numbers, lists; other objects by
-    their repr, which nested settings define as an inline table)."""
+    their repr, which nested settings define as an inline table): what a configuration file
+    is written with, and how every configuration message shows a value (`true`, `[1, 2]`,
+    `"raw"`, not Python's `True`, `(1, 2)`, `'raw'`)."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):  # a TOML basic string: backslash, quote and controls escaped
@@ -108,4 +111,14 @@ def toml_value(value: Any) -> str:
                              for c in value) + '"'
     if isinstance(value, (tuple, list)):
         return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):  # an inline table, as a TOML table given in place of a value
+        return "{ " + ", ".join(f"{_toml_key(k)} = {toml_value(v)}"
+                                for k, v in value.items()) + " }" if value else "{}"
     return repr(value)
+
+
+def _toml_key(key: Any) -> str:
+    """A key of an inline table: bare when TOML allows it, else a quoted string."""
+    text = str(key)
+    return text if text and all(c.isascii() and (c.isalnum() or c in "-_") for c in text) \
+        else toml_value(text)

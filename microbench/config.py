@@ -136,7 +136,7 @@ def _coerce(value: Any, f: dataclasses.Field, key: str, where: str) -> Any:
         from learners import LEARNERS
         allowed = ("a learner name, one of " + ", ".join(LEARNERS)
                    + " or an installed plugin's (see `microbench learners`)")
-    bad = ConfigError(f"{where}: {key} = {value!r} is not allowed; expected {allowed}")
+    bad = ConfigError(f"{where}: {key} = {toml_value(value)} is not allowed; expected {allowed}")
     if kind.startswith("tuple"):
         if not isinstance(value, list):
             raise bad
@@ -188,13 +188,13 @@ def config_from_dict(data: dict, where: str = "<config>") -> Config:
             kwargs[key] = _build(types[key].default_factory, value, key + ".", where)
         elif key == "backend":
             if not isinstance(value, str) or "\x00" in value:  # a NUL: no path holds one
-                raise ConfigError(f"{where}: backend = {value!r}; expected a backend name "
-                                  "(without a NUL character)")
+                raise ConfigError(f"{where}: backend = {toml_value(value)}; expected a backend "
+                                  "name (without a NUL character)")
             kwargs[key] = value
         elif key == "seed":
             if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:
-                raise ConfigError(f"{where}: seed = {value!r}; expected a whole number from 0 "
-                                  f"to {MAX_SEED}")
+                raise ConfigError(f"{where}: seed = {toml_value(value)}; expected a whole "
+                                  f"number from 0 to {MAX_SEED}")
             kwargs[key] = value
         else:
             raise ConfigError(f"{where}: unknown key '{key}'; known: backend, seed, "
@@ -223,14 +223,15 @@ def _check_backend(config: Config, where: str) -> None:
     name, _ = parse_spec(config.backend)
     if not is_known_backend(name):
         known = backend_names()
-        raise ConfigError(f"{where}: backend = {config.backend!r} is not a known backend; "
-                          f"expected one of {', '.join(sorted(known))} (hil:daisy for one "
+        raise ConfigError(f"{where}: backend = {toml_value(config.backend)} is not a known "
+                          f"backend; expected one of {', '.join(sorted(known))} (hil:daisy for one "
                           "daisy-chained emulator port, replay:PATH.mcap; a plugin's backend "
                           "needs its package installed: entry point group microbench.backends)")
     try:
         check_spec(config.backend)
     except BackendError as exc:
-        raise ConfigError(f"{where}: backend = {config.backend!r} is not allowed: {exc}") from None
+        raise ConfigError(f"{where}: backend = {toml_value(config.backend)} is not allowed: "
+                          f"{exc}") from None
 
 
 def _check_learner(config: Config, where: str) -> None:
@@ -241,11 +242,13 @@ def _check_learner(config: Config, where: str) -> None:
     try:
         cls = learner_class(name)
     except LearnerPluginError as exc:
-        raise ConfigError(f"{where}: learner.name = {name!r} cannot be used: {exc}") from None
+        raise ConfigError(f"{where}: learner.name = {toml_value(name)} cannot be used: "
+                          f"{exc}") from None
     except LearnerConfigError as exc:
-        raise ConfigError(f"{where}: learner.name = {name!r} is not a learner; expected one of "
-                          f"{exc.allowed} (see `microbench learners`; a plugin's learner needs "
-                          "its package installed: entry point group microbench.learners)"
+        raise ConfigError(f"{where}: learner.name = {toml_value(name)} is not a learner; "
+                          f"expected one of {exc.allowed} (see `microbench learners`; a "
+                          "plugin's learner needs its package installed: entry point group "
+                          "microbench.learners)"
                           ) from None
     specs = cls.param_specs()
     for key in LEARNER_PARAM_KEYS:
@@ -257,8 +260,9 @@ def _check_learner(config: Config, where: str) -> None:
         try:
             specs[key].check(value)
         except ValueError:
-            raise ConfigError(f"{where}: learner.{key} = {value!r} is not allowed for learner "
-                              f"{name!r}; expected {specs[key].allowed}") from None
+            raise ConfigError(f"{where}: learner.{key} = {toml_value(value)} is not allowed for "
+                              f"learner {toml_value(name)}; expected {specs[key].allowed}"
+                              ) from None
 
 
 def max_contact_mm(geometry: GeometryConfig) -> float:
@@ -346,9 +350,10 @@ def check_real_travel(config: Config, where: str) -> None:
         push_side, retract_side = ("FNL", "FPL") if p.reversed else ("FPL", "FNL")
         if p.reference_mode == push_side:
             raise ConfigError(
-                f"{where}: real.pushers[{i}].reference_mode = {push_side!r} with reversed = "
-                f"{str(p.reversed).lower()} drives the tip to the limit switch at the push end "
-                f"of its travel, across the barrier and the part; use {retract_side!r} (the "
+                f"{where}: real.pushers[{i}].reference_mode = {toml_value(push_side)} with "
+                f"reversed = {toml_value(p.reversed)} drives the tip to the limit switch at the "
+                "push end of its travel, across the barrier and the part; use "
+                f"{toml_value(retract_side)} (the "
                 "retract side's limit switch), or fix reversed if the stage is mounted the "
                 "other way")
         far = (p.zero_mm - p.low_mm) if p.reversed else (p.high_mm - p.zero_mm)
@@ -663,7 +668,7 @@ def ignored_learner_keys(path: str | Path, config: Config) -> list[str]:
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
         return []  # load_config has reported it
     accepted = _accepted_learner_keys(config.learner.name)
-    return [f"learner.{key} = {table[key]!r}" for key in LEARNER_PARAM_KEYS
+    return [f"learner.{key} = {toml_value(table[key])}" for key in LEARNER_PARAM_KEYS
             if key in table and key not in accepted]
 
 

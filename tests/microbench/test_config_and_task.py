@@ -62,7 +62,7 @@ def test_toml_round_trip(tmp_path):
     ("[geometry]\npx_per_mm = 0.5", ["geometry.px_per_mm", "0.5", "[2, 500]"]),
     ("[geometry]\npx_per_mn = 20", ["unknown key 'geometry.px_per_mn'", "px_per_mm"]),
     ("[gometry]\npx_per_mm = 20", ["unknown key 'gometry'", "[geometry]"]),
-    ("[learner]\nepsilon = \"high\"", ["learner.epsilon", "'high'", "[0, 1]"]),
+    ("[learner]\nepsilon = \"high\"", ['learner.epsilon = "high"', "[0, 1]"]),
     ("[session]\nepisodes = 2.5", ["session.episodes", "2.5"]),
     ("seed = -1", ["seed = -1"]),
     ("[task]\ngoal_px = [0, 0]", ["task.goal_px", "reach"]),
@@ -71,6 +71,14 @@ def test_toml_round_trip(tmp_path):
     ("[geometry]\npusher_angles_deg = [0, 120]", ["geometry.pusher_angles_deg", "3 angles"]),
     # a step longer than the near margin drives a tip into the part, which slips past it
     ("[sim]\nphysics_step_mm = 0.1", ["sim.physics_step_mm", "0.1", "[0.001, 0.05]"]),
+    # values as TOML spells them, which the file is edited in (not Python's True, (1, 2), 'raw')
+    ("[session]\nepisodes = true", ["session.episodes = true is not allowed"]),
+    ("[task]\ngoal_px = [1, 2, 3]", ["task.goal_px = [1, 2, 3] is not allowed", "[] or [x, y]"]),
+    ('[session]\nframe_format = "jpeg"', ['session.frame_format = "jpeg" is not allowed',
+                                          'one of "raw", "png"']),
+    ('[real]\ncamera = { roi = [1, 2, 3] }', ["roi = [1, 2, 3] is not allowed"]),
+    ('[learner]\nname = { a = 1 }', ["learner.name = { a = 1 } is not allowed"]),
+    ('[learner]\nname = "stmq\\u0001"', ['learner.name = "stmq\\u0001" is not a learner']),
 ])
 def test_bad_configuration_names_file_key_value_and_range(tmp_path, text, words):
     path = tmp_path / "bad.toml"

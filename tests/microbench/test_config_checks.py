@@ -27,19 +27,19 @@ def assert_error(result, status, *words):
 @pytest.mark.parametrize("text, words", [
     ("[push]\nlong_push_mm = 2\n", ["push.long_push_mm = 2", "geometry.travel_mm = 6", "at most 1.59"]),
     ("[push]\nshort_push_mm = 2\nlong_push_mm = 1\n", ["push.short_push_mm = 2", "push.long_push_mm = 1"]),
-    ('[learner]\nname = "nosuch"\n', ["learner.name = 'nosuch'", "stmq", "qlearning"]),
-    ('backend = "nosuch"\n', ["backend = 'nosuch'", "sim", "replay"]),
+    ('[learner]\nname = "nosuch"\n', ['learner.name = "nosuch"', "stmq", "qlearning"]),
+    ('backend = "nosuch"\n', ['backend = "nosuch"', "sim", "replay"]),
     ('[learner]\nname = "prioritized"\nplanning_steps = 0\n',
-     ["learner.planning_steps = 0", "'prioritized'", "[1,"]),
+     ["learner.planning_steps = 0", 'learner "prioritized"', "[1,"]),
     ("[learner]\nmemory = 3.5\n", ["learner.memory = 3.5", "a whole number in [0, 10000]"]),
     ("[real]\nports = 5\n", ["real.ports = 5", "[[real.ports]]"]),
     ("[learner]\nname = 5\n", ["learner.name = 5", "stmq-local"]),
     # a known backend with an argument it does not take (found by fuzzing: `config` passed
     # them, and `learn` refused them naming neither the file nor the key)
-    ('backend = "hil:foo"\n', ["backend = 'hil:foo'", "'hil:daisy'"]),
-    ('backend = "sim:x"\n', ["backend = 'sim:x'", "takes no argument"]),
-    ('backend = "replay:?x=1"\n', ["backend = 'replay:?x=1'", "names no recording"]),
-    ('backend = "replay:a.mcap?mode=bad"\n', ["backend = 'replay:a.mcap?mode=bad'", "mode must be"]),
+    ('backend = "hil:foo"\n', ['backend = "hil:foo"', "'hil:daisy'"]),
+    ('backend = "sim:x"\n', ['backend = "sim:x"', "takes no argument"]),
+    ('backend = "replay:?x=1"\n', ['backend = "replay:?x=1"', "names no recording"]),
+    ('backend = "replay:a.mcap?mode=bad"\n', ['backend = "replay:a.mcap?mode=bad"', "mode must be"]),
 ])
 def test_config_check_catches_what_learn_would_meet(tmp_path, text, words):
     path = tmp_path / "i.toml"

@@ -151,7 +151,7 @@ def test_plugin_camera_is_the_bench_camera_and_the_toml_names_plugins(tmp_path, 
     config = load_config(path)
     assert (config.backend, config.learner.name) == ("gige-sim", "counting-q")
     path.write_text('backend = "gige-sim:extra"\n')
-    with pytest.raises(ConfigError, match="backend = 'gige-sim:extra' is not allowed: the sim "
+    with pytest.raises(ConfigError, match='backend = "gige-sim:extra" is not allowed: the sim '
                                           "backend takes no argument"):
         load_config(path)
 
@@ -200,7 +200,7 @@ def test_a_broken_plugin_is_named_where_it_is_used_and_breaks_nothing_else(
     config = tmp_path / "shaky.toml"
     config.write_text('[learner]\nname = "shaky"\n')
     in_toml = run("learn", "--config", str(config), "--episodes", "1")
-    assert in_toml.exit_code == 2 and "learner.name = 'shaky' cannot be used" in in_toml.stderr
+    assert in_toml.exit_code == 2 and 'learner.name = "shaky" cannot be used' in in_toml.stderr
 
     camera = run("learn", "--config", TINY, "--backend", "shakycam", "--episodes", "1")
     assert camera.exit_code == 2

@@ -258,8 +258,8 @@ def test_a_reference_mode_on_the_push_side_is_refused(tmp_path, old, new, mode, 
     if new.startswith("reversed"):  # the soft limits of a stage mounted the other way
         text = path.read_text().replace("zero_mm = 4.0 ", "zero_mm = 10.0", 1)
         path.write_text(text)
-    with pytest.raises(ConfigError, match=rf"real.pushers\[0\].reference_mode = '{mode}'.*"
-                                          rf"across the barrier.*'{retract}'"):
+    with pytest.raises(ConfigError, match=rf'real.pushers\[0\].reference_mode = "{mode}".*'
+                                          rf'across the barrier.*"{retract}"'):
         load_config(path)
     config_from_dict(tomllib.loads(path.read_text()), "a recording's configuration")
     from microbench.cli import main
