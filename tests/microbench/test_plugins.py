@@ -472,7 +472,7 @@ def test_learn_on_a_failing_plugin_backend_names_it_and_exits_2(odd_bench, tmp_p
     config.write_text('backend = "gige-exposed:fast"\n')
     refused = run("learn", "--config", str(config), "--episodes", "1")
     assert refused.exit_code == 2, refused.output
-    assert ("backend = 'gige-exposed:fast' is not allowed: backend plugin 'gige-exposed' (entry "
+    assert ('backend = "gige-exposed:fast" is not allowed: backend plugin \'gige-exposed\' (entry '
             "point 'gige-exposed = odd_bench:build_exposed' of odd-bench 0.3, group "
             "microbench.backends): exposure 'fast' is not a number of microseconds"
             ) in " ".join(refused.stderr.split())
