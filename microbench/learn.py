@@ -13,6 +13,7 @@ from drivers.backends import open_bench
 from learners import LearnerError, LearnerPluginError, distance_initial_values, learner_class, make_learner
 from replay import schema as replay_schema
 
+from .calibration_drift import CalibrationDriftSink, checks_backend
 from .checkpoint import Checkpoint, CheckpointError
 from .config import LEARNER_PARAM_KEYS as _PARAM_KEYS
 from .config import Config, config_from_dict, config_to_toml
@@ -296,6 +297,8 @@ def _prepare(session: Session, restored, first, old_segments, sinks: list, force
                                   geometry=task.geometry.to_dict(),
                                   session_rules=session.session_rules))
     sinks.append(ProgressSink(enabled=progress))
+    if checks_backend(config.backend):
+        sinks.append(CalibrationDriftSink(session.bench))
     sinks.extend(extra_sinks)
     session.sinks = sinks
     if session_hook is not None:

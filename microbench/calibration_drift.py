@@ -1,0 +1,209 @@
+"""A passive check that the calibration still fits the bench (a bumped camera, a re-mounted
+fibre), from the session's own pushes: no extra move.
+
+For each contact push of a learning step the calibration predicts how the part moves: a
+point tip advancing along the pusher's calibrated axis from the contact to the stage position
+the push reached pushes the disc along the contact normal, which turns away from the axis as
+the tip advances (`predicted_displacement_px`). The check compares the part's observed
+displacement (px) with the predicted one: the angle between them and the ratio of their
+lengths. Only free pushes count: the part moved at least `MIN_MOVED_PX` and ended away from
+the barrier (`BARRIER_MARGIN_PX`); a part stopped by the barrier, or nudged a pixel by a short
+push, says little of the axis.
+
+When, over a pusher's last `WINDOW_PUSHES` free pushes, the median angle exceeds
+`THRESHOLD_DEG` or the median length ratio is off 1 by more than `LENGTH_TOLERANCE`, one warning
+is logged for that pusher (once per run of the session), naming it, the axis angle its pushes
+measure and the calibrated one, the length ratio, and saying to run `microbench calibrate`
+again. Measured on sim sessions of the default bench and of `recordings/tiny.toml`, and hil
+ones (20,000 pushes in all): a sound geometry's window medians lie within 1.7 degrees and
+1.2 % of the prediction; a calibration turned by 5 degrees about the barrier centre gives
+medians of 1.8 to 12 degrees, one turned by 10 degrees 4.8 to 24 degrees; one pusher's axis
+shifted sideways by 0.25 mm 18 to 24 degrees; a scale 5 % off length ratios of 0.82 to 0.87
+(too large a scale) or 1.15 to 3.9 (too small).
+
+A recording has no topic for such events: the warning goes to the session's log only (shown
+as a `warning:` line by the commands).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+from statistics import median
+
+from drivers.geometry import BenchGeometry
+
+from .events import StatelessSink, StepDone
+
+log = logging.getLogger(__name__)
+
+#: The backends whose sessions `learn` checks: the real bench, and hil, its rehearsal with the
+#: real driver. Not sim (its geometry is its world's by construction) nor a replay (its
+#: pushes are a recording's, checked when it was made) nor a plugin's (its part and tips
+#: may not be a disc and points).
+CHECKED_BACKENDS = ("real", "hil")
+#: Free pushes of one pusher whose median deviation is compared with the threshold.
+WINDOW_PUSHES = 20
+#: A median deviation (degrees) beyond this warns.
+THRESHOLD_DEG = 5.0
+#: A median ratio of observed to predicted displacement further than this from 1 warns.
+LENGTH_TOLERANCE = 0.1
+#: A push that moved the part less than this (px) is not used: its direction is noise.
+MIN_MOVED_PX = 3.0
+#: A push that left the part's centre closer than this (px) to the barrier is not used.
+BARRIER_MARGIN_PX = 2.0
+
+
+def axis_angle_deg(geometry: BenchGeometry, pusher: int) -> float:
+    """The image angle (degrees, x right, y down) of pusher `pusher`'s calibrated axis."""
+    ux, uy = geometry.pushers[pusher].direction
+    return math.degrees(math.atan2(uy, ux))
+
+
+def predicted_displacement_px(geometry: BenchGeometry, pusher: int, x_px: float, y_px: float,
+                              stage_mm: float) -> tuple[float, float] | None:
+    """How far (dx, dy px) a part centred at (x_px, y_px) moves when pusher `pusher`'s tip
+    advances along its calibrated axis to stage position `stage_mm`, by `geometry`; None when
+    the axis misses the part or the tip stops before touching it.
+
+    The tip is a point one contact width from the part's centre, pushing without friction:
+    the part moves along the contact normal, at angle phi from the axis, which grows as the
+    tip advances by s: tan(phi / 2) = tan(phi0 / 2) * exp(s / contact width)."""
+    contact_mm = geometry.contact_stage_mm(pusher, *geometry.px_to_mm(x_px, y_px))
+    if contact_mm is None or not stage_mm > contact_mm:
+        return None
+    axis = geometry.pushers[pusher]
+    ux, uy = axis.direction
+    width_px = geometry.contact_width_mm * geometry.px_per_mm
+    sideways_px = (x_px - axis.home_px[0]) * -uy + (y_px - axis.home_px[1]) * ux
+    travel_px = (stage_mm - contact_mm) * geometry.px_per_mm
+    phi0 = math.asin(max(-1.0, min(1.0, sideways_px / width_px)))
+    phi = 2.0 * math.atan(math.tan(phi0 / 2.0) * math.exp(travel_px / width_px))
+    along = travel_px + width_px * (math.cos(phi) - math.cos(phi0))
+    across = width_px * (math.sin(phi) - math.sin(phi0))
+    return along * ux - across * uy, along * uy + across * ux
+
+
+@dataclass(frozen=True)
+class PushFit:
+    """How one free push fits the calibration: the angle (degrees, -180..180, positive
+    clockwise in the image, y down) from the predicted displacement to the observed one, and
+    the observed length over the predicted one."""
+
+    deviation_deg: float
+    length_ratio: float
+
+
+@dataclass(frozen=True)
+class DriftWarning:
+    """A pusher whose pushes no longer fit its calibration: the medians over `pushes` free
+    pushes."""
+
+    pusher: int
+    calibrated_deg: float  # the calibrated axis's image angle
+    deviation_deg: float  # median angle of the observed displacements from the predicted ones
+    length_ratio: float  # median observed / predicted displacement length
+    pushes: int
+
+    @property
+    def measured_deg(self) -> float:
+        """The axis angle the pushes indicate: the calibrated one turned by the deviation."""
+        return (self.calibrated_deg + self.deviation_deg + 180.0) % 360.0 - 180.0
+
+    def message(self) -> str:
+        return (f"calibration drift: pusher {self.pusher}'s last {self.pushes} free pushes do "
+                f"not fit the calibration: its axis measures about {self.measured_deg:.1f} "
+                f"degrees, the calibration says {self.calibrated_deg:.1f} degrees (image angles, "
+                f"y down; {THRESHOLD_DEG:g} degrees apart is the limit), and the part moved "
+                f"{self.length_ratio:.2f} times as far as the calibration predicts (sound: between "
+                f"{1 - LENGTH_TOLERANCE:g} and {1 + LENGTH_TOLERANCE:g}). The camera or the fibre has moved since "
+                "calibrating, so the session learns on wrong pusher axes: stop it and run "
+                "`microbench calibrate` again")
+
+
+def push_fit(geometry: BenchGeometry, pusher: int, before_px: tuple[float, float],
+             after_px: tuple[float, float], stage_mm: float) -> PushFit | None:
+    """How a push of pusher `pusher` that reached `stage_mm` and moved the part's centre from
+    `before_px` to `after_px` fits `geometry`; None for a push that says nothing of the axis
+    (not free: see the module's docstring; or one the axis misses)."""
+    dx, dy = after_px[0] - before_px[0], after_px[1] - before_px[1]
+    moved_px = math.hypot(dx, dy)
+    if not moved_px >= MIN_MOVED_PX:  # NaN too
+        return None
+    free_px = geometry.centroid_radius_mm * geometry.px_per_mm - BARRIER_MARGIN_PX
+    if math.dist(after_px, geometry.centre_px) >= free_px:
+        return None
+    predicted = predicted_displacement_px(geometry, pusher, *before_px, stage_mm)
+    if predicted is None or not math.hypot(*predicted) > 0.0:
+        return None
+    px, py = predicted
+    turn = math.atan2(px * dy - py * dx, px * dx + py * dy)
+    return PushFit(deviation_deg=math.degrees(turn), length_ratio=moved_px / math.hypot(px, py))
+
+
+class DriftDetector:
+    """Collects each pusher's push fits and says when one pusher's no longer fit.
+
+    `add` takes one push (as `push_fit`) and returns a `DriftWarning` the first time that
+    pusher's window of `window_pushes` free pushes has a median angle beyond `threshold_deg`
+    or a median length ratio off 1 by more than `length_tolerance`, else None (a pusher warns
+    once)."""
+
+    def __init__(self, window_pushes: int = WINDOW_PUSHES, threshold_deg: float = THRESHOLD_DEG,
+                 length_tolerance: float = LENGTH_TOLERANCE) -> None:
+        self.window_pushes = int(window_pushes)
+        self.threshold_deg = float(threshold_deg)
+        self.length_tolerance = float(length_tolerance)
+        self.fits: dict[int, deque[PushFit]] = {}
+        self.warned: set[int] = set()
+
+    def add(self, geometry: BenchGeometry, pusher: int, before_px: tuple[float, float],
+            after_px: tuple[float, float], stage_mm: float) -> DriftWarning | None:
+        if pusher in self.warned:
+            return None
+        fit = push_fit(geometry, pusher, before_px, after_px, stage_mm)
+        if fit is None:
+            return None
+        window = self.fits.setdefault(pusher, deque(maxlen=self.window_pushes))
+        window.append(fit)
+        if len(window) < self.window_pushes:
+            return None
+        deviation = median([f.deviation_deg for f in window])
+        ratio = median([f.length_ratio for f in window])
+        if abs(deviation) <= self.threshold_deg and abs(ratio - 1.0) <= self.length_tolerance:
+            return None
+        self.warned.add(pusher)
+        return DriftWarning(pusher=pusher, calibrated_deg=axis_angle_deg(geometry, pusher),
+                            deviation_deg=deviation, length_ratio=ratio, pushes=len(window))
+
+
+def checks_backend(spec: str) -> bool:
+    """Whether a session on backend `spec` (`NAME` or `NAME:ARGUMENT`) gets the drift check."""
+    from drivers.backends import parse_spec
+    return parse_spec(spec)[0] in CHECKED_BACKENDS
+
+
+class CalibrationDriftSink(StatelessSink):
+    """The session's drift check: each learning step's contact push goes to a `DriftDetector`
+    against the geometry `bench` pushes with (read at each step); a warning is logged (and
+    kept in `warnings`). Reset pushes are not checked (their events carry no frame before)."""
+
+    name = "calibration-drift"
+
+    def __init__(self, bench, detector: DriftDetector | None = None) -> None:
+        self.bench = bench
+        self.detector = detector or DriftDetector()
+        self.warnings: list[DriftWarning] = []
+
+    def handle(self, event) -> None:
+        if not isinstance(event, StepDone) or not event.report.contact:
+            return
+        before, after = event.before.location, event.after.location
+        warning = self.detector.add(self.bench.geometry, event.report.action.stage,
+                                    (before.x_px, before.y_px), (after.x_px, after.y_px),
+                                    event.report.reached_push_mm)
+        if warning is not None:
+            self.warnings.append(warning)
+            log.warning("%s: %s", getattr(self.bench, "name", "bench"), warning.message())

@@ -1,0 +1,190 @@
+"""The passive calibration drift check: a pusher whose pushes no longer move the part the way
+its calibrated axis says is warned about once, naming it and both angles; a sound calibration
+never is (synthetic pushes, and sim / hil sessions with a sound and a rotated geometry)."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+
+import numpy as np
+import pytest
+
+from drivers.geometry import BenchGeometry, GeometryConfig, PusherAxis
+from microbench.calibration_drift import (THRESHOLD_DEG, WINDOW_PUSHES, CalibrationDriftSink,
+                                          DriftDetector, axis_angle_deg, checks_backend,
+                                          predicted_displacement_px, push_fit)
+from microbench.config import Config
+from microbench.learn import learn
+
+GEOMETRY = BenchGeometry.from_design(GeometryConfig())
+
+
+def rotated(geometry: BenchGeometry, degrees: float, pusher: int | None = None) -> BenchGeometry:
+    """`geometry` with every pusher's axis (or only `pusher`'s) turned by `degrees` about the
+    barrier centre: a calibration made before the camera turned by -`degrees`."""
+    a = math.radians(degrees)
+    c, s = math.cos(a), math.sin(a)
+    cx, cy = geometry.centre_px
+
+    def turn(x: float, y: float, about: tuple[float, float] = (0.0, 0.0)) -> tuple[float, float]:
+        dx, dy = x - about[0], y - about[1]
+        return about[0] + c * dx - s * dy, about[1] + s * dx + c * dy
+
+    axes = tuple(PusherAxis(home_px=turn(*p.home_px, about=(cx, cy)), direction=turn(*p.direction))
+                 if pusher is None or i == pusher else p
+                 for i, p in enumerate(geometry.pushers))
+    return dataclasses.replace(geometry, pushers=axes)
+
+
+def synthetic_push(geometry: BenchGeometry, pusher: int, sideways_px: float,
+                   turn_deg: float = 0.0, stretch: float = 1.0):
+    """One long free push of `pusher` by `geometry`: the part starts on the axis (shifted
+    `sideways_px`) 0.6 mm before its point nearest the barrier centre and moves as the geometry
+    predicts, turned by `turn_deg` and scaled by `stretch`. Returns (before_px, after_px,
+    stage_mm)."""
+    axis = geometry.pushers[pusher]
+    ux, uy = axis.direction
+    nearest_px = ((geometry.centre_px[0] - axis.home_px[0]) * ux
+                  + (geometry.centre_px[1] - axis.home_px[1]) * uy)
+    along_px = nearest_px - 0.6 * geometry.px_per_mm
+    before = (axis.home_px[0] + along_px * ux - sideways_px * uy,
+              axis.home_px[1] + along_px * uy + sideways_px * ux)
+    contact = geometry.contact_stage_mm(pusher, *geometry.px_to_mm(*before))
+    stage_mm = contact + 1.0
+    dx, dy = predicted_displacement_px(geometry, pusher, *before, stage_mm)
+    a = math.radians(turn_deg)
+    dx, dy = (stretch * (math.cos(a) * dx - math.sin(a) * dy),
+              stretch * (math.sin(a) * dx + math.cos(a) * dy))
+    return before, (before[0] + dx, before[1] + dy), stage_mm
+
+
+def feed(detector: DriftDetector, pusher: int, turns_deg, stretch: float = 1.0):
+    """Synthetic pushes of `pusher`, one per turn; the warnings they raised."""
+    warnings = []
+    for k, turn in enumerate(turns_deg):
+        before, after, stage_mm = synthetic_push(GEOMETRY, pusher, (k % 5 - 2) * 1.5, turn, stretch)
+        warning = detector.add(GEOMETRY, pusher, before, after, stage_mm)
+        if warning is not None:
+            warnings.append(warning)
+    return warnings
+
+
+def test_a_head_on_push_is_predicted_along_the_axis_and_a_glancing_one_turns_away():
+    axis = GEOMETRY.pushers[0]
+    before, after, stage_mm = synthetic_push(GEOMETRY, 0, 0.0)
+    dx, dy = after[0] - before[0], after[1] - before[1]
+    assert math.hypot(dx, dy) == pytest.approx(GEOMETRY.px_per_mm * 1.0)  # the push's 1 mm
+    assert math.degrees(math.atan2(dy, dx)) == pytest.approx(axis_angle_deg(GEOMETRY, 0))
+    before, after, _ = synthetic_push(GEOMETRY, 0, 6.0)
+    glancing = math.degrees(math.atan2(after[1] - before[1], after[0] - before[0]))
+    # the part sits on the normal's side (+90 degrees from the axis) and is sent further that way
+    assert 0.0 < glancing - axis_angle_deg(GEOMETRY, 0) < 90.0
+
+
+def test_sound_pushes_with_scatter_never_warn():
+    rng = np.random.default_rng(3)
+    detector = DriftDetector()
+    for pusher in range(3):
+        assert feed(detector, pusher, rng.normal(0.0, 2.0, 400), stretch=1.02) == []
+    assert all(len(detector.fits[p]) == WINDOW_PUSHES for p in range(3))
+
+
+def test_a_turned_pusher_warns_once_naming_it_and_both_angles():
+    rng = np.random.default_rng(4)
+    detector = DriftDetector()
+    assert feed(detector, 0, rng.normal(0.0, 1.0, 100)) == []
+    warnings = feed(detector, 1, 8.0 + rng.normal(0.0, 1.0, 100))
+    assert len(warnings) == 1  # once, however many pushes follow
+    warning = warnings[0]
+    assert warning.pusher == 1 and warning.pushes == WINDOW_PUSHES
+    assert warning.calibrated_deg == pytest.approx(axis_angle_deg(GEOMETRY, 1))
+    assert warning.measured_deg == pytest.approx(warning.calibrated_deg + 8.0, abs=1.0)
+    text = warning.message()
+    assert "pusher 1" in text and "microbench calibrate" in text
+    assert f"{warning.measured_deg:.1f} degrees" in text and f"{warning.calibrated_deg:.1f}" in text
+    assert feed(detector, 2, np.zeros(100)) == []  # the others are judged on their own
+
+
+def test_a_turn_within_the_threshold_does_not_warn():
+    assert feed(DriftDetector(), 0, np.full(100, THRESHOLD_DEG - 0.5)) == []
+
+
+def test_a_part_moved_too_far_or_too_little_warns():
+    warning, = feed(DriftDetector(), 2, np.zeros(40), stretch=1.2)
+    assert warning.length_ratio == pytest.approx(1.2) and "1.20 times as far" in warning.message()
+    assert len(feed(DriftDetector(), 2, np.zeros(40), stretch=0.8)) == 1
+
+
+def test_pushes_that_say_nothing_of_the_axis_are_not_counted():
+    before, after, stage_mm = synthetic_push(GEOMETRY, 0, 0.0)
+    nudge = (before[0] + 0.3 * (after[0] - before[0]) / 20, before[1])
+    assert push_fit(GEOMETRY, 0, before, nudge, stage_mm) is None  # under MIN_MOVED_PX
+    centre = GEOMETRY.centre_px
+    radius_px = GEOMETRY.centroid_radius_mm * GEOMETRY.px_per_mm
+    at_barrier = (centre[0], centre[1] - radius_px + 0.5)
+    assert push_fit(GEOMETRY, 0, before, at_barrier, stage_mm) is None
+    assert push_fit(GEOMETRY, 0, before, (math.nan, math.nan), stage_mm) is None  # lost part
+    assert push_fit(GEOMETRY, 0, before, after, stage_mm - 1.5) is None  # ended before contact
+
+
+def test_the_real_and_hil_backends_are_checked_and_sim_and_replay_are_not():
+    assert checks_backend("real") and checks_backend("real:cal.json") and checks_backend("hil:daisy")
+    assert not checks_backend("sim") and not checks_backend("replay:run.mcap")
+
+
+def _sim_session(seed: int, episodes: int, geometry_of=None, max_steps: int = 1500):
+    """A sim session with the drift check attached; `geometry_of(geometry)` is the one the bench
+    pushes with (the world keeps the true one). Returns the check."""
+    config = Config().replace(seed=seed, session_episodes=episodes,
+                              session_max_steps_per_episode=max_steps)
+    checks = {}
+
+    def hook(session):
+        if geometry_of is not None:
+            session.bench.geometry = geometry_of(session.bench.geometry)
+        checks["sink"] = CalibrationDriftSink(session.bench)
+        session.sinks.append(checks["sink"])
+
+    learn(config, progress=False, session_hook=hook, handle_signals=False)
+    return checks["sink"]
+
+
+def test_a_sim_session_on_its_own_geometry_never_warns(caplog):
+    with caplog.at_level(logging.WARNING, logger="microbench.calibration_drift"):
+        sink = _sim_session(seed=2, episodes=10)
+    assert sink.warnings == [] and not caplog.records
+    # not for want of pushes: every pusher's window was full
+    assert all(len(sink.detector.fits[p]) == WINDOW_PUSHES for p in range(3))
+
+
+def test_a_sim_session_on_a_rotated_calibration_warns_for_each_pusher(caplog):
+    with caplog.at_level(logging.WARNING, logger="microbench.calibration_drift"):
+        sink = _sim_session(seed=1, episodes=1, geometry_of=lambda g: rotated(g, 10.0))
+    assert sorted(w.pusher for w in sink.warnings) == [0, 1, 2]
+    assert len(caplog.records) == 3
+    for warning in sink.warnings:  # the pushes turn the other way: about -10 degrees
+        assert -25.0 < warning.deviation_deg < -THRESHOLD_DEG
+
+
+def test_a_sim_session_with_one_pusher_turned_names_that_pusher_only():
+    sink = _sim_session(seed=1, episodes=1, geometry_of=lambda g: rotated(g, 10.0, pusher=1),
+                        max_steps=2500)
+    assert [w.pusher for w in sink.warnings] == [1]
+
+
+@pytest.mark.slow
+def test_a_hil_session_on_a_rotated_calibration_warns_in_its_log(caplog):
+    """`learn` attaches the check on hil by itself (no sink given)."""
+    config = Config().replace(backend="hil", seed=1, session_episodes=1,
+                              session_max_steps_per_episode=1200)
+
+    def hook(session):
+        session.bench.geometry = rotated(session.bench.geometry, 10.0)
+
+    with caplog.at_level(logging.WARNING, logger="microbench.calibration_drift"):
+        learn(config, progress=False, session_hook=hook, handle_signals=False)
+    warned = [r.getMessage() for r in caplog.records]
+    assert warned and all("microbench calibrate" in m for m in warned)
+    assert sorted(m.split("pusher ")[1][0] for m in warned) == ["0", "1", "2"]
