@@ -134,6 +134,11 @@ def test_the_real_and_hil_backends_are_checked_and_sim_and_replay_are_not():
     assert not checks_backend("sim") and not checks_backend("replay:run.mcap")
 
 
+def _drift_records(caplog) -> list:
+    """The drift check's logged warnings among those `caplog` caught."""
+    return [r for r in caplog.records if r.name == "microbench.calibration_drift"]
+
+
 def _sim_session(seed: int, episodes: int, geometry_of=None, max_steps: int = 1500):
     """A sim session with the drift check attached; `geometry_of(geometry)` is the one the bench
     pushes with (the world keeps the true one). Returns the check."""
@@ -154,7 +159,7 @@ def _sim_session(seed: int, episodes: int, geometry_of=None, max_steps: int = 15
 def test_a_sim_session_on_its_own_geometry_never_warns(caplog):
     with caplog.at_level(logging.WARNING, logger="microbench.calibration_drift"):
         sink = _sim_session(seed=2, episodes=10)
-    assert sink.warnings == [] and not caplog.records
+    assert sink.warnings == [] and _drift_records(caplog) == []
     # not for want of pushes: every pusher's window was full
     assert all(len(sink.detector.fits[p]) == WINDOW_PUSHES for p in range(3))
 
@@ -163,7 +168,7 @@ def test_a_sim_session_on_a_rotated_calibration_warns_for_each_pusher(caplog):
     with caplog.at_level(logging.WARNING, logger="microbench.calibration_drift"):
         sink = _sim_session(seed=1, episodes=1, geometry_of=lambda g: rotated(g, 10.0))
     assert sorted(w.pusher for w in sink.warnings) == [0, 1, 2]
-    assert len(caplog.records) == 3
+    assert len(_drift_records(caplog)) == 3
     for warning in sink.warnings:  # the pushes turn the other way: about -10 degrees
         assert -25.0 < warning.deviation_deg < -THRESHOLD_DEG
 
@@ -185,6 +190,6 @@ def test_a_hil_session_on_a_rotated_calibration_warns_in_its_log(caplog):
 
     with caplog.at_level(logging.WARNING, logger="microbench.calibration_drift"):
         learn(config, progress=False, session_hook=hook, handle_signals=False)
-    warned = [r.getMessage() for r in caplog.records]
+    warned = [r.getMessage() for r in _drift_records(caplog)]
     assert warned and all("microbench calibrate" in m for m in warned)
     assert sorted(m.split("pusher ")[1][0] for m in warned) == ["0", "1", "2"]
