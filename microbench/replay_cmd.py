@@ -52,7 +52,7 @@ from learners.defaults import MAX_SEED
 from drivers.backends import open_bench
 from drivers.errors import PartNotFound
 from replay import backend as replay_backend
-from replay.errors import RecordingError, ReplayDivergence, ReplayError
+from replay.errors import RecordingError, ReplayDivergence, ReplayError, listed_paths
 from replay.records import q_sha256
 from replay.script import ResetFrame, ResetPush, Step, iter_script
 from replay.schema import TOPIC_STEP
@@ -437,6 +437,12 @@ def _open_loop(paths, *, learner=None, seed=None, progress=False) -> dict:
             bar.update(1)
             before_state = after_state
     bar.close()
+    if steps == 0:  # as strict replay: "ok" of nothing replayed would pass a CI check
+        raise RecordingError(
+            f"{'the recording holds' if len(recordings) == 1 else 'the recordings hold'} no step"
+            " (a session stopped, or a file was cut, before its first push): nothing to "
+            "replay; check the path, or delete the file", path=listed_paths(
+                [r.paths[0] for r in recordings]))
     wall = time.perf_counter() - t0
     return {"mode": "open-loop", "paths": [str(p) for r in recordings for p in r.paths],
             "learner": config.learner.name, "seed": config.seed, "steps": steps,

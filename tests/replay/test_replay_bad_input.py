@@ -85,15 +85,19 @@ def test_a_file_cut_before_its_configuration_is_named_with_what_to_do(tmp_path, 
 
 
 def test_a_file_cut_before_its_first_step_is_named_with_what_to_do(tmp_path):
-    """Cut among its schemas, after the configuration: strict replay names the file and
-    says what to do, and so does a counterfactual replay without fallback (before: "the
-    recordings hold no step to start from", naming no file)."""
+    """Cut among its schemas, after the configuration: strict and open-loop replay name the
+    file and say what to do, and so does a counterfactual replay without fallback (before: "the
+    recordings hold no step to start from", naming no file; open-loop replayed nothing and
+    exited 0, `ok`)."""
     path = cut_at(tmp_path, "no-step.mcap", "schema")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         with pytest.raises(RecordingError, match=rf"{re.escape(str(path))}: the recording holds no step .*"
                                                  "nothing to replay; check the path"):
             run_replay([path])
+        with pytest.raises(RecordingError, match=rf"{re.escape(str(path))}: the recording holds no step .*"
+                                                 "nothing to replay; check the path"):
+            run_replay([path], mode="open-loop")
         with pytest.raises(ReplayError, match=rf"the recordings {re.escape(str(path))} hold no step to start "
                                               r"an episode from .*--fallback sim"):
             run_replay([path], mode="counterfactual", episodes=1, seed=0)
