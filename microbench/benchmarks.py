@@ -13,10 +13,17 @@ from .config import Config
 from .events import StatelessSink
 
 
-def bench_sim(pushes: int = 5000, seed: int = 0) -> dict:
-    """Random pushes per second of wall time on the simulated bench (physics, render, locate)."""
+def bench_sim(pushes: int = 5000, seed: int = 0, warm_up_pushes: int = 200) -> dict:
+    """Random pushes per second of wall time on the simulated bench (physics, render, locate).
+
+    A run of `warm_up_pushes` random pushes on a bench of its own comes first, untimed, so
+    that the timed `pushes` do not pay for imports, caches and first calls (pymunk's, OpenCV's,
+    the locator's); the timed run is the same as without it (same seed, a new bench)."""
     from .random_pushes import run_random_pushes
-    result = run_random_pushes(Config().replace(seed=seed), pushes)
+    config = Config().replace(seed=seed)
+    if warm_up_pushes > 0:
+        run_random_pushes(config, warm_up_pushes)
+    result = run_random_pushes(config, pushes)
     return {"sim_pushes": pushes, "sim_pushes_per_s": round(result.steps_per_s, 1),
             "sim_physics_steps_per_push": round(result.physics_steps / pushes, 2)}
 
@@ -90,7 +97,7 @@ def run_benchmarks(what: str, echo: Callable[[str], None] | None = None) -> dict
     results: dict = {}
     say = echo or (lambda _msg: None)
     if what in ("sim", "all"):
-        say("simulated bench: 5000 random pushes ...")
+        say("simulated bench: 5000 random pushes, after 200 untimed ...")
         results.update(bench_sim())
     if what in ("learners", "all"):
         from learners.benchmark import run_learner_benchmark
