@@ -113,6 +113,6 @@ def run_benchmarks(what: str, echo: Callable[[str], None] | None = None) -> dict
         results.update({f"recorder_{k}": v for k, v in write.items()})
     if what in ("replay", "all"):
         from .replay_cmd import run_replay_benchmark
-        say("replay: strict replay of recordings/sim-stmq-learning.mcap ...")
+        say("replay: strict and open-loop replay of recordings/sim-stmq-learning.mcap ...")
         results.update(run_replay_benchmark())
     return results

@@ -621,7 +621,9 @@ BENCHMARK_RECORDING = Path(__file__).resolve().parents[1] / "recordings" / "sim-
 def run_replay_benchmark(path: str | Path | None = None, rounds: int = 3) -> dict:
     """Strict replay throughput: steps per second of wall time of the whole replay (decode
     the frames, locate the part, task, learner act/observe/plan, session loop), the median of
-    `rounds` runs; and, apart, the decode-only and locate-only rates of the same file.
+    `rounds` runs; apart, the decode-only and locate-only rates of the same file; and the
+    open-loop replay's rate (locate, learner observe/plan), the median of `rounds` runs, with
+    each run's rate (`replay_open_loop_steps_per_s_rounds`, in the order run) for its spread.
 
     `path` defaults to recordings/sim-stmq-learning.mcap (STM-Q, 1785 steps, 32x32 frames);
     without it (an installed package), a session is recorded in a temporary folder first.
@@ -664,9 +666,11 @@ def run_replay_benchmark(path: str | Path | None = None, rounds: int = 3) -> dic
         for frame in frames:
             locator.locate(frame)
         locate = len(frames) / (time.perf_counter() - t0)
-        opened = run_replay([str(path)], mode="open-loop")
+        open_loop_rates = [run_replay([str(path)], mode="open-loop")["steps_per_s"]
+                           for _ in range(rounds)]
     return {"replay_recording": Path(path).name, "replay_steps": steps,
             "replay_strict_steps_per_s": round(statistics.median(rates), 1),
             "replay_decode_steps_per_s": round(decode, 1),
             "replay_locate_frames_per_s": round(locate, 1),
-            "replay_open_loop_steps_per_s": opened["steps_per_s"]}
+            "replay_open_loop_steps_per_s": round(statistics.median(open_loop_rates), 1),
+            "replay_open_loop_steps_per_s_rounds": open_loop_rates}

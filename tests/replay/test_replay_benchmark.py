@@ -10,12 +10,16 @@ def test_benchmark_reports_its_figures():
 
     from replay.reader import open_recording
     recording = Path(__file__).resolve().parents[2] / "recordings" / "sim-stmq-learning.mcap"
-    out = run_replay_benchmark(rounds=1)
+    out = run_replay_benchmark(rounds=2)
     assert out["replay_recording"] == "sim-stmq-learning.mcap"
     assert out["replay_steps"] == sum(1 for _ in open_recording(recording).steps())
     for key in ("replay_strict_steps_per_s", "replay_decode_steps_per_s",
                 "replay_locate_frames_per_s", "replay_open_loop_steps_per_s"):
         assert out[key] > 0
+    # the open-loop rate is the median of its rounds, which are reported for their spread
+    rounds = out["replay_open_loop_steps_per_s_rounds"]
+    assert len(rounds) == 2 and all(rate > 0 for rate in rounds)
+    assert abs(out["replay_open_loop_steps_per_s"] - sum(rounds) / 2) <= 0.1
 
 
 def test_ctrl_c_in_the_benchmark_s_own_recording_stops_it_and_leaves_no_checkpoint(
