@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from microbench.benchmarks import bench_sim
 from microbench.config import Config
 
@@ -27,3 +29,54 @@ def test_bench_sim_reports_the_timed_run_after_an_untimed_warm_up(monkeypatch):
     alone = real_run(Config().replace(seed=4), 30)
     assert (timed.trajectory_sha256, timed.physics_steps) == (alone.trajectory_sha256,
                                                               alone.physics_steps)
+
+
+def _readme_bench_keys(what: str = "all") -> list[str]:
+    """The keys the README's table of `bench --json` lists for `--what`, in its order."""
+    import re
+    from pathlib import Path
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
+    table = readme.split("Every key of `bench --json`", 1)[1].split("\n\n", 2)[1]
+    rows = [re.match(r"\| `([a-z0-9_]+)` \| ([a-z]+) \|", line) for line in table.splitlines()]
+    return [row[1] for row in rows if row and what in (row[2], "all")]
+
+
+def _bench_json(what: str) -> dict:
+    """`microbench bench --what WHAT --json`'s standard output, parsed (one JSON object)."""
+    import json
+
+    from click.testing import CliRunner
+
+    from microbench.cli import main
+    result = CliRunner().invoke(main, ["bench", "--what", what, "--json"])
+    assert result.exit_code == 0, result.output
+    return json.loads(result.stdout)
+
+
+def test_readme_lists_every_key_of_bench_sim_json(monkeypatch):
+    import functools
+
+    import microbench.benchmarks as benchmarks
+    monkeypatch.setattr(benchmarks, "bench_sim", functools.partial(
+        bench_sim, pushes=20, warm_up_pushes=5))
+    assert list(_bench_json("sim")) == _readme_bench_keys("sim")
+
+
+@pytest.mark.slow
+def test_readme_lists_every_key_of_bench_json_in_its_order(monkeypatch):
+    """The README's key table against what `bench --json` prints, every benchmark made
+    small (the figures differ, the keys do not)."""
+    import functools
+
+    import learners.benchmark
+    import microbench.benchmarks as benchmarks
+    import microbench.replay_cmd as replay_cmd
+    import replay.benchmark
+    for module, name, sizes in (
+            (benchmarks, "bench_sim", {"pushes": 20, "warm_up_pushes": 5}),
+            (learners.benchmark, "run_learner_benchmark", {"quick": True}),
+            (benchmarks, "bench_recording", {"episodes": 1, "rounds": 1}),
+            (replay.benchmark, "run_recording_benchmark", {"n_steps": 5}),
+            (replay_cmd, "run_replay_benchmark", {"rounds": 1})):
+        monkeypatch.setattr(module, name, functools.partial(getattr(module, name), **sizes))
+    assert list(_bench_json("all")) == _readme_bench_keys()
