@@ -93,26 +93,56 @@ def bench_recording(episodes: int = 10, rounds: int = 6, seed: int = 1) -> dict:
             "recording_bytes_per_step": round(statistics.median(sizes), 1)}
 
 
-def run_benchmarks(what: str, echo: Callable[[str], None] | None = None) -> dict:
+def _sim_figures() -> dict:
+    return bench_sim()
+
+
+def _learner_figures() -> dict:
+    from learners.benchmark import run_learner_benchmark
+    return run_learner_benchmark()
+
+
+def _recording_figures() -> dict:
+    from replay.benchmark import run_recording_benchmark
+    results = bench_recording()
+    write = run_recording_benchmark()
+    width_px, height_px = write.pop("frame_px")
+    write["frame_px"] = f"{width_px}x{height_px}"  # one field, as every other is
+    results.update({f"recorder_{k}": v for k, v in write.items()})
+    return results
+
+
+def _replay_figures() -> dict:
+    from .replay_cmd import run_replay_benchmark
+    return run_replay_benchmark()
+
+
+#: The benchmarks in the order run: `--what` name, the progress line said before it, and the
+#: function returning its figures.
+BENCHMARKS: tuple[tuple[str, str, Callable[[], dict]], ...] = (
+    ("sim", "simulated bench: 5000 random pushes, after 200 untimed ...", _sim_figures),
+    ("learners", "learners: sweeps and steps ...", _learner_figures),
+    ("recording", "recording: learning with and without --record ...", _recording_figures),
+    ("replay", "replay: strict and open-loop replay of recordings/sim-stmq-learning.mcap ...",
+     _replay_figures),
+)
+
+
+def selected_benchmarks(what: str) -> list[tuple[str, str, Callable[[], dict]]]:
+    """The rows of BENCHMARKS that `--what` (a benchmark's name, or "all") selects."""
+    return [row for row in BENCHMARKS if what in (row[0], "all")]
+
+
+def run_benchmarks(what: str, echo: Callable[[str], None] | None = None,
+                   done: Callable[[], None] | None = None) -> dict:
+    """The figures of the benchmarks `what` selects, in one dict (keys: README, Benchmarks).
+    `echo`, if given, is called with each benchmark's progress line before it runs; `done`,
+    if given, after it has run."""
     results: dict = {}
-    say = echo or (lambda _msg: None)
-    if what in ("sim", "all"):
-        say("simulated bench: 5000 random pushes, after 200 untimed ...")
-        results.update(bench_sim())
-    if what in ("learners", "all"):
-        from learners.benchmark import run_learner_benchmark
-        say("learners: sweeps and steps ...")
-        results.update(run_learner_benchmark())
-    if what in ("recording", "all"):
-        from replay.benchmark import run_recording_benchmark
-        say("recording: learning with and without --record ...")
-        results.update(bench_recording())
-        write = run_recording_benchmark()
-        width_px, height_px = write.pop("frame_px")
-        write["frame_px"] = f"{width_px}x{height_px}"  # one field, as every other is
-        results.update({f"recorder_{k}": v for k, v in write.items()})
-    if what in ("replay", "all"):
-        from .replay_cmd import run_replay_benchmark
-        say("replay: strict and open-loop replay of recordings/sim-stmq-learning.mcap ...")
-        results.update(run_replay_benchmark())
+    for _name, progress_line, measure in selected_benchmarks(what):
+        if echo is not None:
+            echo(progress_line)
+        results.update(measure())
+        if done is not None:
+            done()
     return results

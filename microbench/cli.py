@@ -228,13 +228,20 @@ def _recovery_text(report) -> str:
 def bench(what, as_json):
     """Measure throughput: simulated pushes, learner sweeps, recording cost. Prints each
     figure as `name: value` (with --json, one JSON object instead); progress goes to stderr."""
-    from .benchmarks import run_benchmarks
+    from .benchmarks import run_benchmarks, selected_benchmarks
+
+    # progress on stderr with --json too (stdout holds the JSON object alone): a line as each
+    # benchmark starts, above a bar of the benchmarks done (on a terminal only)
+    bar = terminal_bar(total=len(selected_benchmarks(what)), unit="benchmark", desc="bench")
     try:
-        results = run_benchmarks(what, echo=None if as_json else lambda m: click.echo(m, err=True))
+        results = run_benchmarks(what, echo=lambda line: bar.write(line, file=sys.stderr),
+                                 done=lambda: bar.update(1))
     except KeyboardInterrupt as exc:  # Ctrl-C, or the replay session's SIGTERM / SIGHUP
+        bar.close()
         click.echo("interrupted: no figures (a benchmark's figures come from whole rounds)",
                    err=True)
         sys.exit(interrupted_status(getattr(exc, "signum", signal.SIGINT)))
+    bar.close()
     if as_json:
         click.echo(json.dumps(results))
     else:

@@ -80,3 +80,24 @@ def test_readme_lists_every_key_of_bench_json_in_its_order(monkeypatch):
             (replay_cmd, "run_replay_benchmark", {"rounds": 1})):
         monkeypatch.setattr(module, name, functools.partial(getattr(module, name), **sizes))
     assert list(_bench_json("all")) == _readme_bench_keys()
+
+
+def test_bench_json_shows_progress_on_stderr_and_prints_only_the_json_object(monkeypatch):
+    """With --json the command said nothing during its minutes of work; the progress lines
+    now go to stderr in both modes, and stdout stays one JSON object."""
+    import json
+
+    from click.testing import CliRunner
+
+    import microbench.benchmarks as benchmarks
+    from microbench.cli import main
+    monkeypatch.setattr(benchmarks, "bench_sim", lambda: {"sim_pushes_per_s": 2345.6})
+    runs = {}
+    for args in ([], ["--json"]):
+        result = CliRunner().invoke(main, ["bench", "--what", "sim", *args])
+        assert result.exit_code == 0, result.output
+        runs[bool(args)] = result
+    assert runs[True].stderr == runs[False].stderr == (
+        "simulated bench: 5000 random pushes, after 200 untimed ...\n")
+    assert runs[True].stdout.count("\n") == 1
+    assert json.loads(runs[True].stdout) == {"sim_pushes_per_s": 2345.6}
