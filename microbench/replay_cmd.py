@@ -627,7 +627,7 @@ def run_replay_benchmark(path: str | Path | None = None, rounds: int = 3) -> dic
 
     `path` defaults to recordings/sim-stmq-learning.mcap (STM-Q, 1785 steps, 32x32 frames);
     without it (an installed package), a session is recorded in a temporary folder first.
-    Measured on the development machine (2 shared cores): about 3,700 strict steps/s."""
+    Its figures on this project's machines: README, Benchmarks."""
     import statistics
     import tempfile
 

@@ -113,12 +113,12 @@ def run_recording_benchmark(
         "frame_format": frame_format,
         "compression": compression,
         "steps_per_chunk": steps_per_chunk,
-        "us_per_step": 1e6 * float(durations.mean()),
-        "us_per_step_median": 1e6 * float(np.median(durations)),
-        "us_per_step_p99": 1e6 * float(np.percentile(durations, 99)),
-        "bytes_per_step": size / n_steps,
+        "us_per_step": round(1e6 * float(durations.mean()), 2),
+        "us_per_step_median": round(1e6 * float(np.median(durations)), 2),
+        "us_per_step_p99": round(1e6 * float(np.percentile(durations, 99)), 2),
+        "bytes_per_step": round(size / n_steps, 1),
         "raw_frame_bytes": size_px * size_px,
-        "close_ms": 1e3 * close_s,
+        "close_ms": round(1e3 * close_s, 3),
     }
 
 
