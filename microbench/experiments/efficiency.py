@@ -3,9 +3,10 @@
 1. A dense empirical model of the simulator: from every state (the part placed at a random point
    of its pixel) every action is tried `samples` times; `next_states[s, a, k]` is the state the
    k-th try reached. Built in chunks of states on any executor, cached in `DIR/model-<hash>.npz`.
-2. The optimum: the least expected number of pushes to the goal from each state, by policy
-   iteration on that model (each evaluation an exact sparse solve); its mean over uniformly drawn
-   start states (all but the goal) is the reference.
+2. The optimum: the least expected pushes of an episode cut at `STEP_CAP` from each state,
+   E[min(T, 1000)] minimised over every policy (`capped_optimal_steps`, value iteration on that
+   model); its mean over uniformly drawn start states (all but the goal) is the reference. It is
+   the measure the learners' policies are evaluated by (3.), so no policy scores below it.
 3. Each learner learns on the simulator; every `eval_every` pushes its greedy policy (argmax Q,
    ties at random as the learner acts with epsilon 0) is evaluated exactly on the model. The
    efficiency figure is the number of real pushes until that policy's mean steps to the goal is
@@ -284,6 +285,24 @@ def capped_policy_steps(next_states: np.ndarray, policy: np.ndarray, goal: int,
     return steps
 
 
+def capped_optimal_steps(next_states: np.ndarray, goal: int, cap: int | None = None) -> np.ndarray:
+    """The least E[min(T, cap)] from each state over every policy: the fewest expected pushes
+    of an episode cut at `cap` (default `STEP_CAP`), the figure `capped_policy_steps` gives of
+    one policy. So no policy's `capped_policy_steps` is below it; where the goal is sure to be
+    reached quickly it is `optimal_steps`, and where it may never be, less than `cap` by the
+    chance of arriving. Exact: `cap` steps of the recursion h <- min_u (1 + mean of h over
+    u's outcomes) (h = 0 at the goal), fewer once h stops changing."""
+    cap = STEP_CAP if cap is None else int(cap)
+    steps = np.zeros(next_states.shape[0])
+    for _ in range(cap):
+        new = 1.0 + steps[next_states].mean(axis=2).min(axis=1)
+        new[goal] = 0.0
+        if np.max(np.abs(new - steps)) < 1e-12:
+            return new
+        steps = new
+    return steps
+
+
 def optimal_steps(next_states: np.ndarray, goal: int, max_iterations: int = 100) -> np.ndarray:
     """The least expected pushes to the goal from each state (policy iteration on the model)."""
     return epsilon_greedy_optimal_steps(next_states, goal, 0.0, max_iterations)
@@ -460,7 +479,8 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
                                                desc="efficiency: empirical model")
     config = Config().replace(**overrides)
     task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
-    optimum = mean_from_uniform_starts(optimal_steps(next_states, task.goal_state), task.goal_state)
+    optimum = mean_from_uniform_starts(capped_optimal_steps(next_states, task.goal_state),
+                                       task.goal_state)
     specs = [EfficiencySpec(learner, seed, next_states, optimum, eval_every=eval_every,
                             max_pushes=max_pushes, overrides=overrides)
              for learner in learners for seed in range(1, runs + 1)]
@@ -516,11 +536,12 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
         plot_efficiency(results, optimum, staging / "efficiency.png")
         lines = ["## efficiency: real pushes until the greedy policy is within 10 % of the optimum", "",
                  f"Dense empirical model of the simulator: every state x action tried {samples} times "
-                 f"({next_states.shape[0]} states). Optimum (policy iteration on it): "
-                 f"{optimum:.2f} mean pushes to the goal from uniform random starts. Each learner's "
-                 f"greedy policy (ties at random) is evaluated exactly on the model every {eval_every} "
-                 f"pushes, each start counting the expected pushes of an episode cut at {STEP_CAP}; "
-                 f"budget {max_pushes} pushes.", "",
+                 f"({next_states.shape[0]} states). Optimum: {optimum:.2f} mean pushes to the goal "
+                 f"from uniform random starts, the fewest any policy can expect in an episode cut "
+                 f"at {STEP_CAP} (value iteration on the model). Each learner's greedy policy (ties "
+                 f"at random) is evaluated exactly on the model every {eval_every} pushes, each "
+                 f"start counting the expected pushes of an episode cut at {STEP_CAP}, as the "
+                 f"optimum's do; budget {max_pushes} pushes.", "",
                  "| learner | runs | reached | pushes to within 10 % (median of those reached) | "
                  "best mean steps seen | first episode |", "|---|---|---|---|---|---|"]
         for learner in learners:

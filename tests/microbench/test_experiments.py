@@ -242,6 +242,74 @@ def test_the_random_walk_and_the_epsilon_greedy_optimum_on_a_known_chain():
         pytest.approx([4, 3, 2, 1])
 
 
+def _gamble_or_trap():
+    """States 0 and 1, goal 2: from 0 push 0 reaches the goal with one sample in two and
+    falls into state 1 with the other, push 1 stays; from 1, which never leaves, every push
+    stays. The least E[T] from 0 is infinite (the part may be caught for ever), but an
+    episode cut at `cap` pushes expects only 1 + (cap - 1) / 2 of them."""
+    import numpy as np
+    nxt = np.empty((3, 2, 2), dtype=np.int32)
+    nxt[0, 0] = [2, 1]
+    nxt[0, 1] = 0
+    nxt[1] = 1
+    nxt[2] = 2
+    return nxt
+
+
+def test_the_capped_optimum_is_the_floor_of_every_policys_capped_episodes():
+    """The efficiency optimum counts an episode cut at the step cap as the learners' policies
+    are counted (`capped_policy_steps`), not the uncapped optimum cut afterwards: a start
+    that may be caught for ever costs the chance of being caught, not the whole cap."""
+    import itertools
+
+    import numpy as np
+
+    from microbench.experiments.efficiency import (capped_optimal_steps, capped_policy_steps,
+                                                   optimal_steps)
+    chain = _line_chain(5)
+    assert capped_optimal_steps(chain, goal=4).tolist() == optimal_steps(chain, goal=4).tolist()
+    assert capped_optimal_steps(chain, goal=4, cap=2).tolist() == [2, 2, 2, 1, 0]
+    nxt = _gamble_or_trap()
+    assert np.isinf(optimal_steps(nxt, goal=2)[0])
+    best = capped_optimal_steps(nxt, goal=2, cap=1000)
+    assert best.tolist() == pytest.approx([500.5, 1000.0, 0.0])
+    for policy in itertools.product(range(2), repeat=3):  # every deterministic policy
+        assert (capped_policy_steps(nxt, np.array(policy), 2, cap=1000) >= best - 1e-9).all()
+    assert capped_policy_steps(nxt, np.array([0, 0, 0]), 2, cap=1000).tolist() == \
+        pytest.approx(best.tolist())
+
+
+def test_the_efficiency_optimum_counts_episodes_cut_at_the_step_cap(tmp_path, monkeypatch):
+    """Every start's push 0 reaches the goal one time in two and else falls into a state
+    that never leaves: the uncapped optimum is infinite from every start (cut to 1000
+    afterwards, every learner would be "within 10 %"); the optimum of episodes cut at 1000
+    is 500.5 pushes from each start but the trap's own 1000."""
+    from drivers.geometry import BenchGeometry
+    from microbench.config import Config
+    from microbench.experiments import efficiency
+    from microbench.task import PushTask
+    config = Config().replace(**TINY)
+    task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
+    goal, trap = task.goal_state, 0 if task.goal_state else 1
+    table = np.repeat(np.arange(task.n_states, dtype=np.int32)[:, None, None], 6, axis=1).repeat(2, axis=2)
+    table[:, 0] = [goal, trap]
+    table[trap] = trap
+    monkeypatch.setattr(efficiency, "build_model_showing_progress", lambda *a, **k: table)
+
+    def run(spec):
+        return {"learner": spec.learner, "seed": spec.seed, "pushes_to_near_optimal": None,
+                "first_episode": 2, "pushes": 500, "curve": [[500, 600.0]]}
+    executor = _ReversedExecutor(efficiency.run_efficiency, run)
+    summary = efficiency.run_efficiency_experiment(
+        runs=1, out=tmp_path, executor=executor, overrides=TINY, samples=2, eval_every=500,
+        max_pushes=500, learners=("stmq",))
+    others = task.n_states - 1  # the starts: every state but the goal
+    expected = ((others - 1) * 500.5 + 1000.0) / others
+    assert summary["optimum"] == pytest.approx(expected)
+    assert executor.asked[0].optimum_mean == pytest.approx(expected)
+    assert f"Optimum: {expected:.2f} mean pushes" in summary["section"]
+
+
 def test_the_discounted_optimum_takes_a_gamble_the_fewest_pushes_would_not():
     """From state 0: a gamble (goal at once half the time, else a state left with chance 1/20
     per push: 11 pushes expected), or a sure chain of 8. With gamma 0.9 the gamble's
