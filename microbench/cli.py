@@ -400,6 +400,7 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
     from drivers.errors import DeviceError
 
     from .experiments import EXPERIMENTS, journal_path, make_executor, run_experiment
+    from .experiments.efficiency import GoalOutOfReach
     from .experiments.executor import ExecutorError, RunFailed, WorkerCodeDiffers, WorkerLost
     from .experiments.model_world import ModelTableMissing, shared_filesystem_text
     if name != "efficiency" and world == "sim" and \
@@ -476,7 +477,7 @@ def experiment(ctx, name, runs, episodes, out, workers, dask_address, world, mod
                 # traceback (a worker's, as its cause) follows
                 click.echo(f"error: {exc.run} raised {exc}; {kept}", err=True)
                 raise exc.error from exc.error.__cause__
-            except ModelTableMissing as exc:
+            except (ModelTableMissing, GoalOutOfReach) as exc:
                 _fail(f"{exc}; {each}'s CSV, plot and report section are as they were")
             except OSError as exc:  # a full disk or a folder made read-only meanwhile
                 _fail(_write_failed_text(exc, out, [journal_path(done, world, out) for done

@@ -6,7 +6,9 @@
 2. The optimum: the least expected pushes of an episode cut at `STEP_CAP` from each state,
    E[min(T, 1000)] minimised over every policy (`capped_optimal_steps`, value iteration on that
    model); its mean over uniformly drawn start states (all but the goal) is the reference. It is
-   the measure the learners' policies are evaluated by (3.), so no policy scores below it.
+   the measure the learners' policies are evaluated by (3.), so no policy scores below it. A
+   goal whose optimum is within `TOLERANCE` of `STEP_CAP` (no start reaches it, or hardly any)
+   is refused (`GoalOutOfReach`, before any learner runs): every policy would be "near" it.
 3. Each learner learns on the simulator; every `eval_every` pushes its greedy policy (argmax Q,
    ties at random as the learner acts with epsilon 0) is evaluated exactly on the model. The
    efficiency figure is the number of real pushes until that policy's mean steps to the goal is
@@ -33,6 +35,14 @@ from .plots import plot_efficiency
 from .publish import Staged
 
 INFINITE = math.inf
+#: A greedy policy is "near the optimum" once its mean is at most (1 + this) times the optimum.
+TOLERANCE = 0.10
+
+
+class GoalOutOfReach(ValueError):
+    """The efficiency experiment's goal is out of reach on the model: even the optimum is so
+    near the step cap that every policy, one that never arrives included, would count as
+    within `TOLERANCE` of it. The message names the goal's key, value, pixel and state."""
 
 
 @dataclass(frozen=True)
@@ -397,7 +407,7 @@ class EfficiencySpec:
     seed: int
     next_states: np.ndarray = field(repr=False, compare=False)
     optimum_mean: float = 0.0
-    tolerance: float = 0.10
+    tolerance: float = TOLERANCE
     eval_every: int = 500
     max_pushes: int = 100_000
     overrides: dict = field(default_factory=dict)
@@ -481,6 +491,7 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
     task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
     optimum = mean_from_uniform_starts(capped_optimal_steps(next_states, task.goal_state),
                                        task.goal_state)
+    check_goal_in_reach(optimum, task, samples)
     specs = [EfficiencySpec(learner, seed, next_states, optimum, eval_every=eval_every,
                             max_pushes=max_pushes, overrides=overrides)
              for learner in learners for seed in range(1, runs + 1)]
@@ -563,6 +574,26 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
         journal.finish(used)
     publishing.deliver_deferred()
     return {"optimum": optimum, "results": results, "section": section}
+
+
+def check_goal_in_reach(optimum: float, task, samples: int, cap: int = STEP_CAP,
+                        tolerance: float = TOLERANCE) -> None:
+    """Raise `GoalOutOfReach` if `optimum` (the mean over uniform starts of the fewest
+    expected pushes of an episode cut at `cap`) is within `tolerance` of `cap`: a policy that
+    never reaches the goal counts `cap` from every start, so every learner would be "within
+    10 %" from its first evaluation, and the experiment would measure nothing."""
+    if (1 + tolerance) * optimum < cap:
+        return
+    config = task.config
+    key, value = (("task.goal_px", list(config.goal_px)) if config.goal_px
+                  else ("task.goal_mm", list(config.goal_mm)))
+    raise GoalOutOfReach(
+        f"efficiency: the goal {key} = {value} (pixel {task.goal_px}, state {task.goal_state}) "
+        f"is out of reach on the simulator's empirical model ({samples} tries of every push "
+        f"from every state): the best policy's episodes cut at {cap} pushes take {optimum:.1f} pushes "
+        f"on average from uniform starts, so every learner, even one that never arrives "
+        f"({cap}), would be within {tolerance * 100:g} % of that optimum; set {key} to a point the "
+        f"part is pushed to from most starts (README, \"The simulated bench\")")
 
 
 def first_episode_cell(first_episodes: list[int | None], max_pushes: int) -> str:

@@ -310,6 +310,43 @@ def test_the_efficiency_optimum_counts_episodes_cut_at_the_step_cap(tmp_path, mo
     assert f"Optimum: {expected:.2f} mean pushes" in summary["section"]
 
 
+@pytest.mark.parametrize("arrive_in", [None, 16])  # never; one push in 16, else a trap
+def test_efficiency_with_a_goal_out_of_reach_fails_naming_the_goal_before_any_run(
+        tmp_path, monkeypatch, arrive_in):
+    """A goal that no start reaches (or one reached so rarely that the optimum of episodes
+    cut at 1000 pushes is within 10 % of 1000) would make every learner "within 10 % of the
+    optimum" at its first evaluation: the command says the goal is out of reach instead,
+    naming its key, value, pixel and state, runs no learner and writes nothing."""
+    from click.testing import CliRunner
+
+    from drivers.geometry import BenchGeometry
+    from microbench.cli import main
+    from microbench.config import Config
+    from microbench.experiments import efficiency
+    from microbench.task import PushTask
+    task = PushTask(BenchGeometry.from_design(Config().geometry), Config().task)
+    trap = 0 if task.goal_state else 1
+    table = np.repeat(np.arange(task.n_states, dtype=np.int32)[:, None, None], 6, axis=1).repeat(16, axis=2)
+    if arrive_in:
+        table[:, 0] = trap
+        table[:, 0, 0] = task.goal_state
+        table[trap] = trap
+    monkeypatch.setattr(efficiency, "build_model_showing_progress", lambda *a, **k: table)
+    monkeypatch.setattr(efficiency, "run_efficiency", lambda spec: pytest.fail("a learner ran"))
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, ["experiment", "efficiency", "--runs", "1", "--workers",
+                                       "1", "--out", str(out)])
+    assert result.exit_code == 2, (result.output, result.exception)
+    line = result.stderr.strip().splitlines()[-1]
+    assert line.startswith(f"error: efficiency: the goal task.goal_mm = {list(task.config.goal_mm)} "
+                           f"(pixel {task.goal_px}, state {task.goal_state}) is out of reach")
+    assert "every learner, even one that never arrives (1000), would be within 10 %" in line
+    assert "set task.goal_mm to a point" in line
+    assert line.endswith("efficiency's CSV, plot and report section are as they were")
+    assert not any((out / name).exists() for name in
+                   ("efficiency.csv", "efficiency-runs.csv", "report.md", "efficiency.runs.jsonl"))
+
+
 def test_the_discounted_optimum_takes_a_gamble_the_fewest_pushes_would_not():
     """From state 0: a gamble (goal at once half the time, else a state left with chance 1/20
     per push: 11 pushes expected), or a sure chain of 8. With gamma 0.9 the gamble's
