@@ -590,8 +590,9 @@ def check_goal_in_reach(optimum: float, task, samples: int, cap: int = STEP_CAP,
     raise GoalOutOfReach(
         f"efficiency: the goal {key} = {value} (pixel {task.goal_px}, state {task.goal_state}) "
         f"is out of reach on the simulator's empirical model ({samples} tries of every push "
-        f"from every state): the best policy's episodes cut at {cap} pushes take {optimum:.1f} pushes "
-        f"on average from uniform starts, so every learner, even one that never arrives "
+        f"from every state): the best policy's episodes cut at {cap} pushes take "
+        f"{optimum:.1f} pushes on average from uniform starts, so every learner, even one that "
+        f"never arrives "
         f"({cap}), would be within {tolerance * 100:g} % of that optimum; set {key} to a point the "
         f"part is pushed to from most starts (README, \"The simulated bench\")")
 

@@ -291,7 +291,7 @@ def test_the_efficiency_optimum_counts_episodes_cut_at_the_step_cap(tmp_path, mo
     config = Config().replace(**TINY)
     task = PushTask(BenchGeometry.from_design(config.geometry), config.task)
     goal, trap = task.goal_state, 0 if task.goal_state else 1
-    table = np.repeat(np.arange(task.n_states, dtype=np.int32)[:, None, None], 6, axis=1).repeat(2, axis=2)
+    table = _staying_table(task.n_states, 2)
     table[:, 0] = [goal, trap]
     table[trap] = trap
     monkeypatch.setattr(efficiency, "build_model_showing_progress", lambda *a, **k: table)
@@ -326,7 +326,7 @@ def test_efficiency_with_a_goal_out_of_reach_fails_naming_the_goal_before_any_ru
     from microbench.task import PushTask
     task = PushTask(BenchGeometry.from_design(Config().geometry), Config().task)
     trap = 0 if task.goal_state else 1
-    table = np.repeat(np.arange(task.n_states, dtype=np.int32)[:, None, None], 6, axis=1).repeat(16, axis=2)
+    table = _staying_table(task.n_states, 16)
     if arrive_in:
         table[:, 0] = trap
         table[:, 0, 0] = task.goal_state
@@ -338,8 +338,9 @@ def test_efficiency_with_a_goal_out_of_reach_fails_naming_the_goal_before_any_ru
                                        "1", "--out", str(out)])
     assert result.exit_code == 2, (result.output, result.exception)
     line = result.stderr.strip().splitlines()[-1]
-    assert line.startswith(f"error: efficiency: the goal task.goal_mm = {list(task.config.goal_mm)} "
-                           f"(pixel {task.goal_px}, state {task.goal_state}) is out of reach")
+    goal = list(task.config.goal_mm)
+    assert line.startswith(f"error: efficiency: the goal task.goal_mm = {goal} (pixel "
+                           f"{task.goal_px}, state {task.goal_state}) is out of reach")
     assert "every learner, even one that never arrives (1000), would be within 10 %" in line
     assert "set task.goal_mm to a point" in line
     assert line.endswith("efficiency's CSV, plot and report section are as they were")
@@ -1622,10 +1623,16 @@ class _ReversedExecutor:
             yield index, self.instead(specs[index])
 
 
+def _staying_table(n_states: int, samples: int) -> np.ndarray:
+    """A model table of `samples` tries of 6 pushes from each state, every one staying put."""
+    return np.repeat(np.arange(n_states, dtype=np.int32)[:, None, None], 6, axis=1).repeat(
+        samples, axis=2)
+
+
 def _one_in_three_to_goal(n_states: int, goal: int) -> np.ndarray:
     """A model table where push 0 reaches the goal with 1 of its 3 samples and every other
     try stays put: 3 expected pushes from any start."""
-    table = np.repeat(np.arange(n_states, dtype=np.int32)[:, None, None], 6, axis=1).repeat(3, axis=2)
+    table = _staying_table(n_states, 3)
     table[:, 0, 0] = goal
     return table
 
