@@ -206,7 +206,8 @@ GROUP_COLUMNS = {"epsilon": "the exploration rate ε",
 
 def _data_line(name: str) -> str:
     """What the columns of experiment `name`'s CSV (`write_csv`) are, units included."""
-    return (f"Data: `{name}.csv`, a row per run and episode: `group` is {GROUP_COLUMNS[name]}, "
+    return (f"Data: `{name}.csv`, a row per run and episode: `experiment` is `{name}`, "
+            f"`group` is {GROUP_COLUMNS[name]}, "
             "`learner` the learner's name, `seed` the run's seed, `episode` the episode's number "
             "from 1, `steps` its pushes (to the goal, or to the episode cap where "
             "`reached_goal` is 0).")

@@ -391,6 +391,28 @@ def discounted_greedy_steps(next_states: np.ndarray, goal: int, gamma: float,
 
 #: A start from which the policy needs more pushes than this (or never arrives) counts as this.
 STEP_CAP = 1000
+#: The columns of efficiency.csv, a row per evaluation of a run's greedy policy: what each holds.
+CURVE_COLUMNS = {
+    "learner": "the learner's name", "seed": "the run's seed",
+    "pushes": "the real pushes made when the greedy policy was evaluated",
+    "mean_steps_to_goal": ("the mean over uniform starts of that policy's expected pushes in an "
+                           f"episode cut at {STEP_CAP:,} pushes"),
+    "optimum": "the optimum's, counted the same way"}
+#: The columns of efficiency-runs.csv, a row per run: what each holds.
+RUN_COLUMNS = {
+    "learner": "the learner's name", "seed": "the run's seed",
+    "first_episode": "the pushes of its first episode (empty if it did not end within the budget)",
+    "pushes": "the real pushes it made",
+    "pushes_to_near_optimal": ("the real pushes when its greedy policy was first within 10 % of "
+                               "the optimum (empty if never)")}
+
+
+def efficiency_data_line() -> str:
+    """What the columns of the efficiency experiment's two CSVs are, units included."""
+    def columns(described: dict[str, str]) -> str:
+        return ", ".join(f"`{name}` {text}" for name, text in described.items())
+    return (f"Data: `efficiency.csv`, a row per evaluation: {columns(CURVE_COLUMNS)}; "
+            f"`efficiency-runs.csv`, a row per run: {columns(RUN_COLUMNS)}.")
 
 
 def mean_from_uniform_starts(steps: np.ndarray, goal: int, cap: float = STEP_CAP) -> float:
@@ -533,14 +555,14 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
     with publishing as staging:
         with (staging / "efficiency.csv").open("w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["learner", "seed", "pushes", "mean_steps_to_goal", "optimum"])
+            w.writerow(CURVE_COLUMNS)
             for r in results:
                 for pushes, mean in r["curve"]:
                     w.writerow([r["learner"], r["seed"], pushes, round(mean, 3),
                                 round(optimum, 3)])
         with (staging / "efficiency-runs.csv").open("w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["learner", "seed", "first_episode", "pushes", "pushes_to_near_optimal"])
+            w.writerow(RUN_COLUMNS)
             for r in results:
                 w.writerow([r["learner"], r["seed"], r["first_episode"], r["pushes"],
                             r["pushes_to_near_optimal"] or ""])
@@ -564,7 +586,8 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
                          f"| {learner} | {len(rows)} | 0/{len(rows)} | not within budget | ")
             first = first_episode_cell([r["first_episode"] for r in rows], max_pushes)
             lines[-1] += (f"{best:.1f}" if math.isfinite(best) else "-") + f" | {first} |"
-        section = "\n".join([*lines, "", "![efficiency](efficiency.png)", ""])
+        section = "\n".join([*lines, "", efficiency_data_line(), "",
+                              "![efficiency](efficiency.png)", ""])
         publishing.report_section("efficiency", section)
     used = [journal_key(_efficiency_key(spec)) for spec in specs]
     if deferred_journals is not None:

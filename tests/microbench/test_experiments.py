@@ -1690,6 +1690,10 @@ def test_the_efficiency_csvs_hold_each_runs_own_figures_in_the_order_of_the_runs
                     ["stmq", "2", "", "1500", ""],
                     ["qlearning", "1", "37", "500", "500"],
                     ["qlearning", "2", "88", "1500", ""]]
+    # the report section's Data: line says what each column of both files is
+    data = [line for line in summary["section"].splitlines() if line.startswith("Data: ")]
+    assert len(data) == 1 and "`efficiency.csv`" in data[0] and "`efficiency-runs.csv`" in data[0]
+    assert all(f"`{column}` " in data[0] for column in curve[0] + runs[0])
 
 
 def _fake_sampling(chunk):
@@ -2035,6 +2039,5 @@ def test_each_report_says_what_its_csv_columns_are_with_their_units(tmp_path, na
     assert f"`{name}.csv`" in section
     assert f"`group` is {group_is}" in section
     for column in header:
-        if column != "experiment":
-            assert f"`{column}`" in section, (column, section)
-    assert "`steps` its pushes" in section
+        assert f"`{column}`" in section, (column, section)
+    assert f"`experiment` is `{name}`" in section and "`steps` its pushes" in section
