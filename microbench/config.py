@@ -114,8 +114,8 @@ class Config:
         for key, value in sections.items():
             if value is None:
                 continue
-            head, _, rest = key.partition("_")
-            if head in _SECTIONS and rest:
+            if (section_key := _section_key(key)) is not None:
+                head, rest = section_key
                 nested.setdefault(head, {})[rest] = value
             else:
                 top[key] = value
@@ -125,6 +125,20 @@ class Config:
 
 
 _SECTIONS = ("geometry", "push", "locator", "sim", "hil", "real", "task", "learner", "session")
+
+
+def _section_key(key: str) -> tuple[str, str] | None:
+    """(section, key) that a `Config.replace` key sets (`push_long_push_mm`: ("push",
+    "long_push_mm")); None for a key of `Config` itself (`seed`)."""
+    head, _, rest = key.partition("_")
+    return (head, rest) if head in _SECTIONS and rest else None
+
+
+def replace_key_text(key: str, value: Any) -> str:
+    """A `Config.replace` key and value as the configuration file writes them:
+    `push.long_push_mm = 0.2` for `push_long_push_mm=0.2`, `seed = 3` for `seed=3`."""
+    section_key = _section_key(key)
+    return f"{'.'.join(section_key) if section_key else key} = {toml_value(value)}"
 
 
 def _coerce(value: Any, f: dataclasses.Field, key: str, where: str) -> Any:

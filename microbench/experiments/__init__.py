@@ -194,11 +194,19 @@ def _model_runner(specs, out: Path, executor, samples: int, progress: bool):
     for key, overrides in settings.items():
         build_model_showing_progress(executor, samples=samples, cache_dir=out,
                                      overrides=overrides, progress=progress,
-                                     desc=f"empirical model {dict(key) or 'defaults'}")
+                                     desc=f"empirical model, {settings_text(overrides)}")
         paths[key] = str(model_path(out, samples, overrides))
     if len(paths) == 1:
         return ModelRunner(next(iter(paths.values()))), paths
     return ModelsRunner(paths, _model_overrides), paths
+
+
+def settings_text(overrides: dict) -> str:
+    """`Config.replace` overrides as the configuration file writes them, sorted
+    (`push.long_push_mm = 0.2`), or "defaults" for none: a model's name in a progress bar."""
+    from ..config import replace_key_text
+    return ", ".join(replace_key_text(key, value)
+                     for key, value in sorted(overrides.items())) or "defaults"
 
 
 def _model_overrides(overrides: dict) -> dict:

@@ -1196,6 +1196,27 @@ def test_the_tables_say_which_episodes_their_late_mean_is_of(tmp_path, episodes,
             f"{sum(steps)} |") in report_epsilon(results, tmp_path).splitlines()
 
 
+def test_the_model_building_bar_names_its_world_as_the_configuration_file_does(
+        tmp_path, monkeypatch):
+    """The bar read `empirical model {'push_long_push_mm': 0.2}` (a Python dict of
+    Config.replace keys): it names the setting as a config file does, or the defaults."""
+    from microbench.experiments import EXPERIMENTS, _model_runner, efficiency, settings_text
+    descs = []
+
+    def sampled(executor, *, samples, cache_dir, overrides, progress, desc):
+        descs.append(desc)
+    monkeypatch.setattr(efficiency, "build_model_showing_progress", sampled)
+    _model_runner(EXPERIMENTS["push-length"].make_specs(1, 1), tmp_path, None, 1, True)
+    assert descs == [f"empirical model, push.long_push_mm = {length}"
+                     for length in (0.2, 0.3, 0.4, 1.0)]
+    descs.clear()
+    _model_runner(EXPERIMENTS["epsilon"].make_specs(1, 1), tmp_path, None, 1, True)
+    assert descs == ["empirical model, defaults"]  # ε is the learner's, not the world's
+    assert settings_text({"push_long_push_mm": 0.4, "geometry_px_per_mm": 10.0, "seed": 3}) == (
+        "geometry.px_per_mm = 10.0, push.long_push_mm = 0.4, seed = 3")
+    assert settings_text({"task_goal_px": (80, 90)}) == "task.goal_px = [80, 90]"
+
+
 def _cluster():
     from distributed import LocalCluster
     return LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
