@@ -381,20 +381,27 @@ def test_the_efficiency_report_says_over_how_many_runs_its_first_episode_mean_is
     assert first_episode_cell([None, None], 500) == "not ended within 500"
 
 
+#: A goal in TINY's world that every state can reach (TINY's default one, from 2 states of 812,
+#: was out of reach: the best capped episodes took 998.8 pushes on average), 35.7 pushes from
+#: uniform starts for the best policy, a random walk's first passage millions.
+TINY_GOAL = {**TINY, "task_goal_px": (41, 30)}
+
+
 @pytest.mark.slow
 def test_efficiency_experiment_on_a_small_bench(tmp_path):
     from microbench.experiments.efficiency import run_efficiency_experiment
     with LocalExecutor(workers=2) as executor:
         summary = run_efficiency_experiment(runs=1, out=tmp_path, executor=executor,
-                                            overrides=TINY, samples=2, eval_every=250,
+                                            overrides=TINY_GOAL, samples=2, eval_every=250,
                                             max_pushes=2000, learners=("stmq", "stmq-goal"),
                                             progress=True)
-        assert summary["optimum"] > 1
+        assert 1 < summary["optimum"] < 100
         assert len(list(tmp_path.glob("model-*.npz"))) == 1  # cached for the next run
         for result in summary["results"]:
             assert result["curve"] and all(m >= summary["optimum"] * 0.999 for _, m in result["curve"])
-        again = run_efficiency_experiment(runs=1, out=tmp_path, executor=executor, overrides=TINY,
-                                          samples=2, eval_every=250, max_pushes=500,
+        again = run_efficiency_experiment(runs=1, out=tmp_path, executor=executor,
+                                          overrides=TINY_GOAL, samples=2, eval_every=250,
+                                          max_pushes=500,
                                           learners=("stmq",))
     assert again["optimum"] == summary["optimum"]
     # 500 pushes do not end the first episode: the report says so, not "nan"
@@ -403,7 +410,7 @@ def test_efficiency_experiment_on_a_small_bench(tmp_path):
     assert "## efficiency" in summary["section"]
     # Ctrl-C after the first run keeps it; the same call runs only the other, same figures
     from microbench.experiments import ExperimentInterrupted
-    kwargs = dict(runs=1, out=tmp_path, overrides=TINY, samples=2, eval_every=250,
+    kwargs = dict(runs=1, out=tmp_path, overrides=TINY_GOAL, samples=2, eval_every=250,
                   max_pushes=2000, learners=("stmq", "stmq-goal"))
     with pytest.raises(ExperimentInterrupted) as cut:
         run_efficiency_experiment(executor=_StopAfter(1), **kwargs)
