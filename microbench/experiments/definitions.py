@@ -177,13 +177,25 @@ def _tail_label(n_episodes: int) -> str:
     return f"mean of episodes {first}-{n_episodes}" if first < n_episodes else f"episode {first}"
 
 
+def pushes_text(pushes: float) -> str:
+    """A count of pushes, or a mean of such counts (a first episode, a run's pushes, pushes to
+    a good policy, a budget), as the reports write it: whole, thousands separated ("1,339")."""
+    return f"{pushes:,.0f}"
+
+
+def steps_text(steps: float) -> str:
+    """The mean steps of a later episode or of a policy (the 50th episode, the late episodes'
+    mean, an optimum) as the reports write them: one decimal ("44.3")."""
+    return f"{steps:.1f}"
+
+
 def _episode_figures(steps: np.ndarray) -> tuple[str, str, str]:
     """First episode, 50th episode ("-" if fewer) and mean of the last `TAIL_EPISODES`, means
     over runs."""
     n_ep = steps.shape[1]
-    fiftieth = f"{steps[:, 49].mean():.1f}" if n_ep >= 50 else "-"
-    return (f"{steps[:, 0].mean():.1f}", fiftieth,
-            f"{steps[:, max(0, n_ep - TAIL_EPISODES):].mean():.1f}")
+    fiftieth = steps_text(steps[:, 49].mean()) if n_ep >= 50 else "-"
+    return (pushes_text(steps[:, 0].mean()), fiftieth,
+            steps_text(steps[:, max(0, n_ep - TAIL_EPISODES):].mean()))
 
 
 def _episode_table(groups: dict[str, np.ndarray], label: str) -> list[str]:
@@ -193,7 +205,7 @@ def _episode_table(groups: dict[str, np.ndarray], label: str) -> list[str]:
     for name, steps in groups.items():
         first, fiftieth, tail = _episode_figures(steps)
         lines.append(f"| {name} | {steps.shape[0]} | {first} | {fiftieth} | {tail} | "
-                     f"{steps.sum(axis=1).mean():.0f} |")
+                     f"{pushes_text(steps.sum(axis=1).mean())} |")
     return lines
 
 
@@ -229,7 +241,7 @@ def report_memory(results: list[RunResult], out: Path, world: str = "sim") -> st
     lines = ["## memory: STM-Q's memory size M_max (not given by the paper)", "",
              *_episode_table(groups, "M_max"), "",
              f"Worst run, {_tail_label(next(iter(groups.values())).shape[1])}: "
-             + ", ".join(f"M_max {g}: {w:.0f}" for g, w in worst.items()), "",
+             + ", ".join(f"M_max {g}: {steps_text(w)}" for g, w in worst.items()), "",
              _data_line("memory"), "", "![memory](memory.png)", ""]
     return "\n".join(lines)
 
@@ -251,7 +263,7 @@ def report_push_length(results: list[RunResult], out: Path, world: str = "sim") 
         row = [name, str(runs[name])]
         for learner, groups in by_learner.items():
             first, fiftieth, tail = _episode_figures(groups[name])
-            row += ([first, f"{paper_first:g}", fiftieth, f"{paper_50:g}", tail]
+            row += ([first, f"{paper_first:,g}", fiftieth, f"{paper_50:g}", tail]
                     if learner == "stmq" else [first, fiftieth, tail])
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join([*lines, "", _data_line("push-length"), "",
@@ -279,10 +291,11 @@ def report_compare(results: list[RunResult], out: Path, world: str = "sim") -> s
         if steps.shape[1] < GOOD_POLICY_WINDOW:  # too few episodes to tell, not "never"
             median, got_there = "-", "-"
         else:
-            median = f"{np.median(reached):.0f}" if reached else "never"
+            median = pushes_text(np.median(reached)) if reached else "never"
             got_there = f"{len(reached)}/{len(good)}"
-        lines.append(f"| {name} | {steps.shape[0]} | {steps[:, 0].mean():.1f} | {tail:.1f} | "
-                     f"{steps.sum(axis=1).mean():.0f} | {median} | {got_there} |")
+        lines.append(f"| {name} | {steps.shape[0]} | {pushes_text(steps[:, 0].mean())} | "
+                     f"{steps_text(tail)} | {pushes_text(steps.sum(axis=1).mean())} | {median} | "
+                     f"{got_there} |")
     if next(iter(groups.values())).shape[1] < GOOD_POLICY_WINDOW:
         lines += ["", f"(\"-\": fewer than {GOOD_POLICY_WINDOW} episodes per run, too few to "
                   "tell whether a good policy was reached; run with more `--episodes`.)"]

@@ -31,6 +31,7 @@ from ..events import StatelessSink
 from .executor import RunFailed, RunsStopped
 from .journal import (ExperimentInterrupted, RunJournal, journal_file, journal_key,
                       runs_stopped, source_digest)
+from .definitions import pushes_text, steps_text
 from .plots import plot_efficiency
 from .publish import Staged
 
@@ -569,12 +570,12 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
         plot_efficiency(results, optimum, staging / "efficiency.png")
         lines = ["## efficiency: real pushes until the greedy policy is within 10 % of the optimum", "",
                  f"Dense empirical model of the simulator: every state x action tried {samples} times "
-                 f"({next_states.shape[0]} states). Optimum: {optimum:.2f} mean pushes to the goal "
+                 f"({next_states.shape[0]:,} states). Optimum: {optimum:.2f} mean pushes to the goal "
                  f"from uniform random starts, the fewest any policy can expect in an episode cut "
-                 f"at {STEP_CAP} (value iteration on the model). Each learner's greedy policy (ties "
+                 f"at {STEP_CAP:,} (value iteration on the model). Each learner's greedy policy (ties "
                  f"at random) is evaluated exactly on the model every {eval_every} pushes, each "
-                 f"start counting the expected pushes of an episode cut at {STEP_CAP}, as the "
-                 f"optimum's do; budget {max_pushes} pushes.", "",
+                 f"start counting the expected pushes of an episode cut at {STEP_CAP:,}, as the "
+                 f"optimum's do; budget {max_pushes:,} pushes.", "",
                  "| learner | runs | reached | pushes to within 10 % (median of those reached) | "
                  "best mean steps seen | first episode |", "|---|---|---|---|---|---|"]
         for learner in learners:
@@ -582,10 +583,10 @@ def run_efficiency_experiment(*, runs: int, out: Path, executor, progress: bool 
             reached = [r["pushes_to_near_optimal"] for r in rows if r["pushes_to_near_optimal"]]
             best = min(m for r in rows for _, m in r["curve"]) if any(r["curve"] for r in rows) else math.nan
             lines.append(f"| {learner} | {len(rows)} | {len(reached)}/{len(rows)} | "
-                         f"{np.median(reached):.0f} | " if reached else
+                         f"{pushes_text(np.median(reached))} | " if reached else
                          f"| {learner} | {len(rows)} | 0/{len(rows)} | not within budget | ")
             first = first_episode_cell([r["first_episode"] for r in rows], max_pushes)
-            lines[-1] += (f"{best:.1f}" if math.isfinite(best) else "-") + f" | {first} |"
+            lines[-1] += (steps_text(best) if math.isfinite(best) else "-") + f" | {first} |"
         section = "\n".join([*lines, "", efficiency_data_line(), "",
                               "![efficiency](efficiency.png)", ""])
         publishing.report_section("efficiency", section)
@@ -613,10 +614,10 @@ def check_goal_in_reach(optimum: float, task, samples: int, cap: int = STEP_CAP,
     raise GoalOutOfReach(
         f"efficiency: the goal {key} = {value} (pixel {task.goal_px}, state {task.goal_state}) "
         f"is out of reach on the simulator's empirical model ({samples} tries of every push "
-        f"from every state): the best policy's episodes cut at {cap} pushes take "
+        f"from every state): the best policy's episodes cut at {cap:,} pushes take "
         f"{optimum:.1f} pushes on average from uniform starts, so every learner, even one that "
         f"never arrives "
-        f"({cap}), would be within {tolerance * 100:g} % of that optimum; set {key} to a point the "
+        f"({cap:,}), would be within {tolerance * 100:g} % of that optimum; set {key} to a point the "
         f"part is pushed to from most starts (README, \"The simulated bench\")")
 
 
@@ -626,11 +627,11 @@ def first_episode_cell(first_episodes: list[int | None], max_pushes: int) -> str
     others says over how many runs it is."""
     ended = [n for n in first_episodes if n is not None]
     if not ended:
-        return f"not ended within {max_pushes}"
-    mean = f"{np.mean(ended):.0f}"
+        return f"not ended within {max_pushes:,}"
+    mean = pushes_text(np.mean(ended))
     if len(ended) < len(first_episodes):
         return (f"{mean} (the {len(ended)} of {len(first_episodes)} runs whose first episode "
-                f"ended within {max_pushes})")
+                f"ended within {max_pushes:,})")
     return mean
 
 

@@ -27,6 +27,8 @@ import numpy as np
 
 from learners.defaults import DEFAULT_EPSILON
 
+from .definitions import pushes_text, steps_text
+
 
 @dataclass(frozen=True)
 class ModelFigures:
@@ -108,7 +110,7 @@ def model_table(figures: list[ModelFigures], group_label: str, csv_name: str) ->
              f"| {group_label} | expected first episode | ε-greedy optimum | optimum | "
              "discounted optimum, ε-greedy |", "|---|---|---|---|---|"]
     for row in figures:
-        lines.append(f"| {row.group} | {row.random_walk_first_episode:,.0f} | "
-                     f"{row.epsilon_optimum_steps:.1f} | {row.optimum_steps:.1f} | "
-                     f"{row.discounted_optimum_steps:.1f} |")
+        lines.append(f"| {row.group} | {pushes_text(row.random_walk_first_episode)} | "
+                     f"{steps_text(row.epsilon_optimum_steps)} | {steps_text(row.optimum_steps)} | "
+                     f"{steps_text(row.discounted_optimum_steps)} |")
     return lines

@@ -61,10 +61,10 @@ def test_experiment_writes_csv_plot_and_report(tmp_path):
     assert "| stmq: first episode | paper |" in report and "| stmq-local: first episode |" in report
     row = next(line for line in report.splitlines() if line.startswith("| 0.2 |"))
     cells = row.strip("|").split("|")
-    assert len(cells) == 10 and cells[3].strip() == "83157"
+    assert len(cells) == 10 and cells[3].strip() == "83,157"
     first_stmq = sum(int(r["steps"]) for r in rows
                      if (r["learner"], r["group"], r["episode"]) == ("stmq", "0.2", "1"))
-    assert float(cells[2]) == first_stmq
+    assert cells[2].strip() == f"{first_stmq:,}"
     # running it again replaces its section instead of adding another
     run_experiment("push-length", runs=1, episodes=2, out=tmp_path,
                    executor=LocalExecutor(workers=1), overrides=QUICK)
@@ -341,7 +341,7 @@ def test_efficiency_with_a_goal_out_of_reach_fails_naming_the_goal_before_any_ru
     goal = list(task.config.goal_mm)
     assert line.startswith(f"error: efficiency: the goal task.goal_mm = {goal} (pixel "
                            f"{task.goal_px}, state {task.goal_state}) is out of reach")
-    assert "every learner, even one that never arrives (1000), would be within 10 %" in line
+    assert "every learner, even one that never arrives (1,000), would be within 10 %" in line
     assert "set task.goal_mm to a point" in line
     assert line.endswith("efficiency's CSV, plot and report section are as they were")
     assert not any((out / name).exists() for name in
@@ -894,7 +894,7 @@ def test_compare_says_too_few_episodes_to_tell_rather_than_never(tmp_path):
                          [True] * len(steps), "0" * 64, 0.0)
     short = [result("stmq", [5, 5, 5])]  # good episodes, but fewer than the moving window
     report = report_compare(short, tmp_path)
-    assert "| stmq | 1 | 5.0 | 5.0 | 15 | - | - |" in report
+    assert "| stmq | 1 | 5 | 5.0 | 15 | - | - |" in report
     assert "| never |" not in report and "fewer than 5 episodes" in report
     slow = [result("stmq", [10 * GOOD_POLICY_STEPS] * 6)]
     assert "| never | 0/1 |" in report_compare(slow, tmp_path)
@@ -1199,8 +1199,8 @@ def test_the_tables_say_which_episodes_their_late_mean_is_of(tmp_path, episodes,
     assert f"| {label} |" in report_epsilon(results, tmp_path)
     # the epsilon table's row: first episode, the 50th ("-" for shorter runs), the late mean
     fiftieth = f"{steps[49]:.1f}" if episodes >= 50 else "-"
-    assert (f"| stmq | 1 | {steps[0]:.1f} | {fiftieth} | {np.mean(steps[-10:]):.1f} | "
-            f"{sum(steps)} |") in report_epsilon(results, tmp_path).splitlines()
+    assert (f"| stmq | 1 | {steps[0]} | {fiftieth} | {np.mean(steps[-10:]):.1f} | "
+            f"{sum(steps):,} |") in report_epsilon(results, tmp_path).splitlines()
 
 
 def test_the_model_building_bar_names_its_world_as_the_configuration_file_does(
@@ -1222,6 +1222,35 @@ def test_the_model_building_bar_names_its_world_as_the_configuration_file_does(
     assert settings_text({"push_long_push_mm": 0.4, "geometry_px_per_mm": 10.0, "seed": 3}) == (
         "geometry.px_per_mm = 10.0, push.long_push_mm = 0.4, seed = 3")
     assert settings_text({"task_goal_px": (80, 90)}) == "task.goal_px = [80, 90]"
+
+
+def test_the_reports_write_each_kind_of_figure_one_way(tmp_path):
+    """Push counts (first episodes, a run's pushes, pushes to a good policy or to within 10 %,
+    budgets, expected first episodes) are whole and thousands separated in every table; the
+    mean steps of later episodes and of policies (the late mean, the worst run's, optima,
+    the best greedy policy) have one decimal. The first episode was 1234.0 in the episode
+    tables, 1,234 on the models and 1234 in efficiency; the worst run's late mean a whole."""
+    from microbench.experiments.definitions import (report_compare, report_epsilon,
+                                                    report_memory)
+    from microbench.experiments.efficiency import first_episode_cell
+    from microbench.experiments.model_figures import ModelFigures, model_table
+    from microbench.experiments.runs import RunResult
+    steps = [1234] + [20] * 9 + [21]  # 11 episodes: late mean 20.1, all pushes 1,435
+    assert sum(steps) == 1435
+
+    def result(experiment, group):
+        return RunResult(RunSpec(experiment, group, "stmq", 1, len(steps)), steps,
+                         [True] * len(steps), "0" * 64, 0.0)
+    assert "| stmq | 1 | 1,234 | 20.1 | 1,435 | 1,334 | 1/1 |" in report_compare(
+        [result("compare", "stmq")], tmp_path)  # episodes 2-6 the first good 5: 1,334 pushes
+    assert "| 0.1 | 1 | 1,234 | - | 20.1 | 1,435 |" in report_epsilon(
+        [result("epsilon", "0.1")], tmp_path)
+    assert "Worst run, mean of episodes 2-11: M_max 8: 20.1" in report_memory(
+        [result("memory", "8")], tmp_path)
+    figures = ModelFigures("defaults", 1234.4, 20.06, 17.548, 18.25, 0.1, 0.9)
+    assert "| defaults | 1,234 | 20.1 | 17.5 | 18.2 |" in model_table([figures], "world", "m.csv")
+    assert first_episode_cell([1234, 1234], 50_000) == "1,234"
+    assert first_episode_cell([None], 50_000) == "not ended within 50,000"
 
 
 def _cluster():
