@@ -31,7 +31,8 @@ that this stop sets on the controllers is cleared before their next checked comm
 that gets no answer at all is followed by `ERR?` before the stop (a controller refuses a query
 by setting an error code instead of answering, and the stop's error 10 would replace that
 code): a nonzero code raises `QueryRefused` (a `ControllerError` and a `DeviceTimeout`) with
-the code and its meaning; the stop still follows. A port
+the code and its meaning, unless more follows it (then it was the query's own late answer, a
+bare number, and ERR?'s came after: the timeout stands); the stop still follows. A port
 that vanishes raises `DeviceConnectionError` and stays failed until reopened. After a
 timeout the controller's answer may still come, late; the next exchange first asks `*IDN?`
 and drops everything before its known answer, so a late `POS?` answer is never taken for the
@@ -84,7 +85,8 @@ _POLL_S = 0.01
 _RESYNC_QUIET_S = 0.05
 #: How long a query that got no answer waits for the `ERR?` that asks whether the controller
 #: refused it, before the fault stop: a controller answers `ERR?` at once, and a silent one
-#: delays the stop by this much at most.
+#: delays the stop by this much at most (a nonzero code by `_RESYNC_QUIET_S` more, waited to
+#: tell it from the query's own late answer).
 _REFUSAL_CHECK_S = 0.2
 _T = TypeVar("_T")
 #: Why a connection whose write timed out refuses every later exchange.
@@ -189,7 +191,8 @@ class GCSConnection:
     `lock` to make several exchanges atomic (a command and its `ERR?` check).
 
     Every call ends within its timeout (default `timeout_s`; a query that got no answer at
-    all within `_REFUSAL_CHECK_S` more, asking `ERR?` whether it was refused, which raises
+    all within `_REFUSAL_CHECK_S` more, asking `ERR?` whether it was refused, and
+    `_RESYNC_QUIET_S` after a nonzero code, to tell it from a late answer, which raises
     `QueryRefused` with the code): silence raises `DeviceTimeout`,
     garbage `GCSProtocolError` (both after stopping every reachable axis, unless
     `stop_on_fault` is False), a vanished port
@@ -512,13 +515,18 @@ class GCSConnection:
                 "controller is not reading - power-cycle it and check the cable"
             ) from exc
 
-    def _drain_until_quiet(self, deadline: float) -> None:
-        """Drop what comes until the line has been quiet for `_RESYNC_QUIET_S` (or `deadline`)."""
+    def _drain_until_quiet(self, deadline: float) -> bytes:
+        """Drop what comes until the line has been quiet for `_RESYNC_QUIET_S` (or `deadline`);
+        returns what was read."""
+        dropped = bytearray()
         quiet_until = time.monotonic() + _RESYNC_QUIET_S
         while time.monotonic() < min(quiet_until, deadline):
-            if self._ser.read(max(1, self._ser.in_waiting)):
+            chunk = self._ser.read(max(1, self._ser.in_waiting))
+            if chunk:
+                dropped += chunk
                 quiet_until = time.monotonic() + _RESYNC_QUIET_S
         self._ser.reset_input_buffer()
+        return bytes(dropped)
 
     def _resync(self, target: int | None) -> None:
         """After a timed-out exchange with `target`, make sure its late answer, if it comes,
@@ -600,7 +608,9 @@ class GCSConnection:
         is not a line query, a probe's (which may be no controller: nothing more is sent),
         `ERR?` itself, when `ERR?` gets no single code within `_REFUSAL_CHECK_S` (then the
         target stays unanswered: the next exchange resynchronises), or says 0 or the error 10
-        of an earlier fault stop. PI controllers keep only the last error, so the code is the
+        of an earlier fault stop, or when more follows the code within `_RESYNC_QUIET_S` (the
+        code was then the query's own late answer, ERR?'s came after it: the bytes are dropped
+        with a warning). PI controllers keep only the last error, so the code is the
         query's."""
         if not self.stop_on_fault or len(data) <= 1 or data[-2] in _SINGLE_BYTES:
             return
@@ -615,7 +625,16 @@ class GCSConnection:
             return
         own_stop = code == STOPPED_BY_COMMAND and target in self._stale_error
         self._stale_error.discard(target)  # read: the fault stop marks its own 10 again
-        if code and not own_stop:  # an error 10 this layer's earlier stop left is not why
+        if code and not own_stop:
+            # The query's own answer, late, comes before ERR?'s (the controller answers in
+            # order): a one-number answer (SAI? of a one-axis controller) read as the code is
+            # told by ERR?'s answer following it. Then it is no refusal: the timeout stands.
+            after = self._drain_until_quiet(time.monotonic() + _RESYNC_QUIET_S)
+            if after:
+                log.warning("%s: dropped %r after %r, asked when %r got no answer: the code %d "
+                            "may be the late answer to that query, not a refusal", self.port,
+                            after, err, data, code)
+                return
             self._unanswered.discard(target)  # it answered ERR? in order: nothing is late
             raise controller_error(code, (
                 f"{self.port}: {_who(target)} did not answer {data.decode('latin-1').strip()!r} "

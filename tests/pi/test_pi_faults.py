@@ -8,7 +8,7 @@ import time
 import pytest
 
 from drivers.errors import DeviceConnectionError, DeviceTimeout
-from drivers.pi.gcs import _REFUSAL_CHECK_S, GCSProtocolError
+from drivers.pi.gcs import _REFUSAL_CHECK_S, GCSProtocolError, QueryRefused
 from drivers.pi.stage import PIStage
 from pi_helpers import LINE_TIMEOUT_S, wait_until
 
@@ -189,6 +189,8 @@ class ScriptedLine:
             return b"1=5.000000\n"
         if cmd.startswith(b"TMX?"):
             return b"1=15.000000\n"
+        if cmd == b"SAI?":  # a one-axis controller's: a bare number, as ERR?'s answer is
+            return b"1\n"
         if cmd == b"ERR?":
             return b"0\n"
         return None
@@ -520,3 +522,18 @@ def test_the_late_answer_to_a_query_that_timed_out_is_warned_about(caplog):
     with caplog.at_level("WARNING", logger="drivers.pi.gcs"):
         assert conn.query_one("TMX? 1") == "1=15.000000"
     assert "dropped a late answer b'1=5.000000\\n" in caplog.text
+
+
+def test_a_late_one_number_answer_is_not_taken_for_a_refusal_code():
+    """A slow controller's `SAI?` answer, "1", came during the ERR? that asks whether the
+    query was refused, and ERR?'s own "0" after it: the "1" is not error 1 (a QueryRefused
+    saying 'Parameter syntax error'), the error is the timeout it was, and the ERR? answer
+    is not read as a later query's."""
+    line, conn = scripted_connection()
+    conn.query_one("*IDN?")
+    line.late[b"SAI?"] = LINE_TIMEOUT_S + _REFUSAL_CHECK_S / 2  # within the ERR? check
+    with pytest.raises(DeviceTimeout) as info:
+        conn.query_one("SAI?")
+    assert not isinstance(info.value, QueryRefused)
+    assert conn.query_one("POS? 1") == "1=5.000000"
+    assert conn.query_one("SAI?") == "1"
