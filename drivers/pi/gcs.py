@@ -27,12 +27,16 @@ handshake, 115200 baud by default. What this module relies on, checked against P
 
 Safety: any timeout or garbled answer stops every axis that can be reached (0x18, or `STP`
 to each known controller of a daisy chain) before the typed error propagates; the error 10
-that this stop sets on the controllers is cleared before their next checked command. A query
-that gets no answer at all is followed by `ERR?` before the stop (a controller refuses a query
+that this stop sets on the controllers is cleared before their next checked command. Before
+any motion command has gone over the connection (`MOTION_COMMANDS`: while a stage is set up
+at opening, nothing moving), a query that gets no answer at all is followed by `ERR?` before
+the stop (a controller refuses a query
 by setting an error code instead of answering, and the stop's error 10 would replace that
 code): a nonzero code raises `QueryRefused` (a `ControllerError` and a `DeviceTimeout`) with
 the code and its meaning, unless more follows it (then it was the query's own late answer, a
-bare number, and ERR?'s came after: the timeout stands); the stop still follows. A port
+bare number, and ERR?'s came after: the timeout stands); the stop still follows. After a
+motion command the stop goes out at once, since an axis may be moving, and a refused query
+is a plain `DeviceTimeout`. A port
 that vanishes raises `DeviceConnectionError` and stays failed until reopened. After a
 timeout the controller's answer may still come, late; the next exchange first asks `*IDN?`
 and drops everything before its known answer, so a late `POS?` answer is never taken for the
@@ -83,6 +87,12 @@ BUSY_BYTE = 0xB0
 _POLL_S = 0.01
 #: Without a known identity, a resynchronisation waits for the line to be this long quiet.
 _RESYNC_QUIET_S = 0.05
+#: The GCS commands that start a motion. Once one has been sent over a connection, a query
+#: that gets no answer is followed by the fault stop at once (its refusal code, if any, is lost
+#: under the stop's error 10): a refused query is diagnosed by `ERR?` only before any motion,
+#: as the queries that set a stage up at opening (`TMN?`, `SAI?`, ...) are.
+MOTION_COMMANDS = frozenset({"MOV", "MVR", "MVE", "FRF", "FNL", "FPL", "GOH", "STE", "OSM",
+                             "OMA", "OMR"})
 #: How long a query that got no answer waits for the `ERR?` that asks whether the controller
 #: refused it, before the fault stop: a controller answers `ERR?` at once, and a silent one
 #: delays the stop by this much at most (a nonzero code by `_RESYNC_QUIET_S` more, waited to
@@ -236,6 +246,10 @@ class GCSConnection:
         #: was on its way), none of which timed out: one late answer is expected from each and
         #: dropped without a warning.
         self._abandoned: set[int | None] = set()
+        #: Whether a motion command (`MOTION_COMMANDS`) has gone over this connection: from
+        #: then on an axis may be moving when a query gets no answer, and the fault stop goes
+        #: out at once, not after an `ERR?` asking whether the query was refused.
+        self._motion_commanded = False
         #: Each controller's `*IDN?` answer, the marker `_resync` waits for.
         self._identity: dict[int | None, str] = {}
         #: Why the line failed for good (a vanished port, a half-sent command); None while
@@ -320,6 +334,8 @@ class GCSConnection:
         data = frame_line(cmd, target)
         self.register_target(target)
         with self.lock:
+            if cmd.split(" ", 1)[0].upper() in MOTION_COMMANDS:
+                self._motion_commanded = True
             self._guard(lambda: self._write(data))
 
     def query(self, cmd: str, target: int | None = None, timeout_s: float | None = None) -> list[str]:
@@ -606,6 +622,7 @@ class GCSConnection:
         the fault stop, whose error 10 would replace the code) and raise `QueryRefused` when
         the controller answers it with a nonzero code: it refused the query. Returns when it
         is not a line query, a probe's (which may be no controller: nothing more is sent),
+        after a motion command on this connection (an axis may be moving: the stop goes first),
         `ERR?` itself, when `ERR?` gets no single code within `_REFUSAL_CHECK_S` (then the
         target stays unanswered: the next exchange resynchronises), or says 0 or the error 10
         of an earlier fault stop, or when more follows the code within `_RESYNC_QUIET_S` (the
@@ -613,6 +630,8 @@ class GCSConnection:
         with a warning). PI controllers keep only the last error, so the code is the
         query's."""
         if not self.stop_on_fault or len(data) <= 1 or data[-2] in _SINGLE_BYTES:
+            return
+        if self._motion_commanded:  # an axis may be moving: the stop must not wait
             return
         if data.split(b" ")[-1].strip() == b"ERR?":
             return

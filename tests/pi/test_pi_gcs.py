@@ -309,3 +309,16 @@ def test_a_fault_message_says_a_stop_was_sent_only_when_one_was(ask, reply, dais
     assert stopped == stop_on_fault
     assert ("every axis was sent a stop" in str(info.value)) == stopped, str(info.value)
     assert ("no stop was sent" in str(info.value)) == (not stopped), str(info.value)
+
+
+def test_after_a_motion_command_a_silent_query_is_stopped_at_once(server, conn):
+    """Once an axis may be moving, the fault stop must not wait for an ERR? asking whether
+    the query was refused: the stop #24 follows the query directly, and the error is a plain
+    timeout (the refusal's code is then lost under the stop's error 10)."""
+    conn.command("SVO 1 1")
+    conn.command("FRF 1")
+    with pytest.raises(DeviceTimeout) as info:
+        conn.query("POS? 9")
+    assert not isinstance(info.value, QueryRefused)
+    assert wait_until(lambda: server.controller().received[-1] == "#24")
+    assert server.controller().received[-2:] == ["POS? 9", "#24"]
