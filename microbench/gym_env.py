@@ -15,7 +15,7 @@ raised (a lost part, a stopped push).
 "sim" and 0 by default); a file is checked on the backend it runs on, as the command line
 checks it. The `seed` seeds the bench and the start states: two envs of one seed give the
 same episodes; `reset(seed=S)` reseeds both, closing the bench and opening it anew from S. If
-that opening fails, `reset` raises its error, with a note saying that the env has no open
+that closing or opening fails, `reset` raises its error, with a note saying that the env has no open
 bench; until a `reset` opens one, `step` and `render` raise Gymnasium's `ResetNeeded` naming
 that failure, and the next `reset()` (seed or none) tries to open it again (from S, without a
 seed: its episodes are then those `reset(seed=S)` would have started). In a Gymnasium vector
@@ -120,16 +120,19 @@ class PushEnv(gym.Env):
         return int(self._state), self._info(observation)
 
     def _reopen_bench(self, seed: int) -> None:
-        """Close the bench and open it anew from `seed`. If opening fails, its error is raised
-        with a note that the env has no open bench, and the env keeps `seed` and the failure
-        (`_unopened`) for `step`, `render` and the next `reset` (module docstring)."""
-        self.bench.close()
+        """Close the bench and open it anew from `seed`. If closing or opening fails, its
+        error is raised with a note that the env has no open bench, and the env keeps `seed`
+        and the failure (`_unopened`) for `step`, `render` and the next `reset` (module
+        docstring)."""
+        doing = "closing"
         try:
+            self.bench.close()
+            doing = "opening"
             self.bench = open_bench(self.config.backend, self.config.bench, seed=seed)
         except BaseException as exc:
-            self._unopened = (seed, f"{type(exc).__name__}: {exc}")
-            exc.add_note(f"PushEnv.reset(seed={seed}) closed the {self.config.backend} bench to "
-                         "open it anew from that seed, and opening it failed: the env has no "
+            self._unopened = (seed, f"{doing} it failed: {type(exc).__name__}: {exc}")
+            exc.add_note(f"PushEnv.reset(seed={seed}) closes the {self.config.backend} bench to "
+                         f"open it anew from that seed, and {doing} it failed: the env has no "
                          f"open bench; call reset() to try again (from seed {seed}), or close()")
             raise
         self._unopened = None
@@ -139,9 +142,9 @@ class PushEnv(gym.Env):
         if self._unopened is not None:
             seed, failure = self._unopened
             raise gym.error.ResetNeeded(
-                f"PushEnv.{call}: the env has no open bench: reset(seed={seed}) closed the "
-                f"{self.config.backend} bench to open it anew, and opening it failed ({failure}); "
-                f"call reset() to try again (from seed {seed})")
+                f"PushEnv.{call}: the env has no open bench: reset(seed={seed}) closes the "
+                f"{self.config.backend} bench to open it anew, and {failure}; call reset() to "
+                f"try again (from seed {seed})")
 
     def step(self, action):
         self._check_bench_open("step()")

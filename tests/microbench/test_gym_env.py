@@ -267,3 +267,37 @@ def test_a_seeded_reset_whose_bench_fails_to_open_says_so_and_the_next_reset_ope
         assert (fresh.reset(seed=5), fresh.step(3)) == ((state, info), after)
     finally:
         fresh.close()
+
+
+def test_a_seeded_reset_interrupted_while_closing_the_bench_leaves_no_bench_in_use(monkeypatch):
+    """Ctrl-C while `reset(seed=S)` closes the bench (the camera thread joining): the env must
+    not push on the half-closed bench next; `step` raises `ResetNeeded`, and `reset()` opens
+    the bench from S."""
+    env = PushEnv(seed=0)
+    try:
+        env.reset()
+        close = env.bench.close
+        calls = []
+
+        def interrupted_close():  # the first close is cut short; closing again is quiet
+            close()
+            calls.append(1)
+            if len(calls) == 1:
+                raise KeyboardInterrupt
+
+        monkeypatch.setattr(env.bench, "close", interrupted_close)
+        with pytest.raises(KeyboardInterrupt) as stopped:
+            env.reset(seed=5)
+        assert any("closing it failed" in note for note in stopped.value.__notes__)
+        with pytest.raises(gym.error.ResetNeeded, match=r"reset\(seed=5\).*closing it failed: "
+                                                        "KeyboardInterrupt"):
+            env.step(0)
+        state, info = env.reset()
+        after = env.step(3)
+    finally:
+        env.close()
+    fresh = PushEnv(seed=0)
+    try:
+        assert (fresh.reset(seed=5), fresh.step(3)) == ((state, info), after)
+    finally:
+        fresh.close()
