@@ -125,7 +125,10 @@ def _build(cls: type[Learner], **kwargs: Any) -> Learner:
         except LearnerConfigError:
             raise
         except ValueError as exc:
-            raise _plugins.refusal(cls, exc) from exc
+            named = _plugins.refusal(cls, exc)
+            if named is exc:  # a built-in learner's: as it is
+                raise
+            raise named from exc
 
 
 def load_learner(path: str | os.PathLike[str]) -> Learner:

@@ -438,11 +438,13 @@ def _open_loop(paths, *, learner=None, seed=None, progress=False) -> dict:
             before_state = after_state
     bar.close()
     if steps == 0:  # as strict replay: "ok" of nothing replayed would pass a CI check
-        raise RecordingError(
-            f"{'the recording holds' if len(recordings) == 1 else 'the recordings hold'} no step"
-            " (a session stopped, or a file was cut, before its first push): nothing to "
-            "replay; check the path, or delete the file", path=listed_paths(
-                [r.paths[0] for r in recordings]))
+        why = ("(a session stopped, or a file was cut, before its first push): nothing to "
+               "replay; check the path, or delete the file")
+        if len(recordings) == 1:
+            raise RecordingError(f"the recording holds no step {why}",
+                                 path=recordings[0].paths[0])
+        raise RecordingError(f"the recordings {listed_paths([r.paths[0] for r in recordings])} "
+                             f"hold no step {why}")
     wall = time.perf_counter() - t0
     return {"mode": "open-loop", "paths": [str(p) for r in recordings for p in r.paths],
             "learner": config.learner.name, "seed": config.seed, "steps": steps,
