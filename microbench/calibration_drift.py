@@ -22,7 +22,9 @@ shifted sideways by 0.25 mm 18 to 24 degrees; a scale 5 % off length ratios of 0
 (too large a scale) or 1.15 to 3.9 (too small).
 
 A recording has no topic for such events: the warning goes to the session's log only (shown
-as a `warning:` line by the commands).
+as a `warning:` line by the commands). `recording_fit` reads the fit back from a recording
+(`microbench info`): per pusher, the free pushes' spread against the recorded geometry and the
+step where the check would first have warned.
 """
 
 from __future__ import annotations
@@ -33,9 +35,14 @@ from collections import deque
 from dataclasses import dataclass
 from statistics import median
 
+import numpy as np
+
 from drivers.geometry import BenchGeometry
+from replay.script import Step, iter_script
+from replay.settings import recording_geometry
 
 from .events import StatelessSink, StepDone
+from .wording import counted
 
 log = logging.getLogger(__name__)
 
@@ -163,8 +170,13 @@ class DriftDetector:
             after_px: tuple[float, float], stage_mm: float) -> DriftWarning | None:
         if pusher in self.warned:
             return None
-        fit = push_fit(geometry, pusher, before_px, after_px, stage_mm)
-        if fit is None:
+        return self.add_fit(geometry, pusher, push_fit(geometry, pusher, before_px, after_px,
+                                                       stage_mm))
+
+    def add_fit(self, geometry: BenchGeometry, pusher: int,
+                fit: PushFit | None) -> DriftWarning | None:
+        """`add` for a push whose `push_fit` is already known (None: not a free push)."""
+        if fit is None or pusher in self.warned:
             return None
         window = self.fits.setdefault(pusher, deque(maxlen=self.window_pushes))
         window.append(fit)
@@ -207,3 +219,165 @@ class CalibrationDriftSink(StatelessSink):
         if warning is not None:
             self.warnings.append(warning)
             log.warning("%s: %s", getattr(self.bench, "name", "bench"), warning.message())
+
+
+# ------------------------------------------------------------------ a recorded session's fit
+
+#: The percentiles (of the free pushes' values) a recording's fit gives as its spread.
+SPREAD_PERCENTILES = (10, 90)
+
+
+@dataclass(frozen=True)
+class Spread:
+    """The median and the `SPREAD_PERCENTILES` of some free pushes' values."""
+
+    median: float
+    low: float  # the 10th percentile
+    high: float  # the 90th percentile
+
+    @classmethod
+    def of(cls, values: list[float]) -> "Spread | None":
+        """The spread of `values`; None for none."""
+        if not values:
+            return None
+        low, high = (float(np.percentile(values, q)) for q in SPREAD_PERCENTILES)
+        return cls(median=float(median(values)), low=low, high=high)
+
+    def to_dict(self) -> dict:
+        return {"median": self.median, f"p{SPREAD_PERCENTILES[0]}": self.low,
+                f"p{SPREAD_PERCENTILES[1]}": self.high}
+
+
+@dataclass(frozen=True)
+class FirstWarning:
+    """Where the drift check would first have warned for a pusher: after the learning step
+    `global_step` (step `step` of episode `episode`), the pusher's `free_pushes`-th free push
+    (`WINDOW_PUSHES` when its first full window warned), with the window medians of
+    `warning`."""
+
+    global_step: int
+    episode: int
+    step: int
+    free_pushes: int
+    warning: DriftWarning
+
+    def to_dict(self) -> dict:
+        return {"global_step": self.global_step, "episode": self.episode, "step": self.step,
+                "free_pushes": self.free_pushes,
+                "deviation_deg": self.warning.deviation_deg,
+                "length_ratio": self.warning.length_ratio,
+                "measured_deg": self.warning.measured_deg}
+
+
+@dataclass(frozen=True)
+class PusherFit:
+    """How one pusher's free pushes of a recording fit its geometry: their number, the spread
+    of their angle deviations (degrees) and length ratios, and the drift check's first warning
+    (None: it would not have warned)."""
+
+    pusher: int
+    calibrated_deg: float
+    free_pushes: int
+    deviation_deg: Spread | None
+    length_ratio: Spread | None
+    first_warning: FirstWarning | None
+
+    def to_dict(self) -> dict:
+        def as_dict(value):
+            return None if value is None else value.to_dict()
+
+        return {"pusher": self.pusher, "calibrated_deg": self.calibrated_deg,
+                "free_pushes": self.free_pushes, "deviation_deg": as_dict(self.deviation_deg),
+                "length_ratio": as_dict(self.length_ratio),
+                "first_warning": as_dict(self.first_warning)}
+
+    def text(self) -> str:
+        """'pusher 0: 24 free pushes, angle deviation median 0.65 degrees (10-90 %: 0.17 to
+        1.98), length ratio median 0.994 (0.962 to 1.002); no warning'; a pusher with fewer
+        free pushes than the window says it had too few to be judged."""
+        if self.deviation_deg is None or self.length_ratio is None:
+            return f"pusher {self.pusher}: no free push, not judged"
+        d, r = self.deviation_deg, self.length_ratio
+        low, high = SPREAD_PERCENTILES
+        text = (f"pusher {self.pusher}: {counted(self.free_pushes, 'free push', 'free pushes')}, "
+                f"angle deviation median {d.median:.2f} degrees ({low}-{high} %: {d.low:.2f} to "
+                f"{d.high:.2f}), length ratio median {r.median:.3f} ({r.low:.3f} to "
+                f"{r.high:.3f}); ")
+        first = self.first_warning
+        if first is None and self.free_pushes < WINDOW_PUSHES:
+            return text + f"too few to fill the {WINDOW_PUSHES}-push window, not judged"
+        if first is None:
+            return text + "no warning"
+        return (text + f"would have warned after global step {first.global_step} (episode "
+                f"{first.episode} step {first.step}, free push {first.free_pushes}): window median "
+                f"{first.warning.deviation_deg:.2f} degrees, length ratio "
+                f"{first.warning.length_ratio:.3f}")
+
+
+@dataclass(frozen=True)
+class RecordingFit:
+    """A recorded session's calibration fit (`recording_fit`): its contact pushes, and per
+    pusher of its geometry a `PusherFit`. `geometry` says which geometry: "recorded" (the one
+    its bench pushed with) or "design" (its configuration's, for a recording made before the
+    geometry was recorded)."""
+
+    geometry: str
+    contact_pushes: int
+    pushers: tuple[PusherFit, ...]
+
+    def to_dict(self) -> dict:
+        return {"geometry": self.geometry, "contact_pushes": self.contact_pushes,
+                "window_pushes": WINDOW_PUSHES, "threshold_deg": THRESHOLD_DEG,
+                "length_tolerance": LENGTH_TOLERANCE,
+                "pushers": [p.to_dict() for p in self.pushers]}
+
+    def lines(self) -> list[str]:
+        """`microbench info`'s lines: a head line, then one per pusher."""
+        warned = [p.pusher for p in self.pushers if p.first_warning is not None]
+        verdict = ("the drift check would have warned for pusher "
+                   + ", ".join(str(p) for p in warned) if warned
+                   else "the drift check would not have warned")
+        head = (f"calibration_fit: {self.contact_pushes} contact pushes against the "
+                f"{self.geometry} geometry; {verdict} (a {WINDOW_PUSHES}-push window median "
+                f"over {THRESHOLD_DEG:g} degrees or a length ratio off 1 by over "
+                f"{LENGTH_TOLERANCE:g} warns)")
+        return [head] + [f"  {p.text()}" for p in self.pushers]
+
+
+def recording_fit(recording) -> RecordingFit:
+    """How the learning steps' contact pushes of `recording` (a `replay.Recording`) fit its
+    geometry (`replay.settings.recording_geometry`): each push's `push_fit` from the recorded
+    centroids before and after it (its step record) and the stage position it reached (its
+    push record), and a `DriftDetector` fed them in order over the whole session (the live
+    check starts its windows again when a session is resumed, so on a resumed recording it may
+    have warned later). Reads the push and step records only: no frame is decoded or located.
+    Raises RecordingError as the reader does, or for a recording with neither geometry nor
+    configuration."""
+    geometry = recording_geometry(recording)
+    detector = DriftDetector()
+    fits: dict[int, list[PushFit]] = {p: [] for p in range(len(geometry.pushers))}
+    first: dict[int, FirstWarning] = {}
+    contact_pushes = 0
+    for item in iter_script(recording, frame_refs=True):
+        if not isinstance(item, Step) or not item.push.report.contact:
+            continue
+        contact_pushes += 1
+        report, record = item.push.report, item.record
+        pusher = report.action.stage
+        fit = push_fit(geometry, pusher, (record.x_px, record.y_px),
+                       (record.next_x_px, record.next_y_px), report.reached_push_mm)
+        if fit is not None:
+            fits[pusher].append(fit)
+        warning = detector.add_fit(geometry, pusher, fit)
+        if warning is not None:
+            first[pusher] = FirstWarning(record.global_step, record.episode, record.step,
+                                         len(fits[pusher]), warning)
+    return RecordingFit(
+        geometry="design" if recording.geometry_dict is None else "recorded",
+        contact_pushes=contact_pushes,
+        pushers=tuple(PusherFit(pusher=p, calibrated_deg=axis_angle_deg(geometry, p),
+                                free_pushes=len(f),
+                                deviation_deg=Spread.of([x.deviation_deg for x in f]),
+                                length_ratio=Spread.of([x.length_ratio for x in f]),
+                                first_warning=first.get(p))
+                      for p, f in fits.items()))

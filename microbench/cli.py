@@ -119,13 +119,16 @@ def _write_snapshot(path: Path, config, observation) -> None:
 @click.argument("paths", nargs=-1, required=True, type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def info(paths, as_json):
-    """What a recording holds: duration, episodes, steps, topics, learner, configuration."""
-    from replay import RecordingError, describe, find_segments
+    """What a recording holds: duration, episodes, steps, topics, learner, configuration, and
+    how its pushes fit its calibration."""
+    from replay import RecordingError, describe, find_segments, open_recording
     try:
         files = find_segments(paths[0]) if len(paths) == 1 else list(paths)
-        summary = describe(files)
+        recording = open_recording(files)
+        summary = describe(recording)
     except RecordingError as exc:
         _fail(str(exc))
+    fit_lines, summary["calibration_fit"] = _calibration_fit(recording)
     if as_json:
         click.echo(json.dumps(summary, default=str))
         return
@@ -136,7 +139,25 @@ def info(paths, as_json):
             for line in _gap_lines(value):
                 click.echo(line)
             continue
+        if key == "calibration_fit":
+            for line in fit_lines:
+                click.echo(line)
+            continue
         click.echo(f"{key}: {value}")
+
+
+def _calibration_fit(recording) -> tuple[list[str], dict | None]:
+    """`info`'s lines and JSON value for how `recording`'s pushes fit its geometry
+    (`calibration_drift.recording_fit`); for a recording without geometry or configuration, or
+    whose records do not read as a session, a line saying why and None."""
+    from replay import RecordingError
+
+    from .calibration_drift import recording_fit
+    try:
+        fit = recording_fit(recording)
+    except RecordingError as exc:
+        return [f"calibration_fit: none ({exc})"], None
+    return fit.lines(), fit.to_dict()
 
 
 def _gap_lines(gaps: list[dict]) -> list[str]:

@@ -6,11 +6,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from . import schema as S
-from .reader import open_recording
+from .reader import Recording, open_recording
 
 
-def describe(paths: str | Path | Sequence[str | Path]) -> dict:
-    """Summarise a recording (one file or the segments of one session).
+def describe(paths: str | Path | Sequence[str | Path] | Recording) -> dict:
+    """Summarise a recording (one file or the segments of one session, or a `Recording` opened
+    already: a caller that reads it further then gets each truncation warning once).
 
     Keys: session_id, segments (files read, in order), superseded (segment files replaced by
     a later resume), schema_version, learner, seed, configuration (TOML text), versions,
@@ -24,7 +25,7 @@ def describe(paths: str | Path | Sequence[str | Path]) -> dict:
     Decodes no message; reads every file once (a cut one twice: without a summary, its
     attachments are found by a second scan).
     """
-    rec = open_recording(paths)
+    rec = paths if isinstance(paths, Recording) else open_recording(paths)
     counts, first, last, duration_s = rec.count_by_segment()
     return {
         "session_id": rec.session_id,

@@ -6,33 +6,39 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
 from drivers.geometry import BenchGeometry, GeometryConfig, PusherAxis
 from microbench.calibration_drift import (THRESHOLD_DEG, WINDOW_PUSHES, CalibrationDriftSink,
                                           DriftDetector, axis_angle_deg, checks_backend,
                                           predicted_displacement_px, push_fit)
+from microbench.cli import main
 from microbench.config import Config
 from microbench.learn import learn
 
 GEOMETRY = BenchGeometry.from_design(GeometryConfig())
 
 
+def turned(point: tuple[float, float], degrees: float,
+           about: tuple[float, float] = (0.0, 0.0)) -> tuple[float, float]:
+    """`point` turned by `degrees` (image angles, y down) about `about`."""
+    a = math.radians(degrees)
+    c, s = math.cos(a), math.sin(a)
+    dx, dy = point[0] - about[0], point[1] - about[1]
+    return about[0] + c * dx - s * dy, about[1] + s * dx + c * dy
+
+
 def rotated(geometry: BenchGeometry, degrees: float, pusher: int | None = None) -> BenchGeometry:
     """`geometry` with every pusher's axis (or only `pusher`'s) turned by `degrees` about the
     barrier centre: a calibration made before the camera turned by -`degrees`."""
-    a = math.radians(degrees)
-    c, s = math.cos(a), math.sin(a)
-    cx, cy = geometry.centre_px
-
-    def turn(x: float, y: float, about: tuple[float, float] = (0.0, 0.0)) -> tuple[float, float]:
-        dx, dy = x - about[0], y - about[1]
-        return about[0] + c * dx - s * dy, about[1] + s * dx + c * dy
-
-    axes = tuple(PusherAxis(home_px=turn(*p.home_px, about=(cx, cy)), direction=turn(*p.direction))
+    axes = tuple(PusherAxis(home_px=turned(p.home_px, degrees, about=geometry.centre_px),
+                            direction=turned(p.direction, degrees))
                  if pusher is None or i == pusher else p
                  for i, p in enumerate(geometry.pushers))
     return dataclasses.replace(geometry, pushers=axes)
@@ -193,3 +199,109 @@ def test_a_hil_session_on_a_rotated_calibration_warns_in_its_log(caplog):
     warned = [r.getMessage() for r in _drift_records(caplog)]
     assert warned and all("microbench calibrate" in m for m in warned)
     assert sorted(m.split("pusher ")[1][0] for m in warned) == ["0", "1", "2"]
+
+
+# ------------------------------------------------------------- `microbench info`'s fit
+
+SOUND_RECORDING = Path(__file__).resolve().parents[2] / "recordings" / "sim-stmq-learning.mcap"
+
+
+def _info_fit(path) -> dict:
+    """`microbench info PATH --json`'s calibration_fit."""
+    result = CliRunner().invoke(main, ["info", str(path), "--json"])
+    assert result.exit_code == 0, result.output
+    return json.loads(result.stdout.splitlines()[-1])["calibration_fit"]
+
+
+def _bumped_copy(path, geometry_of=None, camera_turn_deg: float = 0.0,
+                 from_global_step: int = 0) -> None:
+    """A copy of SOUND_RECORDING at `path` whose recorded geometry is `geometry_of(recorded)`
+    (default: the recorded one), and whose camera turned by `camera_turn_deg` about the barrier
+    centre before global step `from_global_step`: the step records' centroids from there on as
+    the turned camera saw them (the frames are kept as recorded: `info` locates none)."""
+    from drivers.types import Frame
+    from replay import EpisodeRecord, SessionRecorder, SnapshotRecord, StepRecord, open_recording
+    from replay.records import PushRecord
+    from replay.settings import recording_geometry
+    recording = open_recording(SOUND_RECORDING)
+    recorded = recording_geometry(recording)
+    geometry = recorded if geometry_of is None else geometry_of(recorded)
+    rec = SessionRecorder(path, session_id="bumped", config_toml=recording.config_toml,
+                          geometry=geometry.to_dict(), seed=recording.seed,
+                          learner=recording.learner)
+    for log_time, _, item in recording.iter_logged():
+        if isinstance(item, Frame):
+            rec.write_frame(item, log_time_ns=log_time)
+        elif isinstance(item, PushRecord):
+            rec.write_push(item.report, episode=item.episode, step=item.step, lost=item.lost)
+        elif isinstance(item, StepRecord):
+            if item.global_step >= from_global_step:
+                (x, y), (nx, ny) = (turned(p, camera_turn_deg, about=recorded.centre_px)
+                                    for p in ((item.x_px, item.y_px),
+                                              (item.next_x_px, item.next_y_px)))
+                item = dataclasses.replace(item, x_px=x, y_px=y, next_x_px=nx, next_y_px=ny)
+            rec.write_step(item)
+        elif isinstance(item, EpisodeRecord):
+            rec.write_episode(item)
+        elif isinstance(item, SnapshotRecord):
+            rec.write_snapshot(item)
+    rec.close()
+
+
+def test_info_gives_a_shipped_recordings_fit_sound_and_every_pusher_judged():
+    fit = _info_fit(SOUND_RECORDING)
+    assert fit["geometry"] == "recorded" and fit["window_pushes"] == WINDOW_PUSHES
+    assert [p["pusher"] for p in fit["pushers"]] == [0, 1, 2]
+    for pusher in fit["pushers"]:
+        assert pusher["free_pushes"] >= WINDOW_PUSHES  # judged: a window was full
+        deviation, ratio = pusher["deviation_deg"], pusher["length_ratio"]
+        assert abs(deviation["median"]) < 2.0 and abs(ratio["median"] - 1.0) < 0.02
+        assert deviation["p10"] <= deviation["median"] <= deviation["p90"]
+        assert pusher["first_warning"] is None
+    text = CliRunner().invoke(main, ["info", str(SOUND_RECORDING)]).stdout
+    assert "calibration_fit: 1034 contact pushes against the recorded geometry; the drift " \
+           "check would not have warned" in text
+    assert text.count("free pushes, angle deviation median") == 3
+
+
+def test_info_reports_where_a_wrong_calibration_would_first_have_warned(tmp_path):
+    path = tmp_path / "turned-calibration.mcap"
+    _bumped_copy(path, geometry_of=lambda g: rotated(g, 10.0))
+    fit = _info_fit(path)
+    for pusher in fit["pushers"]:
+        first = pusher["first_warning"]
+        assert first is not None, pusher
+        assert first["free_pushes"] == WINDOW_PUSHES  # at its first full window
+        assert -25.0 < first["deviation_deg"] < -THRESHOLD_DEG  # the pushes turn the other way
+        assert pusher["deviation_deg"]["median"] < -THRESHOLD_DEG
+    text = CliRunner().invoke(main, ["info", str(path)]).stdout
+    first = fit["pushers"][1]["first_warning"]
+    assert (f"pusher 1: {fit['pushers'][1]['free_pushes']} free pushes" in text
+            and f"would have warned after global step {first['global_step']} (episode "
+                f"{first['episode']} step {first['step']}, free push {WINDOW_PUSHES})" in text)
+    assert "the drift check would have warned for pusher 0, 1, 2" in text
+
+
+def test_info_dates_a_camera_bumped_mid_session(tmp_path):
+    """The camera turned 10 degrees at global step 700: every pusher warns after it, pusher 1
+    (whose free pushes before it were the most) only once its window holds more turned pushes
+    than sound ones."""
+    path = tmp_path / "bumped.mcap"
+    _bumped_copy(path, camera_turn_deg=10.0, from_global_step=700)
+    pushers = _info_fit(path)["pushers"]
+    for pusher in pushers:
+        first = pusher["first_warning"]
+        assert first is not None and first["global_step"] >= 700, pusher
+        assert first["deviation_deg"] > THRESHOLD_DEG  # the image turned the other way
+    assert pushers[1]["first_warning"]["free_pushes"] > WINDOW_PUSHES
+
+
+def test_info_of_a_recording_without_configuration_says_why_it_has_no_fit(tmp_path):
+    from replay import SessionRecorder
+    path = tmp_path / "bare.mcap"
+    SessionRecorder(path, session_id="bare", config_toml="", learner="stmq").close()
+    result = CliRunner().invoke(main, ["info", str(path), "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout.splitlines()[-1])["calibration_fit"] is None
+    text = CliRunner().invoke(main, ["info", str(path)]).stdout
+    assert "calibration_fit: none (" in text and "holds no configuration" in text

@@ -197,6 +197,8 @@ def test_info_shows_the_gap(damaged, skipped):
     assert "gaps: 1 damaged record skipped by `recover --skip-damaged`, 1 step lost" in result.stdout
     assert (f"{dst}: offset {offset} of {src} (chunk fails its CRC): lost episode "
             f"{lost.episode} step {lost.step}") in result.stdout
+    # the pushes' fit reads across the gap as the other readers do
+    assert "calibration_fit: " in result.stdout and "calibration_fit: none" not in result.stdout
     result = CliRunner().invoke(main, ["info", str(dst), "--json"])
     assert json.loads(result.stdout.splitlines()[-1])["gaps"][0]["steps_lost"] == 1
 
