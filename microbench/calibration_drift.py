@@ -334,9 +334,15 @@ class RecordingFit:
     def lines(self) -> list[str]:
         """`microbench info`'s lines: a head line, then one per pusher."""
         warned = [p.pusher for p in self.pushers if p.first_warning is not None]
-        verdict = ("the drift check would have warned for pusher "
-                   + ", ".join(str(p) for p in warned) if warned
-                   else "the drift check would not have warned")
+        judged = [p for p in self.pushers if p.free_pushes >= WINDOW_PUSHES]
+        if warned:
+            verdict = ("the drift check would have warned for pusher "
+                       + ", ".join(str(p) for p in warned))
+        elif judged:
+            verdict = "the drift check would not have warned"
+        else:
+            verdict = (f"no pusher made the {WINDOW_PUSHES} free pushes the drift check judges "
+                       "by, so it could not have warned")
         head = (f"calibration_fit: {self.contact_pushes} contact pushes against the "
                 f"{self.geometry} geometry; {verdict} (a {WINDOW_PUSHES}-push window median "
                 f"over {THRESHOLD_DEG:g} degrees or a length ratio off 1 by over "

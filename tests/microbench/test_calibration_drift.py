@@ -305,3 +305,13 @@ def test_info_of_a_recording_without_configuration_says_why_it_has_no_fit(tmp_pa
     assert json.loads(result.stdout.splitlines()[-1])["calibration_fit"] is None
     text = CliRunner().invoke(main, ["info", str(path)]).stdout
     assert "calibration_fit: none (" in text and "holds no configuration" in text
+
+
+def test_info_says_when_no_pusher_made_enough_free_pushes_to_be_judged():
+    """A short session (the tiny hil recording: 3 free pushes in all) is no evidence that the
+    calibration fits: the head line says the check could not have warned, not that it would
+    not have."""
+    text = CliRunner().invoke(main, ["info", str(SOUND_RECORDING.with_name("hil-stmq-capped.mcap"))]).stdout
+    assert ("no pusher made the 20 free pushes the drift check judges by, so it could not have "
+            "warned") in text
+    assert "would not have warned" not in text
