@@ -466,6 +466,12 @@ class Learner(abc.ABC):
         view.flags.writeable = False
         return view
 
+    def action_values(self, state: int) -> np.ndarray:
+        """The values the policy ranks the actions by in ``state`` (Q for the learners here;
+        a learner's ``_action_values`` hook may differ), a new float64 array of shape
+        ``(n_actions,)``. ValueError for a state out of range."""
+        return np.array(self._action_values(self._check_state(state, "state")), dtype=np.float64)
+
     def state_values(self) -> np.ndarray:
         """V(x) = max_u Q(x, u), a new float64 array of shape ``(n_states,)``."""
         return self.q.max(axis=1)

@@ -282,13 +282,14 @@ def _strict_one(recording, *, learner=None, episodes=None, progress=False) -> di
 def _divergence_at(error: ReplayDivergence, learner, state: int) -> dict:
     """Where strict replay diverged (`error`'s episode, step, global step and both actions)
     and, where the learner chose the push (a step of an episode whose recorded push is
-    known), the state it chose in and its Q there, before learning from the step, of the
-    recorded action and of its chosen one: `recorded_action_q`, `chosen_action_q`, floats
-    (how close the choice was). Where the learner did not choose (a reset push, the part no
-    longer located, the recording ended or reset), `state` and both Q are None."""
+    known), the state it chose in and its Q there (the values it ranks actions by:
+    `Learner.action_values`), before learning from the step, of the recorded action and of its
+    chosen one: `recorded_action_q`, `chosen_action_q`, floats (how close the choice was).
+    Where the learner did not choose (a reset push, the part no longer located, the recording
+    ended or reset), `state` and both Q are None."""
     chose = (error.step >= 0 and error.recorded_action is not None
              and error.chosen_action is not None)
-    q_row = learner.values()[state] if chose else None
+    q_row = learner.action_values(state) if chose else None
     return {"episode": error.episode, "step": error.step, "global_step": error.global_step,
             "recorded_action": error.recorded_action, "chosen_action": error.chosen_action,
             "state": int(state) if chose else None,

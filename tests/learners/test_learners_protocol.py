@@ -214,3 +214,27 @@ def test_model_introspection_refuses_a_pair_out_of_range(name):
                 learner.borrowed_outcomes(state, action)
             with pytest.raises(ValueError, match="out of range"):
                 learner.model(state, action)
+
+
+def test_action_values_are_the_values_the_policy_ranks_by():
+    """What a report of a choice (strict replay's divergence) must show: Q for the learners
+    here, a subclass's `_action_values` where it ranks by other values, as a copy."""
+    from learners.qlearning import QLearning
+
+    learner = _make("qlearning")
+    learner.observe(0, 1, 1.0, 1, True)
+    values = learner.action_values(0)
+    assert values.tolist() == learner.values()[0].tolist() and values[1] > 0.0
+    values[:] = 5.0
+    assert learner.values()[0, 0] == 0.0  # a copy
+
+    class Pessimist(QLearning):
+        def _action_values(self, s):
+            return -self.q[s]
+
+    other = Pessimist(n_states=6, n_actions=3, seed=0)
+    other.observe(0, 1, 1.0, 1, True)
+    assert other.action_values(0).tolist() == (-other.values()[0]).tolist()
+    assert other.greedy(0) == int(np.argmax(other.action_values(0)))
+    with pytest.raises(ValueError):
+        other.action_values(6)
