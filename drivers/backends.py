@@ -17,7 +17,7 @@ from typing import Callable
 
 from . import plugins as _plugins
 from .bench import GenericBench, PushConfig
-from .errors import BackendError
+from .errors import BackendError, BackendRefusal
 from .geometry import GeometryConfig
 from .locator import LocatorConfig
 from .pi.config import HilConfig
@@ -158,7 +158,8 @@ def check_spec(spec: str) -> None:
 def _plugin_call(plugin: _plugins.Plugin, doing: str, fn: Callable, *args):
     """`fn(*args)`, code of plugin `plugin`. A BackendError or DeviceError (its own words on a
     bad argument or device) passes as it is; another ValueError (its own refusal of a value) is
-    a BackendError of its words after the entry point (`Plugin.refusal`); any other exception
+    a `BackendRefusal` (a BackendError and a ValueError) of its words after the entry point
+    (`Plugin.refusal`); any other exception
     is a BackendError naming the entry point, its distribution and what to do
     (`Plugin.failure`), not a traceback from inside the plugin."""
     from .errors import DeviceError
@@ -167,7 +168,7 @@ def _plugin_call(plugin: _plugins.Plugin, doing: str, fn: Callable, *args):
     except (BackendError, DeviceError):
         raise
     except ValueError as exc:
-        raise BackendError(plugin.refusal(exc)) from exc
+        raise BackendRefusal(plugin.refusal(exc)) from exc
     except Exception as exc:  # noqa: BLE001 - any failure of another package's code
         raise BackendError(plugin.failure(doing, exc)) from exc
 

@@ -130,6 +130,12 @@ class BackendError(DeviceError, LookupError):
     """An unknown backend name, or a backend that cannot be built from its configuration."""
 
 
+class BackendRefusal(BackendError, ValueError):
+    """A plugin backend's own refusal of a value (its factory's or `check_argument`'s
+    ValueError), named with its entry point: a `BackendError`, and still the `ValueError` the
+    plugin raised, for code that catches that."""
+
+
 class StageSettingError(BackendError):
     """A stage setting its controller cannot take: `setting` is "axis" (an axis the
     controller lacks) or "soft_limits" (reversed, or off the controller's travel). The message

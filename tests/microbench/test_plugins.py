@@ -459,6 +459,8 @@ def test_a_plugin_backend_that_fails_is_a_backend_error_naming_it(odd_bench, spe
     with pytest.raises(BackendError) as info:
         open_bench(spec) if opened else check_spec(spec)
     assert str(info.value).startswith(where + words)
+    # the plugin's own refusal of a value is still the ValueError it raised
+    assert isinstance(info.value, ValueError) == words.startswith(": ")
 
 
 def test_learn_on_a_failing_plugin_backend_names_it_and_exits_2(odd_bench, tmp_path):
