@@ -78,7 +78,6 @@ def feed(detector: DriftDetector, pusher: int, turns_deg, stretch: float = 1.0):
 
 
 def test_a_head_on_push_is_predicted_along_the_axis_and_a_glancing_one_turns_away():
-    axis = GEOMETRY.pushers[0]
     before, after, stage_mm = synthetic_push(GEOMETRY, 0, 0.0)
     dx, dy = after[0] - before[0], after[1] - before[1]
     assert math.hypot(dx, dy) == pytest.approx(GEOMETRY.px_per_mm * 1.0)  # the push's 1 mm

@@ -258,13 +258,18 @@ def test_a_seeded_reset_whose_bench_fails_to_open_says_so_and_the_next_reset_ope
         with pytest.raises(DeviceConnectionError):  # it tries again, and fails again
             env.reset()
         monkeypatch.setattr(gym_env, "open_bench", opened)
-        state, info = env.reset()
-        after = env.step(3)
+        _assert_reset_starts_as_a_seeded_one(env, seed=5)
     finally:
         env.close()
+
+
+def _assert_reset_starts_as_a_seeded_one(env, seed: int) -> None:
+    """`env.reset()` then `step(3)` give what a fresh env's `reset(seed=seed)` then `step(3)` do."""
+    state, info = env.reset()
+    after = env.step(3)
     fresh = PushEnv(seed=0)
     try:
-        assert (fresh.reset(seed=5), fresh.step(3)) == ((state, info), after)
+        assert (fresh.reset(seed=seed), fresh.step(3)) == ((state, info), after)
     finally:
         fresh.close()
 
@@ -292,12 +297,6 @@ def test_a_seeded_reset_interrupted_while_closing_the_bench_leaves_no_bench_in_u
         with pytest.raises(gym.error.ResetNeeded, match=r"reset\(seed=5\).*closing it failed: "
                                                         "KeyboardInterrupt"):
             env.step(0)
-        state, info = env.reset()
-        after = env.step(3)
+        _assert_reset_starts_as_a_seeded_one(env, seed=5)
     finally:
         env.close()
-    fresh = PushEnv(seed=0)
-    try:
-        assert (fresh.reset(seed=5), fresh.step(3)) == ((state, info), after)
-    finally:
-        fresh.close()

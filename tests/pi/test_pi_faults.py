@@ -461,15 +461,7 @@ def test_an_answer_cut_short_by_ctrl_c_is_not_taken_for_the_next_querys():
     line, conn = scripted_connection()
     conn.query_one("*IDN?")
     line.late[b"POS? 1"] = 0.1
-    read = line.read
-
-    def interrupted(size=1):
-        line.read = read
-        raise KeyboardInterrupt
-
-    line.read = interrupted
-    with pytest.raises(KeyboardInterrupt):
-        conn.query_one("POS? 1")
+    _ctrl_c_during(conn, line, b"POS? 1")
     assert conn.read_error() == 0  # not the late "1=5.000000" (a GCSProtocolError)
     assert conn.query_one("POS? 1") == "1=5.000000"
 
