@@ -32,13 +32,16 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from statistics import median
 
 import numpy as np
 
 from drivers.geometry import BenchGeometry
-from replay.script import Step, iter_script
+from replay import schema as S
+from replay.errors import RecordingError
+from replay.records import PushRecord, StepRecord
 from replay.settings import recording_geometry
 
 from .events import StatelessSink, StepDone
@@ -350,25 +353,27 @@ class RecordingFit:
         return [head] + [f"  {p.text()}" for p in self.pushers]
 
 
-def recording_fit(recording) -> RecordingFit:
+def recording_fit(recording, tally=None) -> RecordingFit:
     """How the learning steps' contact pushes of `recording` (a `replay.Recording`) fit its
     geometry (`replay.settings.recording_geometry`): each push's `push_fit` from the recorded
     centroids before and after it (its step record) and the stage position it reached (its
     push record), and a `DriftDetector` fed them in order over the whole session (the live
     check starts its windows again when a session is resumed, so on a resumed recording it may
-    have warned later). Reads the push and step records only: no frame is decoded or located.
-    Raises RecordingError as the reader does, or for a recording with neither geometry nor
-    configuration."""
+    have warned later). Decodes the push and step records only: no frame, episode or snapshot
+    record, and every other message is counted into `tally` (a `replay.reader.MessageTally`)
+    if given, so `replay.describe(recording, tally)` need not read the file again.
+    Raises RecordingError as the reader does, for a step record that does not follow its own
+    push, or for a recording with neither geometry nor configuration."""
     geometry = recording_geometry(recording)
     detector = DriftDetector()
     fits: dict[int, list[PushFit]] = {p: [] for p in range(len(geometry.pushers))}
     first: dict[int, FirstWarning] = {}
     contact_pushes = 0
-    for item in iter_script(recording, frame_refs=True):
-        if not isinstance(item, Step) or not item.push.report.contact:
+    for push, record in _step_pushes(recording, tally):
+        if not push.report.contact:
             continue
         contact_pushes += 1
-        report, record = item.push.report, item.record
+        report = push.report
         pusher = report.action.stage
         fit = push_fit(geometry, pusher, (record.x_px, record.y_px),
                        (record.next_x_px, record.next_y_px), report.reached_push_mm)
@@ -387,3 +392,23 @@ def recording_fit(recording) -> RecordingFit:
                                 length_ratio=Spread.of([x.length_ratio for x in f]),
                                 first_warning=first.get(p))
                       for p, f in fits.items()))
+
+
+def _step_pushes(recording, tally) -> Iterator[tuple[PushRecord, StepRecord]]:
+    """Each learning step of `recording` as (its push record, its step record), in order,
+    reading only those two topics (counting every message into `tally`, if given). A reset
+    push or a lost one has no step record and is passed over. Raises RecordingError, naming
+    the file, the episode and the step, for a step record whose push is not the last push
+    before it: the file is not a session recording."""
+    push: PushRecord | None = None
+    for _, _, item in recording.iter_logged([S.TOPIC_PUSH, S.TOPIC_STEP], tally=tally):
+        if isinstance(item, PushRecord):
+            push = item
+            continue
+        if (push is None or push.lost or push.episode != item.episode
+                or push.step != item.step):
+            raise RecordingError(
+                f"episode {item.episode} step {item.step}: a step record without its push "
+                "before it; the file is not a session recording", path=str(recording.paths[0]))
+        yield push, item
+        push = None

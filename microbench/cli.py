@@ -122,13 +122,19 @@ def info(paths, as_json):
     """What a recording holds: duration, episodes, steps, topics, learner, configuration, and
     how its pushes fit its calibration."""
     from replay import RecordingError, describe, find_segments, open_recording
+    from replay.reader import MessageTally
     try:
         files = find_segments(paths[0]) if len(paths) == 1 else list(paths)
         recording = open_recording(files)
-        summary = describe(recording)
     except RecordingError as exc:
         _fail(str(exc))
-    fit_lines, summary["calibration_fit"] = _calibration_fit(recording)
+    tally = MessageTally()  # the fit's read counts the messages for the summary: one pass
+    fit_lines, fit = _calibration_fit(recording, tally)
+    try:
+        summary = describe(recording, tally)
+    except RecordingError as exc:
+        _fail(str(exc))
+    summary["calibration_fit"] = fit
     if as_json:
         click.echo(json.dumps(summary, default=str))
         return
@@ -146,15 +152,16 @@ def info(paths, as_json):
         click.echo(f"{key}: {value}")
 
 
-def _calibration_fit(recording) -> tuple[list[str], dict | None]:
+def _calibration_fit(recording, tally) -> tuple[list[str], dict | None]:
     """`info`'s lines and JSON value for how `recording`'s pushes fit its geometry
-    (`calibration_drift.recording_fit`); for a recording without geometry or configuration, or
-    whose records do not read as a session, a line saying why and None."""
+    (`calibration_drift.recording_fit`, counting the messages it reads into `tally`); for a
+    recording without geometry or configuration, or whose records do not read as a session, a
+    line saying why and None."""
     from replay import RecordingError
 
     from .calibration_drift import recording_fit
     try:
-        fit = recording_fit(recording)
+        fit = recording_fit(recording, tally)
     except RecordingError as exc:
         return [f"calibration_fit: none ({exc})"], None
     return fit.lines(), fit.to_dict()

@@ -6,12 +6,16 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from . import schema as S
-from .reader import Recording, open_recording
+from .reader import MessageTally, Recording, open_recording
 
 
-def describe(paths: str | Path | Sequence[str | Path] | Recording) -> dict:
+def describe(paths: str | Path | Sequence[str | Path] | Recording,
+             tally: MessageTally | None = None) -> dict:
     """Summarise a recording (one file or the segments of one session, or a `Recording` opened
-    already: a caller that reads it further then gets each truncation warning once).
+    already: a caller that reads it further then gets each truncation warning once). `tally`:
+    the `MessageTally` of a read of that `Recording` that reached its end (`complete`), so a
+    caller that read its records already does not have them read again; an incomplete one is
+    not used.
 
     Keys: session_id, segments (files read, in order), superseded (segment files replaced by
     a later resume), schema_version, learner, seed, configuration (TOML text), versions,
@@ -23,10 +27,13 @@ def describe(paths: str | Path | Sequence[str | Path] | Recording) -> dict:
     `recover --skip-damaged` skipped: the steps around them are counted, those lost are not).
     Raises RecordingError as open_recording does.
     Decodes no message; reads every file once (a cut one twice: without a summary, its
-    attachments are found by a second scan).
+    attachments are found by a second scan), or with a complete tally none but a cut one.
     """
     rec = paths if isinstance(paths, Recording) else open_recording(paths)
-    counts, first, last, duration_s = rec.count_by_segment()
+    if tally is not None and tally.complete:
+        counts, first, last, duration_s = tally.result()
+    else:
+        counts, first, last, duration_s = rec.count_by_segment()
     return {
         "session_id": rec.session_id,
         "segments": [str(p) for p in rec.paths],

@@ -626,6 +626,49 @@ def decode_message(path, offset, topic, msg_class, data, sequence, hint=None):
         ) from None
 
 
+class MessageTally:
+    """What one read of a recording's messages counted (`Recording.iter_by_segment(...,
+    tally=)`): messages per topic, the first and last log time (ns), and the log time summed
+    over the segments, each from its first to its last message. `complete` once the read
+    reached the end of the last segment; a read stopped before (an error, a reader that
+    stopped early) leaves it False and its counts partial."""
+
+    def __init__(self) -> None:
+        self.counts = {t: 0 for t in S.TOPICS}
+        self.first_ns: int | None = None
+        self.last_ns: int | None = None
+        self.complete = False
+        self._span_ns = 0
+        self._segment: int | None = None
+        self._segment_first_ns: int | None = None
+        self._segment_last_ns: int | None = None
+
+    def add(self, segment: int, topic: str, log_time_ns: int) -> None:
+        """Count one message of segment position `segment`."""
+        if segment != self._segment:
+            self._close_segment()
+            self._segment = segment
+        self.counts[topic] += 1
+        self.first_ns = log_time_ns if self.first_ns is None else min(self.first_ns, log_time_ns)
+        self.last_ns = log_time_ns if self.last_ns is None else max(self.last_ns, log_time_ns)
+        first, last = self._segment_first_ns, self._segment_last_ns
+        self._segment_first_ns = log_time_ns if first is None else min(first, log_time_ns)
+        self._segment_last_ns = log_time_ns if last is None else max(last, log_time_ns)
+
+    def _close_segment(self) -> None:
+        if self._segment_first_ns is not None:
+            self._span_ns += self._segment_last_ns - self._segment_first_ns
+        self._segment_first_ns = self._segment_last_ns = None
+
+    def result(self) -> tuple[dict[str, int], int | None, int | None, float]:
+        """`Recording.count_by_segment`'s tuple: (messages per topic, first log time, last
+        log time, seconds of log time summed over the segments)."""
+        span_ns = self._span_ns
+        if self._segment_first_ns is not None:
+            span_ns += self._segment_last_ns - self._segment_first_ns
+        return dict(self.counts), self.first_ns, self.last_ns, span_ns / 1e9
+
+
 class Recording:
     """A session's recording, over one or several segment files. Use `open_recording`."""
 
@@ -882,25 +925,34 @@ class Recording:
             warnings.warn(f"{seg.path}: {reason}; {what}", TruncatedRecordingWarning,
                           stacklevel=5)
 
-    def iter_logged(self, topics: Sequence[str] | None = None, *, frame_refs: bool = False
-                    ) -> Iterator[tuple[int, str, object]]:
+    def iter_logged(self, topics: Sequence[str] | None = None, *, frame_refs: bool = False,
+                    tally: MessageTally | None = None) -> Iterator[tuple[int, str, object]]:
         """(log_time_ns, topic, record) for every message on `topics` (default: all); frames
-        as `FrameRef`s with `frame_refs`."""
-        for _, log_time, topic, record in self.iter_by_segment(topics, frame_refs=frame_refs):
+        as `FrameRef`s with `frame_refs`; every message counted into `tally` (see
+        `iter_by_segment`)."""
+        for _, log_time, topic, record in self.iter_by_segment(topics, frame_refs=frame_refs,
+                                                               tally=tally):
             yield log_time, topic, record
 
-    def iter_by_segment(self, topics: Sequence[str] | None = None, *, frame_refs: bool = False
+    def iter_by_segment(self, topics: Sequence[str] | None = None, *, frame_refs: bool = False,
+                        tally: MessageTally | None = None
                         ) -> Iterator[tuple[int, int, str, object]]:
         """(segment position, log_time_ns, topic, record) for every message on `topics`
         (frames as `FrameRef`s with `frame_refs`). Frame sequences and the bench clock may
         start again in each segment (a bench opened anew: hil, a real camera), so a frame is
-        named by its segment position and its sequence."""
+        named by its segment position and its sequence. With `tally`, every message read, on
+        any topic, is counted into it (undecoded), and it is marked complete when the last
+        segment has been read: one pass gives a reader's records and `count_by_segment`."""
         wanted = set(S.TOPICS if topics is None else topics)
         for position, seg in enumerate(self.segments):
             for _, topic, log_time, record in self._events(seg, decode=wanted,
                                                            frame_refs=frame_refs):
+                if tally is not None:
+                    tally.add(position, topic, log_time)
                 if topic in wanted:
                     yield position, log_time, topic, record
+        if tally is not None:
+            tally.complete = True
 
     def count_messages(self) -> tuple[dict[str, int], int | None, int | None]:
         """(messages per topic, first log time, last log time), without decoding."""
@@ -910,20 +962,10 @@ class Recording:
     def count_by_segment(self) -> tuple[dict[str, int], int | None, int | None, float]:
         """`count_messages`, and the seconds of log time summed over the segments (each from
         its first to its last message: the bench clock may start again in each one)."""
-        counts = {t: 0 for t in S.TOPICS}
-        first = last = None
-        span_ns = 0
-        for seg in self.segments:
-            seg_first = seg_last = None
-            for _, topic, log_time, _ in self._events(seg, decode=False):
-                counts[topic] += 1
-                first = log_time if first is None else min(first, log_time)
-                last = log_time if last is None else max(last, log_time)
-                seg_first = log_time if seg_first is None else min(seg_first, log_time)
-                seg_last = log_time if seg_last is None else max(seg_last, log_time)
-            if seg_first is not None:
-                span_ns += seg_last - seg_first
-        return counts, first, last, span_ns / 1e9
+        tally = MessageTally()
+        for _ in self.iter_by_segment([], tally=tally):
+            pass  # no topic is decoded: the tally counts every message
+        return tally.result()
 
     def __iter__(self) -> Iterator[Frame | PushRecord | StepRecord | EpisodeRecord | SnapshotRecord]:
         for _, _, record in self.iter_logged():

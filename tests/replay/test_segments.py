@@ -178,3 +178,32 @@ def test_a_recovered_segment_short_of_the_checkpoint_its_resume_counted_is_repor
     assert [t.path for t in rec.truncations] == [str(first)]
     with pytest.raises(RecordingError, match=r"run.mcap.*fewer.*segment 1 resumed"):
         list(open_recording(find_segments(first), allow_truncated=False))
+
+
+def test_a_summary_from_a_readers_tally_equals_describes_own_read(tmp_path):
+    """`info` counts the messages while the calibration fit reads the steps, and describes
+    the recording from that tally: a resumed session's counts and its duration (each
+    segment's clock span, summed) must be those of describe's own read; a read stopped early
+    leaves its tally incomplete, and describe then reads the file itself."""
+    from replay.reader import MessageTally
+    first = tmp_path / "run.mcap"
+    a = write_session(first, episodes=(2, 2), seed=1)
+    write_session(segment_path(first, 1), episodes=(3,), seed=2, segment=1,
+                  resume_from=a.position, start=a.end)
+    rec = open_recording(find_segments(first))
+    times: dict[int, list[int]] = {}
+    for position, log_time, _, _ in rec.iter_by_segment():
+        times.setdefault(position, []).append(log_time)
+    own = describe(find_segments(first))
+    assert own["steps"] == 7 and sorted(times) == [0, 1]
+    assert own["duration_s"] == sum(max(t) - min(t) for t in times.values()) / 1e9
+
+    whole = MessageTally()
+    steps = list(rec.iter_logged([S.TOPIC_STEP], tally=whole))
+    assert len(steps) == 7 and whole.complete
+    assert describe(rec, whole) == own
+
+    stopped = MessageTally()
+    next(rec.iter_logged([S.TOPIC_STEP], tally=stopped))
+    assert not stopped.complete
+    assert describe(rec, stopped) == own
