@@ -35,6 +35,7 @@ Contract
 
 from __future__ import annotations
 
+import collections
 import io
 import json
 import re
@@ -963,8 +964,8 @@ class Recording:
         """`count_messages`, and the seconds of log time summed over the segments (each from
         its first to its last message: the bench clock may start again in each one)."""
         tally = MessageTally()
-        for _ in self.iter_by_segment([], tally=tally):
-            pass  # no topic is decoded: the tally counts every message
+        # no topic is decoded, nothing yielded: the read's tally counts every message
+        collections.deque(self.iter_by_segment([], tally=tally), maxlen=0)
         return tally.result()
 
     def __iter__(self) -> Iterator[Frame | PushRecord | StepRecord | EpisodeRecord | SnapshotRecord]:
