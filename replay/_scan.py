@@ -30,7 +30,16 @@ is intact can be stepped over, by its length, to the next one. That holds for a 
 content fails (its CRC, its decompression, its sizes, the records inside it) while its outer
 length agrees with the length of compressed data it declares inside (two fields that a
 flipped bit cannot both change), and for an Attachment whose CRC fails while its fields fill
-its length exactly. Every other malformed record, an unknown opcode where a record must start,
+its length exactly. A Chunk whose length disagrees with its own fields (its fixed fields,
+compression name and data length) is framed by them when they prove themselves: the data
+they frame passes the chunk's CRC (one computed, not 0) and inflates to records that parse,
+and a whole, well-formed record starts right after it (a flipped bit in the outer length,
+which no CRC covers: read by it, a longer one would take the records after the chunk as
+part of it).
+It is a damaged record of that length, which the scan steps over as above; one whose own
+fields do not prove themselves is read as before (bytes after its data, which a later MCAP
+version may add, are passed over). Every other
+malformed record, an unknown opcode where a record must start,
 a summary-only record (an index, statistics) before DataEnd, a MessageIndex whose entries do
 not fill it (a flipped bit in an opcode, read as another record's), and a length that runs
 past the end of the file break the framing: nothing after them is
@@ -39,7 +48,8 @@ located without guessing, and the scan stops there (`framed` False). With
     ("damaged", offset, reason, length)   the record's bytes (header included), skipped
 and the scan goes on with the next record (which must itself start with a known opcode and a
 length inside the file, else the scan stops there as above); without, such a record ends the
-scan with ("corrupt", offset, reason, True). No byte-level resynchronisation is attempted.
+scan with ("corrupt", offset, reason, True). No byte-level search for the next record is
+attempted.
 """
 
 from __future__ import annotations
@@ -84,6 +94,7 @@ FOOTER_SIZE = 9 + 8 + 8 + 4
 _HDR = struct.Struct("<BQ")
 _MSG = struct.Struct("<HIQQ")  # channel_id, sequence, log_time, publish_time
 _CHUNK_HEAD = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
+_CHUNK_HEAD_MAX = _CHUNK_HEAD.size + 4 + 64 + 8  # with the longest compression name read
 
 _SIMPLE = {
     Opcode.HEADER: Header,
@@ -227,6 +238,68 @@ def _chunk_events(raw, offset: int) -> list[tuple]:
     return events
 
 
+def _chunk_own_length(head: bytes) -> int | None:
+    """The body length a Chunk record has by its own fields (the fixed ones, its compression
+    name, its data length and data), read from the body's first bytes `head` (at least
+    `_CHUNK_HEAD_MAX` of them, or the whole body); None if `head` does not hold those fields or
+    the compression name is malformed."""
+    if len(head) < _CHUNK_HEAD.size + 4:
+        return None
+    (clen,) = struct.unpack_from("<I", head, _CHUNK_HEAD.size)
+    if clen > 64 or len(head) < _CHUNK_HEAD.size + 4 + clen + 8:
+        return None
+    (dlen,) = struct.unpack_from("<Q", head, _CHUNK_HEAD.size + 4 + clen)
+    return _CHUNK_HEAD.size + 4 + clen + 8 + dlen
+
+
+def _resynced_chunk_length(f: IO[bytes], offset: int, length: int, size: int) -> int | None:
+    """The body length of the Chunk record at `offset` (declared `length`, in a file of `size`
+    bytes) by its own fields, where they disagree with `length` (a flipped bit in it) and
+    prove themselves: the data they frame passes the chunk's CRC (one that was computed),
+    inflates to records that parse, and a well-formed record starts right after it. None
+    otherwise, among others for every chunk whose fields agree with its length. Leaves the
+    file at `offset` + 9."""
+    f.seek(offset + 9)
+    own = _chunk_own_length(f.read(min(length, _CHUNK_HEAD_MAX)))
+    try:
+        if own is None or own == length or own > size - offset - 9:
+            return None
+        f.seek(offset + 9)
+        body = f.read(own)
+        if _CHUNK_HEAD.unpack_from(body, 0)[3] == 0:  # no CRC: nothing proves its data length
+            return None
+        try:
+            _chunk_body_events(body, offset)
+        except _Bad:
+            return None
+        return own if _well_formed_record_at(f, offset + 9 + own, size) else None
+    finally:
+        f.seek(offset + 9)
+
+
+def _well_formed_record_at(f: IO[bytes], pos: int, size: int) -> bool:
+    """Whether a whole, well-formed data-section record starts at `pos` of a file of `size`
+    bytes: a known opcode of a data-section record other than the Header, a length inside the
+    file and a body that parses (a Chunk's own fields fill it, a MessageIndex's entries do).
+    Leaves the file position anywhere."""
+    if pos + 9 > size:
+        return False
+    f.seek(pos)
+    opcode, length = _HDR.unpack(f.read(9))
+    if (opcode not in _KNOWN or opcode in _SUMMARY_ONLY or opcode in (Opcode.HEADER, Opcode.FOOTER)
+            or length > size - pos - 9):
+        return False
+    if opcode == Opcode.CHUNK:
+        return _chunk_own_length(f.read(min(length, _CHUNK_HEAD_MAX))) == length
+    if opcode == Opcode.MESSAGE:
+        return length >= _MSG.size
+    try:
+        _parse_simple(opcode, f.read(length))
+    except _Bad:
+        return False
+    return True
+
+
 def _zeros_to_end(f: IO[bytes], head: bytes, remaining: int) -> bool:
     """Whether the file is all zeros from `head` (just read) to its end, read in blocks
     (a power cut can leave many megabytes never written); restores nothing (the caller stops
@@ -296,6 +369,18 @@ def _scan(f: IO[bytes], skip_damaged: bool = False) -> Iterator[tuple]:
             yield ("truncated", offset, f"the file ends in {size - offset} zero bytes (data that "
                    "never reached the disk)")
             return
+        if opcode == Opcode.CHUNK and seen_header and not in_summary:
+            own = _resynced_chunk_length(f, offset, length, size)
+            if own is not None:
+                reason = (f"chunk record's length says {length} bytes, its own fields {own} (its "
+                          "data passing its CRC, a whole record after it)")
+                if not skip_damaged:
+                    yield ("corrupt", offset, reason, True)
+                    return
+                yield ("damaged", offset, reason, 9 + own)
+                offset += 9 + own
+                f.seek(offset)
+                continue
         if length > size - offset - 9:
             if opcode in _KNOWN:
                 yield _ending(

@@ -9,11 +9,15 @@ Contract
   with its framing (opcode and length) intact (`skippable`), which `skip_damaged` goes past.
 - `skip_damaged=True` (`microbench recover --skip-damaged`) skips, instead of stopping at it,
   a damaged record whose framing is intact: a chunk that fails its CRC, does not decompress
-  or holds malformed records, while its length agrees with the data it declares; an
+  or holds malformed records, while its length agrees with the data it declares; a chunk
+  whose length disagrees with the data it declares while that data passes its CRC and a
+  well-formed record follows it (a flipped bit in the length: the chunk is skipped whole,
+  its steps lost, by the length its data says); an
   attachment that fails its CRC; a message of ours that does not decode (alone: the rest of
   its chunk is kept). The scan goes on with the next record. Where the framing itself is
-  broken (a length that runs past the end of the file or disagrees with the chunk's own, an
-  unknown opcode where a record must start, any other malformed record) it stops there as
+  broken (a length that runs past the end of the file or disagrees with the chunk's own
+  while nothing confirms the latter, an unknown opcode where a record must start, any other
+  malformed record) it stops there as
   without the option: nothing past that point can be located without guessing, and no
   byte-level resynchronisation is attempted. The steps that lose their step record, push or
   frame to a skipped record are dropped by the completeness rules below, and so are, next to

@@ -16,6 +16,7 @@ from replay import (
 )
 from replay import schema as S
 from replay_helpers import write_session
+from test_recover_gaps import chunk_data_range
 
 
 def read_everything(path):
@@ -135,6 +136,10 @@ def test_record_claiming_a_huge_length(tmp_path, session):
     data = bytearray(session.path.read_bytes())
     offset = session.step_end_offsets[1]
     struct.pack_into("<Q", data, offset + 1, 2**62)
+    # its data damaged too: nothing confirms the length the chunk's own fields give (a chunk
+    # whose data passes its CRC is framed by them: test_recover_gaps)
+    start, size = chunk_data_range(data, offset)
+    data[start + size // 2] ^= 0x01
     path = tmp_path / "long.mcap"
     # In a closed file (footer at the end) it is damage...
     path.write_bytes(bytes(data))

@@ -16,7 +16,7 @@ from replay import EmpiricalModel, RecordingError, describe, open_recording, rec
 from replay import _scan
 from replay import schema as S
 from replay.script import ResetPush, Step, iter_script
-from replay_fixtures import tiny_config
+from replay_fixtures import QLEARNING, tiny_config
 from replay_helpers import assert_same_records, write_session
 from test_recover import _garble_message
 from test_roundtrip import plain_mcap_records
@@ -223,25 +223,17 @@ def test_resume_refuses_a_recording_with_gaps(recorded, skipped, tmp_path):
     assert not (tmp_path / "run.seg1.mcap").exists()
 
 
-@pytest.mark.parametrize("bit", ["lowest set", "40", "lowest clear, data damaged too"])
-def test_a_damaged_length_still_stops_at_the_damage(damaged, recorded, tmp_path, bit):
-    """A flipped bit in a chunk's length breaks the framing (shorter, or longer with its
-    content damaged: the length disagrees with the chunk's own data length; much longer: it
-    runs past the end of the file): where the next record starts is not known, so recover
+def test_a_damaged_length_and_data_still_stop_at_the_damage(damaged, recorded, tmp_path):
+    """A flipped bit in a chunk's length and another in its data: the chunk's CRC fails, so
+    nothing proves where it ends (its length disagrees with its own data length): recover
     stops there with or without --skip-damaged."""
     path, _ = recorded
     _, _, offset, before = damaged
     data = bytearray(path.read_bytes())
     (length,) = struct.unpack_from("<Q", data, offset + 1)
-    if bit == "lowest set":
-        flip = length & -length
-    elif bit == "40":
-        flip = 1 << 40
-    else:
-        flip = ~length & (length + 1)
-        start, size = chunk_data_range(data, offset)
-        data[start + size // 2] ^= 0x01
-    struct.pack_into("<Q", data, offset + 1, length ^ flip)
+    start, size = chunk_data_range(data, offset)
+    data[start + size // 2] ^= 0x01
+    struct.pack_into("<Q", data, offset + 1, length ^ (~length & (length + 1)))
     src = tmp_path / "bad.mcap"
     src.write_bytes(bytes(data))
     report = recover(src, tmp_path / "fixed.mcap", skip_damaged=True)
@@ -252,6 +244,42 @@ def test_a_damaged_length_still_stops_at_the_damage(damaged, recorded, tmp_path,
     assert not plain.skippable
     result = CliRunner().invoke(main, ["recover", str(src), "-o", str(tmp_path / "cli.mcap")])
     assert result.exit_code == 0 and "--skip-damaged" not in result.stdout
+
+
+@pytest.mark.parametrize("bit", [0, 1, 2, 5, 11, 16, 40, 63])
+def test_a_flipped_chunk_length_loses_only_that_chunk(tmp_path, bit):
+    """One flipped bit in a chunk's length (shorter, longer, or past the end of the file) of a
+    copy of a shipped recording: the chunk's own fields, its data passing its CRC and a whole
+    record after it, say where it ends. Until 2026-12-25 the scan stopped there or at the
+    bytes its length pointed into (a longer length took the records after the chunk as part
+    of it): `recover --skip-damaged` kept 48 or 49 of the 94 steps (the chunk holds the 49th),
+    reported no gap, and for a longer length named an offset past the damage (up to 67 kB
+    past it); it now skips that chunk alone, as one whose data is damaged, and its gap counts
+    the step it held."""
+    shutil.copy(QLEARNING, tmp_path / "run.mcap")
+    steps = list(open_recording(tmp_path / "run.mcap").steps())
+    chunks = chunks_with_steps(tmp_path / "run.mcap")
+    offset, (lost,) = next(c for c in chunks[len(chunks) // 2:] if len(c[1]) == 1)
+    data = bytearray((tmp_path / "run.mcap").read_bytes())
+    (length,) = struct.unpack_from("<Q", data, offset + 1)
+    struct.pack_into("<Q", data, offset + 1, length ^ (1 << bit))
+    src = tmp_path / "bad.mcap"
+    src.write_bytes(bytes(data))
+    before = [st for st in steps if st.global_step < lost.global_step]
+    with pytest.raises(RecordingError, match=rf"offset {offset}: corrupted: chunk record's "
+                       rf"length says {length ^ (1 << bit)} bytes, its own fields {length}"):
+        list(open_recording(src))
+    plain = recover(src, tmp_path / "plain.mcap")
+    assert (plain.ended, plain.offset, plain.skippable) == ("corrupt", offset, True)
+    assert plain.steps_kept == len(before)
+    report = recover(src, tmp_path / "fixed.mcap", skip_damaged=True)
+    assert report.ended == "complete" and report.steps_kept == len(steps) - 1
+    (gap,) = report.gaps
+    assert (gap["offset"], gap["length"], gap["steps_lost"]) == (offset, 9 + length, 1)
+    assert gap["lost_steps"] == [{"episode": lost.episode, "step": lost.step,
+                                  "global_step": lost.global_step}]
+    assert_same_records(open_recording(tmp_path / "fixed.mcap").steps(),
+                        [st for st in steps if st != lost])
 
 
 def test_a_damaged_zstd_chunk_is_skipped(tmp_path):
