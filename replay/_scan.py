@@ -38,7 +38,11 @@ which no CRC covers: read by it, a longer one would take the records after the c
 part of it).
 It is a damaged record of that length, which the scan steps over as above; one whose own
 fields do not prove themselves is read as before (bytes after its data, which a later MCAP
-version may add, are passed over). Every other
+version may add, are passed over). A record in the message indexes after a Chunk whose body
+is a MessageIndex of that chunk (its entries name that chunk's messages of its channel, by
+log time and offset) while its opcode says another (a flipped bit: MessageIndex's 0x07 read
+as Message's 0x05 added a message decoding to all-default fields, a phantom step or push) is
+that index, passed over as any MessageIndex is (its content is never used). Every other
 malformed record, an unknown opcode where a record must start,
 a summary-only record (an index, statistics) before DataEnd, a MessageIndex whose entries do
 not fill it (a flipped bit in an opcode, read as another record's), and a length that runs
@@ -209,8 +213,9 @@ def _chunk_body_events(body: bytes, offset: int) -> list[tuple]:
         raise bad(str(exc)) from None
 
 
-def _chunk_events(raw, offset: int) -> list[tuple]:
-    """The schema, channel and message events of a chunk's records (all, or _Bad)."""
+def _chunk_events(raw, offset: int, positions: set | None = None) -> list[tuple]:
+    """The schema, channel and message events of a chunk's records (all, or _Bad); into
+    `positions`, when given, (channel id, log time, offset in `raw`) of each message record."""
     events = []
     view = memoryview(raw)
     end = len(view)
@@ -228,6 +233,8 @@ def _chunk_events(raw, offset: int) -> list[tuple]:
             channel_id, sequence, log_time, publish_time = _MSG.unpack_from(view, pos)
             data = bytes(view[pos + _MSG.size : pos + length])
             events.append(("message", offset, channel_id, log_time, publish_time, sequence, data))
+            if positions is not None:
+                positions.add((channel_id, log_time, pos - 9))
         elif opcode == Opcode.SCHEMA:
             events.append(("schema", offset, _parse_simple(opcode, bytes(view[pos : pos + length]))))
         elif opcode == Opcode.CHANNEL:
@@ -300,6 +307,30 @@ def _well_formed_record_at(f: IO[bytes], pos: int, size: int) -> bool:
     return True
 
 
+def _indexes_chunk(f: IO[bytes], chunk: tuple[int, int], body: bytes) -> bool:
+    """Whether `body`, a record's read after the Chunk record `chunk` ((offset, body length),
+    whole) and only message indexes, is a MessageIndex of that chunk: a channel, the length of
+    its entries filling the body, and entries (log time, offset in the chunk) that each name a
+    message record of that channel there. A record that is one while its opcode says another
+    (a flipped bit: MessageIndex's 0x07 read as Message's 0x05 would add a message decoding to
+    all-default fields) is that index. Restores the file position."""
+    if len(body) < 22 or (len(body) - 6) % 16 or struct.unpack_from("<I", body, 2)[0] != len(body) - 6:
+        return False
+    (channel,) = struct.unpack_from("<H", body, 0)
+    entries = struct.unpack_from(f"<{(len(body) - 6) // 8}Q", body, 6)
+    back = f.tell()
+    positions: set = set()
+    try:
+        f.seek(chunk[0] + 9)
+        raw, _ = _read_chunk(f.read(chunk[1]))
+        _chunk_events(raw, chunk[0], positions)
+    except _Bad:
+        return False
+    finally:
+        f.seek(back)
+    return all((channel, entries[k], entries[k + 1]) in positions for k in range(0, len(entries), 2))
+
+
 def _zeros_to_end(f: IO[bytes], head: bytes, remaining: int) -> bool:
     """Whether the file is all zeros from `head` (just read) to its end, read in blocks
     (a power cut can leave many megabytes never written); restores nothing (the caller stops
@@ -355,6 +386,7 @@ def _scan(f: IO[bytes], skip_damaged: bool = False) -> Iterator[tuple]:
     in_summary = False
     summary_start = None
     seen_header = False
+    index_of = None  # (offset, body length) of the chunk whose message indexes are being read
     while True:
         head = f.read(9)
         if len(head) < 9:
@@ -380,6 +412,7 @@ def _scan(f: IO[bytes], skip_damaged: bool = False) -> Iterator[tuple]:
                 yield ("damaged", offset, reason, 9 + own)
                 offset += 9 + own
                 f.seek(offset)
+                index_of = None
                 continue
         if length > size - offset - 9:
             if opcode in _KNOWN:
@@ -391,6 +424,11 @@ def _scan(f: IO[bytes], skip_damaged: bool = False) -> Iterator[tuple]:
                 yield ("corrupt", offset, f"unknown record opcode 0x{opcode:02x}", False)
             return
         body = f.read(length)
+        if index_of is not None and opcode != Opcode.MESSAGE_INDEX:
+            if _indexes_chunk(f, index_of, body):
+                offset += 9 + length  # a message index with a damaged opcode: passed over
+                continue
+            index_of = None
         try:
             if opcode not in _KNOWN:
                 raise _Bad(f"unknown record opcode 0x{opcode:02x}")
@@ -402,6 +440,7 @@ def _scan(f: IO[bytes], skip_damaged: bool = False) -> Iterator[tuple]:
                 if in_summary:
                     raise _Bad("chunk record in the summary section")
                 yield from _chunk_body_events(body, offset)
+                index_of = (offset, length)
             elif opcode == Opcode.MESSAGE:
                 if length < _MSG.size:
                     raise _Bad("message record too short")

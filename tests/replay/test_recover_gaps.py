@@ -419,6 +419,50 @@ def test_a_chunk_whose_opcode_reads_as_an_index_record_stops_the_reading(tmp_pat
         assert report.steps_kept == 0 and report.gaps == []
 
 
+def message_indexes_after(path, chunk_offset: int) -> dict[str, int]:
+    """{topic: offset} of the MessageIndex records right after the Chunk record at
+    `chunk_offset` of `path`."""
+    topics = {e[2].id: e[2].topic for e in _scan.scan(path) if e[0] == "channel"}
+    data = path.read_bytes()
+    (length,) = struct.unpack_from("<Q", data, chunk_offset + 1)
+    pos, out = chunk_offset + 9 + length, {}
+    while data[pos] == 0x07:
+        (length, channel) = struct.unpack_from("<QH", data, pos + 1)
+        out[topics[channel]] = pos
+        pos += 9 + length
+    return out
+
+
+@pytest.mark.parametrize("topic, opcode", [
+    (S.TOPIC_STEP, 0x05), (S.TOPIC_PUSH, 0x05), (S.TOPIC_FRAME, 0x05), (S.TOPIC_STEP, 0x0F),
+    (S.TOPIC_STEP, 0x06), (S.TOPIC_STEP, 0x03), (S.TOPIC_STEP, 0x87)])
+def test_a_message_index_whose_opcode_flipped_is_passed_over(tmp_path, topic, opcode):
+    """One flipped bit turns a MessageIndex's opcode 0x07 (a copy of a shipped recording) into
+    another record's: its entries still name the chunk before it, so it is that index and
+    is passed over as any message index (no reader uses their content): nothing is lost.
+    Until 2026-12-25, read as a Message (0x05) it added a message of all-default fields:
+    on the step topic a phantom step 0 of episode 0 that recover kept as complete (95 of 94
+    steps, the file called complete), on the push topic a phantom push, on the frame topic
+    a frame that does not decode (recover stopped there; --skip-damaged listed a gap that
+    lost nothing); read as DataEnd, Chunk, Schema or an unknown opcode it stopped the
+    reading (49 of 94 steps kept, with or without --skip-damaged)."""
+    shutil.copy(QLEARNING, tmp_path / "run.mcap")
+    records = list(open_recording(tmp_path / "run.mcap"))
+    chunks = chunks_with_steps(tmp_path / "run.mcap")
+    chunk, _ = next(c for c in chunks[len(chunks) // 2:] if len(c[1]) == 1)
+    index = message_indexes_after(tmp_path / "run.mcap", chunk)[topic]
+    data = bytearray((tmp_path / "run.mcap").read_bytes())
+    data[index] = opcode
+    src = tmp_path / "bad.mcap"
+    src.write_bytes(bytes(data))
+    assert_same_records(open_recording(src), records)
+    for skip in (False, True):
+        report = recover(src, tmp_path / f"fixed{skip}.mcap", skip_damaged=skip)
+        assert (report.ended, report.steps_kept, report.steps_dropped) == ("complete", 94, 0)
+        assert report.gaps == [] and sum(report.dropped.values()) == 0
+        assert_same_records(open_recording(tmp_path / f"fixed{skip}.mcap"), records)
+
+
 def test_a_segment_with_gaps_after_where_a_later_one_resumed_is_read(tmp_path):
     """A gap in what a resumed-from segment holds past the checkpoint (the steps the resumed
     run made again) lies in what the reader's cut drops: the session reads, without gaps
