@@ -11,7 +11,8 @@ Serial ports come from pyserial's `serial.tools.list_ports.comports()` plus ever
 and each address that answers is asked `<a> #7` (ready?), the addressed single-byte form
 that referencing polls, which PI's Python library cannot confirm (its daisy chains go through
 PI's closed DLL; drivers/pi/gcs.py): an address that answers `*IDN?` but not `#7` cannot be
-referenced by this driver, and is said so. A port without a controller says why: cannot open
+referenced by this driver, and is said so; one that does not answer `*IDN?` says why (no
+controller set to it, or garbage: the baud rate). A port without a controller says why: cannot open
 (permission denied: the `dialout` group; busy: another program holds it; no such device), no
 answer, garbage (the baud rate), or an echo of what it was sent (a loopback or modem). The
 probe sends nothing but `*IDN?` and `#7`, which move nothing: unlike the GCS layer's faults
@@ -45,16 +46,22 @@ NO_READY_ANSWER = ("answers *IDN? but not the addressed #7 (ready?) that referen
                    "takes single-byte commands on a daisy chain")
 
 
+#: What silence means from one daisy-chain address, when `devices --addresses` asks it.
+ADDRESS_SILENT = ("no controller is set to this address: check each controller's address DIP "
+                  "switches (two set alike, or one outside 1..N) and that it is switched on")
+
+
 def probe_port(port: str, baud: int, timeout_s: float, addresses: int) -> dict:
     """What answers on `port`: the unaddressed `*IDN?` (`idn`, or None and `problem`: why
     not, with what to do) and each daisy-chain address (`chain`: its `*IDN?` answer or None;
     not asked when the port cannot be opened), with `chain_ready`: for each address that
-    answered, "ready" or "busy" (its `#7`), or `NO_READY_ANSWER`."""
+    answered, "ready" or "busy" (its `#7`), or `NO_READY_ANSWER`, and `chain_problem`: for
+    each address that did not, why (`ADDRESS_SILENT` for silence; garbage: the baud rate)."""
     from drivers.errors import DeviceError
-    from drivers.pi.discovery import identify_port
+    from drivers.pi.discovery import failed_query_problem, identify_port
     from drivers.pi.gcs import GCSConnection
     answer = identify_port(port, baud, timeout_s)
-    result: dict = {"idn": answer.idn, "chain": {}, "chain_ready": {}}
+    result: dict = {"idn": answer.idn, "chain": {}, "chain_ready": {}, "chain_problem": {}}
     if answer.problem:
         result["problem"] = answer.problem
     if addresses and answer.opened:
@@ -64,8 +71,13 @@ def probe_port(port: str, baud: int, timeout_s: float, addresses: int) -> dict:
                 for address in range(1, addresses + 1):
                     try:
                         answer = " ".join(conn.query("*IDN?", address)).strip()
-                    except DeviceError:
+                    except DeviceError as exc:
                         answer = None
+                        result["chain_problem"][str(address)] = failed_query_problem(
+                            exc, "*IDN?", baud, timeout_s, ADDRESS_SILENT)
+                    else:
+                        if not answer:
+                            result["chain_problem"][str(address)] = "an empty answer to *IDN?"
                     result["chain"][str(address)] = answer or None
                     if answer:
                         try:
@@ -76,6 +88,26 @@ def probe_port(port: str, baud: int, timeout_s: float, addresses: int) -> dict:
         except DeviceError as exc:
             result["error"] = str(exc)
     return result
+
+
+def chain_lines(probed: dict) -> list[str]:
+    """What `devices` prints of a port's daisy-chain addresses (`probe_port`'s `chain`,
+    `chain_ready`, `chain_problem`): one line per address, its answer and `#7`, or why it
+    did not answer; one line for them all when neither they nor the unaddressed `*IDN?`
+    answered (a port that is no chain, scanned with `--addresses`: its line says why)."""
+    chain = probed.get("chain", {})
+    problems = probed.get("chain_problem", {})
+    if len(chain) > 1 and not any(chain.values()) and probed.get("problem"):
+        return [f"addresses 1..{len(chain)}: none answered either"]
+    lines = []
+    for address, answer in chain.items():
+        if not answer:
+            lines.append(f"address {address}: {problems.get(address, 'no answer')}")
+            continue
+        ready = probed["chain_ready"].get(address)
+        lines.append(f"address {address}: {answer}"
+                     + (f" (#7: {ready})" if ready in ("ready", "busy") else f"; {ready}"))
+    return lines
 
 
 def probe_camera(index: int, timeout_s: float) -> dict | None:
@@ -135,11 +167,8 @@ def devices(extra_ports, baud, timeout_s, addresses, no_scan, cameras, camera_ti
         p.update(probe_port(p["port"], baud, timeout_s, addresses))
         what = f"PI controller: {p['idn']}" if p["idn"] else f"no PI controller: {p.get('problem')}"
         say(f"  {p['port']}  {p['description']}  -> {what}")
-        for address, answer in p.get("chain", {}).items():
-            ready = p["chain_ready"].get(address)
-            say(f"      address {address}: {answer or 'no answer'}"
-                + (f" (#7: {ready})" if ready in ("ready", "busy") else
-                   f"; {ready}" if ready else ""))
+        for line in chain_lines(p):
+            say(f"      {line}")
         if p.get("error"):
             say(f"      {p['error']}")
     from drivers.opencv_camera import quiet_opencv

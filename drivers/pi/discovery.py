@@ -38,25 +38,31 @@ def identify_port(port: str, baud: int = DEFAULT_BAUD, timeout_s: float = 0.5) -
             lines = conn.query("*IDN?")
     except PortOpenError as exc:
         return PortAnswer(None, f"cannot open: {exc.summary}", opened=False)
-    except DeviceTimeout:
-        return PortAnswer(None, (
-            f"no answer to *IDN? within {timeout_s:g} s: not a PI controller, switched off, or at "
-            f"another baud rate than {baud} (--baud); controllers of a daisy chain answer with "
-            "--addresses N"))
-    except GCSEchoError:
-        return PortAnswer(None, (
-            "echoes what it is sent (a loopback plug, a modem or a terminal server with echo "
-            "on): not a PI controller"))
-    except GCSProtocolError:
-        return PortAnswer(None, (
-            f"garbage in the answer to *IDN?: check the baud rate ({baud}, --baud; the controller's "
-            "DIP switches) and the cable"))
-    except DeviceConnectionError as exc:
-        return PortAnswer(None, f"the port failed: {exc}")
     except DeviceError as exc:
-        return PortAnswer(None, str(exc))
+        return PortAnswer(None, failed_query_problem(exc, "*IDN?", baud, timeout_s, (
+            "not a PI controller, switched off, or at another baud rate than "
+            f"{baud} (--baud); controllers of a daisy chain answer with --addresses N")))
     answer = " ".join(line.strip() for line in lines).strip()
     return PortAnswer(answer) if answer else PortAnswer(None, "an empty answer to *IDN?")
+
+
+def failed_query_problem(exc: DeviceError, query: str, baud: int, timeout_s: float,
+                         silence_advice: str) -> str:
+    """Why `query` got no usable answer, with what to do (one phrase), from the `DeviceError`
+    it raised: silence (`silence_advice` says what it may mean: it differs between a port and
+    one address of a daisy chain), an echo, garbage (almost always the baud rate), a port
+    that failed, or the error's own text."""
+    if isinstance(exc, DeviceTimeout):
+        return f"no answer to {query} within {timeout_s:g} s: {silence_advice}"
+    if isinstance(exc, GCSEchoError):
+        return ("echoes what it is sent (a loopback plug, a modem or a terminal server with echo "
+                "on): not a PI controller")
+    if isinstance(exc, GCSProtocolError):
+        return (f"garbage in the answer to {query}: check the baud rate ({baud}, --baud; the "
+                "controller's DIP switches) and the cable")
+    if isinstance(exc, DeviceConnectionError):
+        return f"the port failed: {exc}"
+    return str(exc)
 
 
 def identify(port: str, baud: int = DEFAULT_BAUD, timeout_s: float = 0.5) -> str | None:

@@ -274,3 +274,46 @@ def test_devices_says_when_it_found_no_port_and_probed_no_camera():
     lines = result.output.splitlines()
     assert lines[0] == "serial ports (0):" and lines[1].startswith("  none")
     assert "cameras: not probed (--cameras 0)" in lines and "0..0" not in result.output
+
+
+def test_devices_says_why_an_address_of_a_chain_does_not_answer():
+    """A chain set to addresses 1 and 3 (a gap at 2): address 2 is named, with the DIP
+    switches to check, not a bare "no answer"; the others are listed as usual."""
+    from drivers.pi.emulator import EmulatorServer, PIControllerEmulator
+    from microbench.devices_cmd import ADDRESS_SILENT, devices
+    controllers = [PIControllerEmulator(1, address=a, model="C-863.11") for a in (1, 3)]
+    with EmulatorServer(controllers, daisy_chain=True).start() as chain:
+        args = ["--no-scan", "--port", chain.port(1), "--addresses", "3", "--timeout-s", "0.2",
+                "--cameras", "0"]
+        text = CliRunner().invoke(devices, args)
+        as_json = CliRunner().invoke(devices, [*args, "--json"])
+    assert text.exit_code == 0 and as_json.exit_code == 0, text.output + as_json.output
+    lines = {line.split(":")[0].strip(): line for line in text.output.splitlines()
+             if line.strip().startswith("address ")}
+    assert "(#7: ready)" in lines["address 1"] and "(#7: ready)" in lines["address 3"]
+    assert lines["address 2"].strip() == f"address 2: no answer to *IDN? within 0.2 s: {ADDRESS_SILENT}"
+    row = json.loads(as_json.output.strip().splitlines()[-1])["serial_ports"][0]
+    assert row["chain"]["2"] is None and set(row["chain_ready"]) == {"1", "3"}
+    assert row["chain_problem"] == {"2": f"no answer to *IDN? within 0.2 s: {ADDRESS_SILENT}"}
+
+
+def test_devices_says_a_garbled_chain_is_the_baud_rate_once():
+    """Every answer garbled (a baud-rate mismatch): the port's line says so, naming --baud,
+    and its addresses one line, not "no answer" each (they did answer, in garbage)."""
+    from drivers.pi.emulator import EmulatorServer
+    from microbench.devices_cmd import devices
+    with EmulatorServer.create(3, daisy_chain=True).start() as chain:
+        chain.send_garbage(100)
+        args = ["--no-scan", "--port", chain.port(1), "--addresses", "3", "--timeout-s", "0.2",
+                "--cameras", "0"]
+        text = CliRunner().invoke(devices, args)
+        as_json = CliRunner().invoke(devices, [*args, "--json"])
+    assert text.exit_code == 0 and as_json.exit_code == 0, text.output + as_json.output
+    port_line = next(x for x in text.output.splitlines() if chain.port(1) in x)
+    assert "garbage in the answer to *IDN?: check the baud rate (115200, --baud" in port_line
+    assert "      addresses 1..3: none answered either" in text.output.splitlines()
+    assert "no answer" not in text.output
+    row = json.loads(as_json.output.strip().splitlines()[-1])["serial_ports"][0]
+    assert row["chain"] == {"1": None, "2": None, "3": None}
+    assert all(p.startswith("garbage in the answer to *IDN?: check the baud rate")
+               for p in row["chain_problem"].values()) and len(row["chain_problem"]) == 3
