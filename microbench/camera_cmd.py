@@ -33,7 +33,7 @@ from .outputs import OutputPathError, check_image_file
 @click.option("--frames", type=click.IntRange(1), default=10, show_default=True, help="Frames to grab.")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False),
               help="TOML configuration: [real.camera] settings and the part's geometry.")
-@click.option("--timeout-s", type=float, help="Grab timeout (default: the configuration's, 1 s).")
+@click.option("--timeout-s", type=float, help="Grab timeout, s (default: the configuration's, 1 s).")
 @click.option("--snapshot", type=click.Path(dir_okay=False), help="Write the last frame as a PNG.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object as the last line.")
 def camera(source, frames, config_path, timeout_s, snapshot, as_json):
@@ -43,6 +43,7 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
     from drivers.locator import PartLocator
     from drivers.opencv_camera import OpenCVCamera
     from drivers.real_config import EDGE_ADVICE
+    from drivers.settings import SettingError
 
     from .config import ConfigError, load_config
     try:
@@ -51,9 +52,11 @@ def camera(source, frames, config_path, timeout_s, snapshot, as_json):
         _fail(str(exc))
     cam_cfg = config.real.camera
     if timeout_s is not None:
-        if not timeout_s > 0:
-            _fail("--timeout-s must be positive")
-        cam_cfg = dataclasses.replace(cam_cfg, timeout_s=timeout_s)
+        try:  # the range of real.camera.timeout_s, which it replaces
+            cam_cfg = dataclasses.replace(cam_cfg, timeout_s=timeout_s)
+        except SettingError as exc:
+            _fail(f"--timeout-s {timeout_s:g} is not allowed; expected {exc.allowed} "
+                  "(seconds, as real.camera.timeout_s)")
     if snapshot:
         try:
             check_image_file(snapshot, "--snapshot")

@@ -541,3 +541,16 @@ def test_an_roi_that_does_not_fit_the_source_names_the_configuration(tmp_path):
     assert result.exit_code == 2, result.output
     assert f"error: {config}: real.camera: " in result.stderr
     assert "roi (x=256, y=176, w=128, h=128) does not fit the 96x96 px frames" in result.stderr
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan", "inf", "1000"])
+def test_a_grab_timeout_outside_the_cameras_range_is_refused_naming_the_option(tmp_path, value):
+    """`--timeout-s` replaces real.camera.timeout_s and takes its range: outside it, exit 2
+    naming the option and the range, not a SettingError traceback (inf, 1000) or a bare
+    "must be positive"."""
+    video = write_video(tmp_path / "scene.avi", [(64, 64)] * 2)
+    result = CliRunner().invoke(camera_cmd, [str(video), "--frames", "1", "--timeout-s", value])
+    assert result.exit_code == 2, result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit)
+    assert (f"error: --timeout-s {float(value):g} is not allowed; expected a number in "
+            "[0.01, 600] (seconds, as real.camera.timeout_s)") in result.stderr
