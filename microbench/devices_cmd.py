@@ -90,6 +90,20 @@ def probe_port(port: str, baud: int, timeout_s: float, addresses: int) -> dict:
     return result
 
 
+def port_verdict(probed: dict) -> str:
+    """What `devices` says of a port (`probe_port`'s result): the controller answering the
+    unaddressed `*IDN?`; else, when daisy-chain addresses answered, which (a chain without a
+    controller at the address that takes unaddressed commands is still a chain of PI
+    controllers); else why there is no PI controller."""
+    if probed["idn"]:
+        return f"PI controller: {probed['idn']}"
+    answered = [address for address, answer in probed.get("chain", {}).items() if answer]
+    if answered:
+        return (f"PI controllers at daisy-chain address{'es' if len(answered) > 1 else ''} "
+                f"{', '.join(answered)}, none answering the unaddressed *IDN?")
+    return f"no PI controller: {probed.get('problem')}"
+
+
 def chain_lines(probed: dict) -> list[str]:
     """What `devices` prints of a port's daisy-chain addresses (`probe_port`'s `chain`,
     `chain_ready`, `chain_problem`): one line per address, its answer and `#7`, or why it
@@ -165,8 +179,7 @@ def devices(extra_ports, baud, timeout_s, addresses, no_scan, cameras, camera_ti
             "  none (is the controller's cable plugged in? `--port PATH` probes a port by name)")
     for p in ports:
         p.update(probe_port(p["port"], baud, timeout_s, addresses))
-        what = f"PI controller: {p['idn']}" if p["idn"] else f"no PI controller: {p.get('problem')}"
-        say(f"  {p['port']}  {p['description']}  -> {what}")
+        say(f"  {p['port']}  {p['description']}  -> {port_verdict(p)}")
         for line in chain_lines(p):
             say(f"      {line}")
         if p.get("error"):

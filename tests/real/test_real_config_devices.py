@@ -317,3 +317,23 @@ def test_devices_says_a_garbled_chain_is_the_baud_rate_once():
     assert row["chain"] == {"1": None, "2": None, "3": None}
     assert all(p.startswith("garbage in the answer to *IDN?: check the baud rate")
                for p in row["chain_problem"].values()) and len(row["chain_problem"]) == 3
+
+
+def test_devices_does_not_call_a_chain_without_address_1_no_pi_controller(monkeypatch):
+    """A chain set to addresses 2 and 3, on a line where only address 1 takes unaddressed
+    commands: the unaddressed *IDN? goes unanswered, but the port holds PI controllers, and
+    `devices --addresses` says so (not "no PI controller: ... not a PI controller")."""
+    from drivers.pi import emulator
+    from drivers.pi.emulator import EmulatorServer, PIControllerEmulator
+    from microbench.devices_cmd import devices
+    monkeypatch.setattr(emulator._Link, "_route",
+                        lambda link, target: link.controllers.get(1 if target is None else target))
+    controllers = [PIControllerEmulator(1, address=a, model="C-863.11") for a in (2, 3)]
+    with EmulatorServer(controllers, daisy_chain=True).start() as chain:
+        result = CliRunner().invoke(devices, ["--no-scan", "--port", chain.port(2), "--addresses",
+                                              "3", "--timeout-s", "0.2", "--cameras", "0"])
+    assert result.exit_code == 0, result.output
+    port_line = next(x for x in result.output.splitlines() if chain.port(2) in x)
+    assert port_line.endswith("-> PI controllers at daisy-chain addresses 2, 3, none answering "
+                              "the unaddressed *IDN?"), port_line
+    assert "not a PI controller" not in result.output
