@@ -150,8 +150,19 @@ def probe_camera(index: int, timeout_s: float) -> dict | None:
     return out or None
 
 
+def _named_ports(ports: tuple[str, ...]) -> tuple[str, ...]:
+    """The `--port` values, each a path: an empty one (`--port "$PORT"` with PORT unset) is
+    a usage error, not a nameless row that says "no such device"."""
+    if any(not port.strip() for port in ports):
+        raise click.BadParameter("an empty port path; give the controller's serial device "
+                                 "(e.g. /dev/ttyUSB0, or the /dev/pts/N `microbench emulate pi` "
+                                 "prints)")
+    return ports
+
+
 @click.command("devices")
-@click.option("--port", "extra_ports", multiple=True, help="Also probe this port (repeatable; ptys).")
+@click.option("--port", "extra_ports", multiple=True, callback=lambda _c, _p, v: _named_ports(v),
+              help="Also probe this port (repeatable; ptys).")
 @click.option("--baud", type=click.IntRange(300), default=115200, show_default=True,
               help="Baud rate to ask at (the controllers' DIP switches set theirs).")
 @click.option("--timeout-s", type=click.FloatRange(0.01, 60.0), default=0.3, show_default=True,

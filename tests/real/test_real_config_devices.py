@@ -337,3 +337,13 @@ def test_devices_does_not_call_a_chain_without_address_1_no_pi_controller(monkey
     assert port_line.endswith("-> PI controllers at daisy-chain addresses 2, 3, none answering "
                               "the unaddressed *IDN?"), port_line
     assert "not a PI controller" not in result.output
+
+
+def test_devices_refuses_an_empty_port_naming_the_option():
+    """`--port "$PORT"` with PORT unset: a usage error naming --port, not a row without a
+    port name that says "no such device"."""
+    from microbench.cli import main
+    result = CliRunner().invoke(main, ["devices", "--no-scan", "--port", "", "--cameras", "0"])
+    assert result.exit_code == 2, result.output
+    assert "Invalid value for '--port': an empty port path" in result.output
+    assert "serial ports" not in result.output
