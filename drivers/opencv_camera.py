@@ -41,6 +41,7 @@ waiting for a frame.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -117,10 +118,8 @@ class FolderCapture:
 def quiet_opencv() -> None:
     """OpenCV's own warnings off (`[ WARN:0@0.1] global cap_v4l.cpp ... can't open camera by
     index`): a camera that does not open is said once, in our words, with what to do."""
-    try:
+    with contextlib.suppress(Exception):  # cosmetic only: an OpenCV without cv2.utils.logging
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
-    except Exception:  # noqa: BLE001 - cosmetic only
-        pass
 
 
 def open_capture(source: str | int, open_timeout_s: float | None = None,
@@ -229,10 +228,8 @@ class _Reader(threading.Thread):
                 self.failure = exc
                 self.cond.notify_all()
         finally:
-            try:
-                self.capture.release()  # the reader releases: never while another thread reads
-            except Exception:  # noqa: BLE001
-                pass
+            with contextlib.suppress(Exception):  # the reader releases: never while another
+                self.capture.release()  # thread reads
 
     def take(self, timeout_s: float) -> tuple[np.ndarray, int, int] | None:
         """The next frame, or None after `timeout_s`; raises once the source ended/failed."""
@@ -295,10 +292,8 @@ class OpenCVCamera:
         opening_s = self.timeout_s if open_timeout_s is None else float(open_timeout_s)
         capture = open_capture(source, open_timeout_s=opening_s, read_timeout_s=self.timeout_s)
         if not capture.isOpened():
-            try:
+            with contextlib.suppress(Exception):
                 capture.release()
-            except Exception:  # noqa: BLE001
-                pass
             if self.kind in ("file", "sequence"):
                 what = ("is not a video or image file OpenCV can read" if self.kind == "file"
                         else "names no image OpenCV can read (frames/%04d.png reads "
@@ -433,10 +428,8 @@ class OpenCVCamera:
         self.close()
 
     def __del__(self) -> None:  # best effort; close() is the contract
-        try:
+        with contextlib.suppress(Exception):
             self.close()
-        except Exception:  # noqa: BLE001
-            pass
 
     # ------------------------------------------------------------------ helpers
     def _frame_name(self, index: int) -> str:

@@ -38,6 +38,7 @@ Entry point: `python -m drivers.pi.emulator --axes 3 [--daisy-chain] [--time-sca
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import math
 import os
@@ -682,17 +683,13 @@ class _Link:
         self.write(data)
 
     def write(self, data: bytes) -> None:
-        try:
-            os.write(self.master_fd, data)
-        except OSError:
-            pass  # nobody listening or disconnected: the bytes are lost, as on a real line
+        with contextlib.suppress(OSError):  # nobody listening or disconnected: the bytes
+            os.write(self.master_fd, data)  # are lost, as on a real line
 
     def close_fds(self) -> None:
         for fd in (self.master_fd, self.slave_fd):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
 
 
 class EmulatorServer:
@@ -864,10 +861,8 @@ class EmulatorServer:
         """Close the line's pty master, as a pulled USB cable: the driver's port vanishes."""
         link = self._link(controller)
         link.disconnected = True
-        try:
+        with contextlib.suppress(OSError):
             os.close(link.master_fd)
-        except OSError:
-            pass
         link.master_fd = os.open(os.devnull, os.O_RDONLY)  # keeps close_fds harmless
 
     def stall(self, axis_id: str = "1", controller: int = 1, stalled: bool = True) -> None:
