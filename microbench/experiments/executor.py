@@ -361,7 +361,9 @@ def _connect(client_class, address: str, wait_s: float):
 
 
 def _probe_tcp(address: str, wait_s: float) -> None:
-    """Fail at once, not after the client's timeout, where no host or port can answer."""
+    """Fail at once, not after the client's timeout, where no host or port can answer; after
+    `wait_s` where the connection is not taken (a host that is down, or a firewall that drops
+    it): the client would only wait as long again (the command took twice the time it said)."""
     import socket
     scheme, _, rest = address.partition("://")
     if scheme not in ("tcp", "tls", "ws", "wss"):
@@ -372,8 +374,13 @@ def _probe_tcp(address: str, wait_s: float) -> None:
     except (ConnectionRefusedError, socket.gaierror) as exc:
         raise ExecutorError(f"--dask {address}: {exc.strerror or exc}; start a scheduler there "
                             "(`dask scheduler`) or drop --dask") from None
+    except TimeoutError:
+        raise ExecutorError(f"--dask {address}: no answer to the connection in {wait_s:g} s "
+                            "(a host that is down, or a firewall that drops it); check the "
+                            "address and that the scheduler's port is open to this machine, "
+                            "or drop --dask") from None
     except OSError:
-        pass  # a timeout or other trouble: the client says it, with its own wait
+        pass  # other trouble (no route, ...): the client says it, with its own wait
 
 
 def make_executor(workers: int | None = None, dask: str | None = None) -> Executor:

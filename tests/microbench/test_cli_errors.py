@@ -235,6 +235,36 @@ def test_an_unreachable_dask_scheduler_says_what_to_do(tmp_path, monkeypatch):
     assert_error(result, 2, f"--dask {address}", "no Dask scheduler answered", "drop --dask")
 
 
+def test_a_dask_host_that_never_takes_the_connection_fails_after_one_wait(tmp_path, monkeypatch):
+    """A host that is down or firewalled: the probe waited CONNECT_TIMEOUT_S, then the client
+    as long again (41 s for a message that said 20 s); it is refused after the probe's wait."""
+    import socket
+
+    from microbench.experiments import executor
+    monkeypatch.setattr(executor, "CONNECT_TIMEOUT_S", 1.0)
+
+    def never(*args):
+        raise AssertionError("the client was made after the connection timed out")
+    monkeypatch.setattr(executor, "_connect", never)
+    with socket.socket() as full:  # a full accept queue: the kernel drops the next SYNs
+        full.bind(("127.0.0.1", 0))
+        full.listen(0)
+        queued = [socket.socket() for _ in range(4)]
+        for each in queued:
+            each.setblocking(False)
+            each.connect_ex(full.getsockname())
+        address = f"tcp://127.0.0.1:{full.getsockname()[1]}"
+        try:
+            result = mb("experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out",
+                        tmp_path / "exp", "--dask", address)
+        finally:
+            for each in queued:
+                each.close()
+    assert_error(result, 2, f"--dask {address}: no answer to the connection in 1 s",
+                 "firewall", "drop --dask")
+    assert not (tmp_path / "exp").exists()
+
+
 @pytest.mark.parametrize("scheme", ["tls", "ucx"])
 def test_a_dask_scheme_this_machine_cannot_speak_is_a_usage_error(tmp_path, scheme):
     result = mb("experiment", "epsilon", "--runs", "1", "--episodes", "1", "--out", tmp_path,
