@@ -12,7 +12,9 @@ process raises `WorkerCodeDiffers` (its result is not used), and a scheduler tha
 from __future__ import annotations
 
 import abc
+import logging
 import os
+import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterator, Sequence
@@ -21,11 +23,14 @@ from drivers.errors import PicklesByState
 
 from . import journal
 
+log = logging.getLogger(__name__)
 
 #: Address schemes of a Dask scheduler (`SCHEME://HOST:PORT`).
 DASK_SCHEMES = ("tcp", "tls", "ucx", "ws", "wss")
 #: How long `DaskExecutor` waits for the scheduler to answer.
 CONNECT_TIMEOUT_S = 20.0
+#: How often a Dask experiment's runs, while they wait, check that the cluster has a worker.
+NO_WORKER_CHECK_S = 10.0
 
 
 class ExecutorError(PicklesByState, RuntimeError):
@@ -213,6 +218,7 @@ class DaskExecutor(Executor):
         futures = self.client.map(_WithCodeDigest(fn), list(specs), pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
         finished = False
+        watch = _NoWorkerWatch(self.client)
         try:
             for future in dask_completed(futures):
                 try:
@@ -231,6 +237,7 @@ class DaskExecutor(Executor):
                 yield index[future.key], result
             finished = True
         finally:
+            watch.stop()
             if not finished:
                 # An error, Ctrl-C or a caller that stopped early: the runs not yet yielded are
                 # dropped from the cluster (a running one ends on its worker, unused) instead
@@ -254,6 +261,35 @@ class DaskExecutor(Executor):
             self.client.close()
         finally:
             client_log.setLevel(level)
+
+
+class _NoWorkerWatch:
+    """While a Dask experiment's runs wait, a warning each time the cluster is found without a
+    worker (none yet, or every one lost; checked every `NO_WORKER_CHECK_S`): Dask holds the
+    runs until one joins, and the experiment showed only a progress bar that stood still.
+    Workers may join later (an adaptive cluster starts with none), so it is no error."""
+
+    def __init__(self, client) -> None:
+        self._client, self._stopped = client, threading.Event()
+        threading.Thread(target=self._watch, name="dask no-worker watch", daemon=True).start()
+
+    def stop(self) -> None:
+        """End the watch (its thread ends by itself, within one check)."""
+        self._stopped.set()
+
+    def _watch(self) -> None:
+        address, had_workers = self._client.scheduler.address, True
+        while not self._stopped.is_set():
+            try:
+                workers = len(self._client.nthreads())
+            except Exception:  # noqa: BLE001 - the scheduler went away: the runs say that
+                return
+            if not workers and had_workers and not self._stopped.is_set():
+                log.warning("--dask %s: the cluster has no worker; the runs wait until one "
+                            "joins (`dask worker %s`); Ctrl-C stops, keeping the finished "
+                            "runs", address, address)
+            had_workers = workers > 0
+            self._stopped.wait(NO_WORKER_CHECK_S)
 
 
 class _WithCodeDigest:

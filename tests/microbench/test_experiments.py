@@ -1323,6 +1323,45 @@ def test_a_dask_worker_that_cannot_import_microbench_is_named_at_connect():
         _check_workers_code(SchedulerWithout(), "0" * 64)
 
 
+def test_a_dask_cluster_without_workers_is_said_so_and_its_runs_wait_for_one(monkeypatch):
+    """With no worker (none yet, or every one lost) the runs wait in the cluster: the
+    experiment showed a progress bar at 0 for ever, without a word; a warning says why, once,
+    and the runs go on when a worker joins."""
+    import logging
+    import threading
+
+    from distributed import Client, LocalCluster
+
+    from microbench.experiments import executor
+    monkeypatch.setattr(executor, "NO_WORKER_CHECK_S", 0.05)
+    warned = threading.Event()
+    said: list[str] = []
+
+    class Said(logging.Handler):
+        def emit(self, record):
+            said.append(record.getMessage())
+            warned.set()
+    handler = Said(level=logging.WARNING)
+    executor.log.addHandler(handler)
+    try:
+        with LocalCluster(n_workers=0, processes=False, protocol="tcp", host="127.0.0.1",
+                          worker_dashboard_address=None,
+                          dashboard_address=None) as cluster, Client(cluster) as client, \
+                DaskExecutor(client) as dask:
+            runs = dask.imap(abs, [-3])
+
+            def add_a_worker_once_warned() -> None:
+                warned.wait(30)
+                cluster.scale(1)
+            threading.Thread(target=add_a_worker_once_warned, daemon=True).start()
+            assert list(runs) == [(0, 3)]
+    finally:
+        executor.log.removeHandler(handler)
+    address = cluster.scheduler_address
+    assert said == [f"--dask {address}: the cluster has no worker; the runs wait until one "
+                    f"joins (`dask worker {address}`); Ctrl-C stops, keeping the finished runs"]
+
+
 def _fail_first_then_sleep_and_mark(spec):
     """A worker run: run 0 raises at once; the others sleep `spec[1]` s, then mark."""
     import time
