@@ -118,9 +118,17 @@ def config_or_fail(config_path: str | None, **overrides):
         fail(str(exc))
 
 
+def _echo_beside_bars(line: str) -> None:
+    """`line` on standard error, on a line of its own: a progress bar shown there (an
+    experiment's runs) is cleared first and drawn again below it, not run into the line."""
+    from tqdm import tqdm
+    with tqdm.external_write_mode(file=sys.stderr):
+        click.echo(line, err=True)
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """Warnings as `warning: <message>` lines, without the source line that raised them."""
-    click.echo(f"warning: {message}", err=True)
+    _echo_beside_bars(f"warning: {message}")
 
 
 class _WarningLines(logging.Handler):
@@ -130,7 +138,7 @@ class _WarningLines(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
         try:
             label = "warning" if record.levelno < logging.ERROR else "error"
-            click.echo(f"{label}: {record.getMessage()}", err=True)
+            _echo_beside_bars(f"{label}: {record.getMessage()}")
         except Exception:  # noqa: BLE001 - logging must never raise
             self.handleError(record)
 

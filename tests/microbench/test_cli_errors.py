@@ -394,6 +394,24 @@ def test_logged_warnings_print_as_warning_lines(capsys):
     assert "error: /dev/ttyUSB0: could not send the stop" in err
 
 
+def test_a_warning_logged_under_a_progress_bar_is_a_line_of_its_own(capsys):
+    """A Dask experiment's "the cluster has no worker" came after the bar's text, on its line
+    ("... last: qlearning/seed1, 6092 pushes]warning: --dask ..."): the bar is cleared first."""
+    import logging
+    import sys
+
+    from tqdm import tqdm
+
+    from microbench.exits import plain_warnings
+    plain_warnings()
+    with tqdm(total=3, desc="compare", file=sys.stderr) as bar:
+        bar.update(1)
+        logging.getLogger("microbench.experiments.executor").warning("no worker")
+    err = capsys.readouterr().err
+    before = err[:err.index("warning: no worker\n")]
+    assert before.endswith("\r") and "compare" in before  # the bar's line cleared, then the warning
+
+
 def test_learners_lists_each_with_a_whole_summary_and_its_settable_parameters():
     result = mb("learners")
     assert result.exit_code == 0
