@@ -415,8 +415,8 @@ def _probe_tcp(address: str, wait_s: float) -> None:
                             "(a host that is down, or a firewall that drops it); check the "
                             "address and that the scheduler's port is open to this machine, "
                             "or drop --dask") from None
-    except OSError:
-        pass  # other trouble (no route, ...): the client says it, with its own wait
+    except OSError:  # other trouble (no route, ...): the client says it, with its own wait
+        return
 
 
 def make_executor(workers: int | None = None, dask: str | None = None) -> Executor:
