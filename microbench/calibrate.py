@@ -165,8 +165,25 @@ def calibrate(config_path, backend, out, seed, step_mm, steps, passes, no_prompt
         click.echo(f"  pusher {p.pusher}: tip at stage 0 mm ({p.home_px[0]:.2f}, {p.home_px[1]:.2f}) px, "
                    f"direction ({p.direction[0]:+.4f}, {p.direction[1]:+.4f}), {p.contact_points} contacts, "
                    f"rms {p.contact_rms_px:.3f} px")
-    click.echo(f"written to {path}; set real.calibration = \"{_as_seen_from(path, config_path)}\" "
-               f"in {config_path or 'the configuration'}")
+    click.echo(written_hint(path, config_path, name))
+
+
+#: The built-in backends that push with the [geometry] design and read no calibration file.
+_DESIGN_BACKENDS = ("sim", "hil")
+
+
+def written_hint(path, config_path: str | None, backend_name: str) -> str:
+    """The line that ends `calibrate`: where the file went and how to use it. The real
+    backend (and a plugin's, which may read it) loads it from `real.calibration`, named as the
+    configuration at `config_path` resolves it; the simulated backends (`sim`, `hil`) push
+    with the [geometry] design whatever that key says, so for them the line says the file is
+    the procedure's result, not something their sessions read."""
+    if backend_name in _DESIGN_BACKENDS:
+        return (f"written to {path}; the {backend_name} backend pushes with the [geometry] "
+                "design and reads no calibration file (real.calibration is the real "
+                "backend's), so learning on it needs nothing more")
+    return (f"written to {path}; set real.calibration = \"{_as_seen_from(path, config_path)}\" "
+            f"in {config_path or 'the configuration'}")
 
 
 def _as_seen_from(path, config_path: str | None) -> str:

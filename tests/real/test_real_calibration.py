@@ -275,3 +275,17 @@ def test_the_placement_prompt_gives_the_full_images_pixel_too_when_the_camera_cr
     cropped = placement_prompt(2, 40.2, 63.7, (256, 176, 128, 128))
     assert "(40, 64) px of the cropped frame" in cropped
     assert "(296, 240) px of the camera's full image" in cropped
+
+
+def test_the_calibration_hint_sends_only_the_real_backend_to_real_calibration(tmp_path, monkeypatch):
+    """A newcomer calibrating on `hil` (or `sim`) was told to set `real.calibration`, which
+    those backends never read: their line says so, while `real` keeps the key to set."""
+    from microbench.calibrate import written_hint
+    monkeypatch.chdir(tmp_path)
+    for simulated in ("hil", "sim"):
+        hint = written_hint("cal.json", "bench.toml", simulated)
+        assert hint.startswith("written to cal.json; ")
+        assert f"the {simulated} backend pushes with the [geometry] design" in hint
+        assert "set real.calibration" not in hint
+    assert written_hint("cal.json", "bench.toml", "real") == (
+        'written to cal.json; set real.calibration = "cal.json" in bench.toml')
