@@ -28,6 +28,7 @@ from .interrupts import Interrupted, signals_deferred
 from .outputs import OutputPathError, write_error_text
 from .plugin_options import LazyHelpOption, LearnerChoice, plugin_backends_text
 from .view_cmd import RerunError, rerun_options, rerun_sinks
+from .wording import counted
 
 
 #: learn's options that a resumed session cannot change (its configuration is the checkpoint's).
@@ -157,13 +158,8 @@ def learn(ctx, config_path, backend, learner, episodes, seed, epsilon, gamma, al
     with signals_deferred():
         out = outcome.to_json()
         try:
-            if out["interrupted"] and outcome.checkpoint:
-                click.echo(f"interrupted after {out['steps']} steps; every axis stopped. Resume "
-                           f"with:\n  microbench learn --resume {outcome.checkpoint}", err=True)
-            elif out["interrupted"]:  # no step was complete to keep, or a sink stopped it unnamed
-                click.echo(f"interrupted after {out['steps']} steps; every axis stopped. No "
-                           "checkpoint was kept (pass --checkpoint FILE or --record RUN.mcap to "
-                           "keep one); start the session again", err=True)
+            if out["interrupted"]:
+                click.echo(interrupted_text(out["steps"], outcome.checkpoint), err=True)
             if as_json:
                 click.echo(json.dumps(out))
             else:
@@ -219,14 +215,28 @@ def _session_complete(checkpoint: str, episodes: int | None = None) -> bool:
     return False
 
 
+def interrupted_text(steps: int, checkpoint) -> str:
+    """The stderr line of a session stopped by a signal after `steps` steps: the command
+    that resumes it from `checkpoint`, or, with none kept, how to keep one next time."""
+    done = f"interrupted after {counted(steps, 'step')}; every axis stopped."
+    if checkpoint:
+        return f"{done} Resume with:\n  microbench learn --resume {checkpoint}"
+    # no step was complete to keep, or a sink stopped it unnamed
+    return (f"{done} No checkpoint was kept (pass --checkpoint FILE or --record RUN.mcap to "
+            "keep one); start the session again")
+
+
 def _print_learn_summary(out: dict, outcome) -> None:
+    """The session's summary on stdout: learner, backend, episodes and pushes (always, so a
+    session stopped within its first episode is named too), the episode lengths when one
+    ended, the final Q's hash and the session's files."""
     steps = out["steps_per_episode"]
+    click.echo(f"{out['learner']} on {out['backend']} ({out['n_states']} states), seed {out['seed']}: "
+               f"{counted(len(steps), 'episode')}, {counted(out['steps'], 'push', 'pushes')}"
+               + (f" ({out['run_steps']} in this run)" if out["run_steps"] != out["steps"]
+                  else "") + f", {out['steps_per_s']} pushes/s")
     if steps:
         tail = steps[-10:]
-        click.echo(f"{out['learner']} on {out['backend']} ({out['n_states']} states), seed {out['seed']}: "
-                   f"{len(steps)} episode{'s' if len(steps) != 1 else ''}, {out['steps']} pushes"
-                   + (f" ({out['run_steps']} in this run)" if out["run_steps"] != out["steps"]
-                      else "") + f", {out['steps_per_s']} pushes/s")
         click.echo(f"  first episode {steps[0]} steps; mean of the last {len(tail)}: "
                    f"{sum(tail) / len(tail):.1f} steps")
     click.echo(f"  final Q sha256 {out['q_sha256']}")
