@@ -335,14 +335,22 @@ class RecordingFit:
                 "pushers": [p.to_dict() for p in self.pushers]}
 
     def lines(self) -> list[str]:
-        """`microbench info`'s lines: a head line, then one per pusher."""
+        """`microbench info`'s lines: a head line, then one per pusher. The head line's
+        verdict claims silence only for the pushers whose window filled: in a short session
+        it names those that made too few free pushes to be judged, or says that none did."""
         warned = [p.pusher for p in self.pushers if p.first_warning is not None]
-        judged = [p for p in self.pushers if p.free_pushes >= WINDOW_PUSHES]
+        judged = [p.pusher for p in self.pushers if p.free_pushes >= WINDOW_PUSHES]
+        unjudged = [p.pusher for p in self.pushers
+                    if p.first_warning is None and p.free_pushes < WINDOW_PUSHES]
         if warned:
             verdict = ("the drift check would have warned for pusher "
                        + ", ".join(str(p) for p in warned))
-        elif judged:
+        elif judged and not unjudged:
             verdict = "the drift check would not have warned"
+        elif judged:  # a short session: silence for the judged only, not for the rest
+            verdict = (f"the drift check would not have warned for pusher "
+                       f"{', '.join(map(str, judged))}; pusher {', '.join(map(str, unjudged))} "
+                       "made too few free pushes to be judged")
         else:
             verdict = (f"no pusher made the {WINDOW_PUSHES} free pushes the drift check judges "
                        "by, so it could not have warned")

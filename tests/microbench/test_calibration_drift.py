@@ -314,3 +314,19 @@ def test_info_says_when_no_pusher_made_enough_free_pushes_to_be_judged():
     assert ("no pusher made the 20 free pushes the drift check judges by, so it could not have "
             "warned") in text
     assert "would not have warned" not in text
+
+
+def test_info_claims_silence_only_for_the_pushers_a_short_session_judged():
+    """A short session where pusher 2 made 18 free pushes read 'the drift check would not
+    have warned', as if its calibration had been checked too: the head line names it."""
+    from microbench.calibration_drift import PusherFit, RecordingFit, Spread
+    spread = Spread(median=1.0, low=0.5, high=2.0)
+
+    def pusher(index, free_pushes):
+        return PusherFit(pusher=index, calibrated_deg=0.0, free_pushes=free_pushes,
+                         deviation_deg=spread, length_ratio=spread, first_warning=None)
+    head = RecordingFit("recorded", 482, (pusher(0, 20), pusher(1, 24), pusher(2, 18))).lines()[0]
+    assert ("the drift check would not have warned for pusher 0, 1; pusher 2 made too few "
+            "free pushes to be judged") in head
+    whole = RecordingFit("recorded", 700, (pusher(0, 25), pusher(1, 31), pusher(2, 31))).lines()[0]
+    assert "the drift check would not have warned (a 20-push window" in whole
