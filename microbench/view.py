@@ -10,6 +10,8 @@ intermediate frame of a reset by pushes) is shown without the part's marker.
 from __future__ import annotations
 
 import contextlib
+import os
+import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,15 +120,18 @@ def view(paths: str | Path | Sequence[str | Path], rrd: str | Path | None = None
 
     One path is taken with the segment files beside it (`run.seg1.mcap`, ...). A conversion
     that stops part-way (a `RecordingError` for a chunk corrupt in the middle, Ctrl-C) leaves
-    no `rrd`: a cut file would show half the session as if it were all of it."""
+    no `rrd`: a cut file would show half the session as if it were all of it. The file is
+    written beside `rrd` under a hidden name (`partial_rrd_path`) and renamed onto it once
+    whole, so an existing `rrd` (`view -f`) stays as it was until then."""
     from replay import find_segments
     if isinstance(paths, (str, Path)):
         paths = [paths]
     files = find_segments(paths[0]) if len(paths) == 1 else list(paths)
     recording = open_recording(files)
-    target = str(rrd) if rrd is not None else "spawn"
     if rrd is not None and not str(rrd).endswith(".rrd"):
         raise ValueError(f"--rrd {rrd}: the file name must end in .rrd")
+    partial = partial_rrd_path(rrd) if rrd is not None else None
+    target = str(partial) if partial is not None else "spawn"
     rec = None
     try:
         rec, where = open_stream(target, recording_id=recording.session_id)
@@ -138,12 +143,27 @@ def view(paths: str | Path | Sequence[str | Path], rrd: str | Path | None = None
             rec.disconnect()
             rec = None
             free_streams()
-        if rrd is not None:
+        if partial is not None:
             with contextlib.suppress(OSError):
-                Path(rrd).unlink(missing_ok=True)
+                partial.unlink(missing_ok=True)
         raise
     rec.disconnect()
     rec = None
     free_streams()  # views one after another in a process leave no stream behind
+    if partial is not None:
+        try:
+            os.replace(partial, rrd)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                partial.unlink(missing_ok=True)
+            raise
+        where = str(rrd)
     summary.where = where
     return summary
+
+
+def partial_rrd_path(rrd: str | Path) -> Path:
+    """Where `view` writes `rrd` until it is whole: a hidden, unique name in its folder (the
+    same file system, so the rename is atomic), ending in .rrd as Rerun's file sink needs."""
+    rrd = Path(rrd)
+    return rrd.with_name(f".{rrd.name}.{uuid.uuid4().hex[:12]}.partial.rrd")

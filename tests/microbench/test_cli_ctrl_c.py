@@ -58,14 +58,16 @@ def test_ctrl_c_in_view_removes_the_cut_rrd(tmp_path, monkeypatch):
     def cut_short(recording, rec, progress):  # Ctrl-C once part of the session went to the file
         log_recording(recording, rec, progress)
         rec.flush()
-        assert out.stat().st_size > 0
+        partial, = tmp_path.glob(".v.rrd.*.partial.rrd")  # written beside it until whole
+        assert partial.stat().st_size > 0
         raise KeyboardInterrupt
 
     monkeypatch.setattr(microbench.view, "log_recording", cut_short)
     result = _interrupted(["view", RECORDINGS / "sim-stmq-learning.mcap", "--rrd", out],
                           tmp_path, after_s=60.0)
     _assert_interrupted(result, "interrupted")
-    assert not out.exists()
+    assert not out.exists() and not list(tmp_path.glob("*.rrd")) and \
+        not list(tmp_path.glob(".*.rrd"))
 
 
 def test_calibrate_refuses_a_replay_backend_before_opening_it(tmp_path):

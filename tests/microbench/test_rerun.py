@@ -804,6 +804,23 @@ def test_view_of_a_recording_corrupt_in_the_middle_leaves_no_cut_rrd(tmp_path):
         assert not out.exists()
 
 
+def test_view_that_stops_part_way_keeps_the_rrd_it_was_to_replace(tmp_path):
+    """`view -f` onto a whole .rrd that stops part-way (a chunk corrupt in the middle; Ctrl-C
+    unwinds the same way) deleted the old file too, leaving neither: it stays as it was, and
+    no partial file is left beside it."""
+    corrupt = tmp_path / "corrupt.mcap"
+    data = bytearray((Path(__file__).parents[2] / "recordings" /
+                      "sim-qlearning-capped.mcap").read_bytes())
+    data[140_000:140_064] = b"\xff" * 64
+    corrupt.write_bytes(bytes(data))
+    out = tmp_path / "day.rrd"
+    out.write_bytes(b"the whole session's view")
+    result = CliRunner().invoke(view_command, [str(corrupt), "--rrd", str(out), "-f"])
+    assert result.exit_code == 2 and "corrupted" in result.output, result.output
+    assert out.read_bytes() == b"the whole session's view"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["corrupt.mcap", "day.rrd"]
+
+
 @pytest.mark.parametrize("text, words", [(b"px_per_mm = [5", "Unclosed array"),
                                          (b"px_per_mm = 0.5", "geometry.px_per_mm = 0.5")])
 def test_view_of_a_recording_whose_configuration_does_not_load_names_the_file(tmp_path, text,
