@@ -69,6 +69,25 @@ def checkpoint_session(path: Path) -> tuple[str | None, str]:
     return sid, f"session {_short(sid)}, {counted(done, 'episode')} done"
 
 
+def resume_hint(checkpoint: str | Path) -> str:
+    """How to go on with the session of `checkpoint` (a readable checkpoint): resume it, or,
+    when it has done all its episodes (a plain resume would only say so), extend it with
+    `--episodes N`. A checkpoint whose progress does not read gets the plain resume command
+    (the resume then says what is damaged)."""
+    import tomllib
+    plain = f"resume it with 'microbench learn --resume {checkpoint}'"
+    try:
+        meta = Checkpoint.load(Path(checkpoint)).meta
+        done = int(meta["progress"]["episode"])
+        total = int(tomllib.loads(meta["config_toml"])["session"]["episodes"])
+    except (CheckpointError, tomllib.TOMLDecodeError, KeyError, TypeError, ValueError):
+        return plain
+    if done < total:
+        return plain
+    return (f"it is complete ({done}/{total} episodes): extend it with 'microbench learn "
+            f"--resume {checkpoint} --episodes N' (N > {done})")
+
+
 def _same(a: str | Path, b: str | Path) -> bool:
     return os.path.abspath(a) == os.path.abspath(b)
 
@@ -90,8 +109,7 @@ def check_new_session(record: str | None, checkpoint: str | None, force: bool) -
                 # Resuming is the way on only with a checkpoint of this very session.
                 resumable = (sid is not None and checkpoint and Path(checkpoint).is_file()
                              and checkpoint_session(Path(checkpoint))[0] == sid)
-                hint = (f"resume it with 'microbench learn --resume {checkpoint}'"
-                        if resumable else "recover or move it")
+                hint = resume_hint(checkpoint) if resumable else "recover or move it"
                 raise SessionFileError(f"{first} exists ({recording_session(first)}); {hint}, "
                                        "pick another --record, or pass --force to replace it")
             if later:
@@ -101,8 +119,7 @@ def check_new_session(record: str | None, checkpoint: str | None, force: bool) -
     if checkpoint and Path(checkpoint).is_file() and not force:
         sid, what = checkpoint_session(Path(checkpoint))
         # A file that is no checkpoint (a recording, anything else) cannot be resumed.
-        hint = (f"resume it with 'microbench learn --resume {checkpoint}'" if sid is not None
-                else "move it away")
+        hint = resume_hint(checkpoint) if sid is not None else "move it away"
         raise SessionFileError(f"{checkpoint} exists ({what}); {hint}, pick another "
                                "--checkpoint (by default RUN.ckpt.npz beside --record RUN.mcap), "
                                "or pass --force to replace it")

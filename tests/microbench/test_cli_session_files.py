@@ -65,6 +65,22 @@ def test_running_the_first_command_again_refuses_to_overwrite(tmp_path):
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
 
 
+def test_running_the_first_command_of_a_complete_session_again_says_how_to_extend_it(tmp_path):
+    """It said 'resume it with ...', and that resume only said the session was complete:
+    the refusal says so itself and gives the command that extends it."""
+    learn_tiny(tmp_path, episodes=2)
+    checkpoint = tmp_path / "run.ckpt.npz"
+    hint = (f"it is complete (2/2 episodes): extend it with 'microbench learn --resume "
+            f"{checkpoint} --episodes N' (N > 2)")
+    again = mb("learn", "--config", TINY, "--episodes", 2, "--record", tmp_path / "run.mcap")
+    assert again.exit_code == 2 and hint in again.stderr, again.stderr
+    other = mb("learn", "--config", TINY, "--episodes", 2, "--record", tmp_path / "other.mcap",
+               "--checkpoint", checkpoint)
+    assert other.exit_code == 2 and hint in other.stderr, other.stderr
+    extended = mb("learn", "--resume", checkpoint, "--episodes", 3, "--json")
+    assert extended.exit_code == 0 and last_json(extended)["steps_per_episode"][2:], extended.output
+
+
 def test_force_replaces_the_session_and_its_segments(tmp_path):
     learn_tiny(tmp_path)
     mb("learn", "--resume", tmp_path / "run.ckpt.npz", "--episodes", 3)
