@@ -8,8 +8,8 @@ how). It starts from the `[geometry]` design. On the real backend every stage is
 once first (always: calibration moves every stage; by the bench's build when
 `reference_on_start = true`, else here), and the configured calibration file is not
 loaded; when the part must be moved by hand the command asks for it (pass `--no-prompt` to
-leave it where it is). With `--json` the last line is one JSON object: `out`, `px_per_mm`,
-`residuals`, `pushers`.
+leave it where it is). With `--json` the last line is one JSON object: `out`, `backend`,
+`px_per_mm`, `residuals`, `pushers`.
 """
 
 from __future__ import annotations
