@@ -296,16 +296,22 @@ class PusherFit:
 
     def text(self) -> str:
         """'pusher 0: 24 free pushes, angle deviation median 0.65 degrees (10-90 %: 0.17 to
-        1.98), length ratio median 0.994 (0.962 to 1.002); no warning'; a pusher with fewer
-        free pushes than the window says it had too few to be judged."""
+        1.98), length ratio median 0.994 (0.962 to 1.002); no warning' (one free push gives
+        its own values, without median or spread); a pusher with fewer free pushes than the
+        window says it had too few to be judged."""
         if self.deviation_deg is None or self.length_ratio is None:
             return f"pusher {self.pusher}: no free push, not judged"
         d, r = self.deviation_deg, self.length_ratio
         low, high = SPREAD_PERCENTILES
-        text = (f"pusher {self.pusher}: {counted(self.free_pushes, 'free push', 'free pushes')}, "
-                f"angle deviation median {d.median:.2f} degrees ({low}-{high} %: {d.low:.2f} to "
-                f"{d.high:.2f}), length ratio median {r.median:.3f} ({r.low:.3f} to "
-                f"{r.high:.3f}); ")
+        if self.free_pushes == 1:  # one push has no median or spread: its own values
+            text = (f"pusher {self.pusher}: 1 free push, angle deviation {d.median:.2f} "
+                    f"degrees, length ratio {r.median:.3f}; ")
+        else:
+            text = (f"pusher {self.pusher}: "
+                    f"{counted(self.free_pushes, 'free push', 'free pushes')}, angle deviation "
+                    f"median {d.median:.2f} degrees ({low}-{high} %: {d.low:.2f} to "
+                    f"{d.high:.2f}), length ratio median {r.median:.3f} ({r.low:.3f} to "
+                    f"{r.high:.3f}); ")
         first = self.first_warning
         if first is None and self.free_pushes < WINDOW_PUSHES:
             return text + f"too few to fill the {WINDOW_PUSHES}-push window, not judged"

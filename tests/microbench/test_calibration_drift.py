@@ -330,3 +330,14 @@ def test_info_claims_silence_only_for_the_pushers_a_short_session_judged():
             "free pushes to be judged") in head
     whole = RecordingFit("recorded", 700, (pusher(0, 25), pusher(1, 31), pusher(2, 31))).lines()[0]
     assert "the drift check would not have warned (a 20-push window" in whole
+
+
+def test_info_gives_a_single_free_push_its_own_values_not_a_median_and_spread():
+    """'1 free push, angle deviation median 0.98 degrees (10-90 %: 0.98 to 0.98)' read as a
+    statistic of many: one push reads as what it measured."""
+    from microbench.calibration_drift import PusherFit, Spread
+    one = PusherFit(pusher=1, calibrated_deg=30.0, free_pushes=1,
+                    deviation_deg=Spread(median=0.98, low=0.98, high=0.98),
+                    length_ratio=Spread(median=0.994, low=0.994, high=0.994), first_warning=None)
+    assert one.text() == ("pusher 1: 1 free push, angle deviation 0.98 degrees, length ratio "
+                          "0.994; too few to fill the 20-push window, not judged")
