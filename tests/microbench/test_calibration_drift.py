@@ -188,7 +188,7 @@ def test_a_sim_session_with_one_pusher_turned_names_that_pusher_only():
 def test_a_hil_session_on_a_rotated_calibration_warns_in_its_log(caplog):
     """`learn` attaches the check on hil by itself (no sink given)."""
     config = Config().replace(backend="hil", seed=1, session_episodes=1,
-                              session_max_steps_per_episode=1200)
+                              session_max_steps_per_episode=1200, hil_time_scale=500.0)
 
     def hook(session):
         session.bench.geometry = rotated(session.bench.geometry, 10.0)
