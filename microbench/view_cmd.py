@@ -9,6 +9,8 @@ writable .rrd file (`RerunError` / `OutputPathError` from `rerun_sinks`)."""
 from __future__ import annotations
 
 import ipaddress
+import sys
+from pathlib import Path
 
 import click
 
@@ -94,6 +96,7 @@ def view(paths, rrd, force):
 
     from .rerun_sink import check_target
     from .view import view as run_view
+    existed = rrd is not None and Path(rrd).exists()
     try:
         if rrd is not None:
             check_output_file(rrd, "--rrd", (".rrd",))
@@ -104,6 +107,13 @@ def view(paths, rrd, force):
         summary = run_view(list(paths), rrd, progress=True)
     except (RecordingError, RerunError, OutputPathError, ValueError) as exc:
         fail(str(exc))
+    except KeyboardInterrupt:
+        if rrd is None:
+            raise  # the command line's one line, exit 130
+        # the cut file is removed (`view.view`): say what became of the --rrd
+        click.echo(f"interrupted: {rrd} " + ("left as it was" if existed else "not written"),
+                   err=True)
+        sys.exit(130)
     click.echo(f"{counted(summary.frames, 'frame')}, {counted(summary.pushes, 'push', 'pushes')}, "
                f"{counted(summary.steps, 'step')}, {counted(summary.episodes, 'episode')} "
                f"-> {summary.where}")

@@ -65,9 +65,14 @@ def test_ctrl_c_in_view_removes_the_cut_rrd(tmp_path, monkeypatch):
     monkeypatch.setattr(microbench.view, "log_recording", cut_short)
     result = _interrupted(["view", RECORDINGS / "sim-stmq-learning.mcap", "--rrd", out],
                           tmp_path, after_s=60.0)
-    _assert_interrupted(result, "interrupted")
+    _assert_interrupted(result, f"interrupted: {out} not written")
     assert not out.exists() and not list(tmp_path.glob("*.rrd")) and \
         not list(tmp_path.glob(".*.rrd"))
+    out.write_bytes(b"yesterday's whole view")  # replaced with -f only once the new one is whole
+    result = _interrupted(["view", RECORDINGS / "sim-stmq-learning.mcap", "--rrd", out, "-f"],
+                          tmp_path, after_s=60.0)
+    _assert_interrupted(result, f"interrupted: {out} left as it was")
+    assert out.read_bytes() == b"yesterday's whole view" and not list(tmp_path.glob(".*.rrd"))
 
 
 def test_calibrate_refuses_a_replay_backend_before_opening_it(tmp_path):
