@@ -10,6 +10,7 @@ intermediate frame of a reset by pushes) is shown without the part's marker.
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
 import uuid
 from collections.abc import Sequence
@@ -23,6 +24,8 @@ from replay import schema as S
 from replay.records import EpisodeRecord, PushRecord, SnapshotRecord, StepRecord
 from replay.settings import recording_geometry
 
+from .checkpoint import STALE_TEMPORARY_S
+from .outputs import remove_stale
 from .rerun_sink import SessionLogger, flush_stream, free_streams, open_stream
 from .sinks import terminal_bar
 
@@ -122,7 +125,8 @@ def view(paths: str | Path | Sequence[str | Path], rrd: str | Path | None = None
     that stops part-way (a `RecordingError` for a chunk corrupt in the middle, Ctrl-C) leaves
     no `rrd`: a cut file would show half the session as if it were all of it. The file is
     written beside `rrd` under a hidden name (`partial_rrd_path`) and renamed onto it once
-    whole, so an existing `rrd` (`view -f`) stays as it was until then."""
+    whole, so an existing `rrd` (`view -f`) stays as it was until then; such files a killed
+    view left there (older than `checkpoint.STALE_TEMPORARY_S`) are removed then."""
     from replay import find_segments
     if isinstance(paths, (str, Path)):
         paths = [paths]
@@ -138,26 +142,23 @@ def view(paths: str | Path | Sequence[str | Path], rrd: str | Path | None = None
         without_wall_clock(rec)
         summary = log_recording(recording, rec, progress)
         flush_stream(rec, 60.0)
+        rec.disconnect()
+        rec = None
+        free_streams()  # views one after another in a process leave no stream behind
+        if partial is not None:
+            os.replace(partial, rrd)
+            where = str(rrd)
     except BaseException:
         if rec is not None:
             rec.disconnect()
-            rec = None
             free_streams()
         if partial is not None:
             with contextlib.suppress(OSError):
                 partial.unlink(missing_ok=True)
         raise
-    rec.disconnect()
-    rec = None
-    free_streams()  # views one after another in a process leave no stream behind
-    if partial is not None:
-        try:
-            os.replace(partial, rrd)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                partial.unlink(missing_ok=True)
-            raise
-        where = str(rrd)
+    if partial is not None:  # and those of views killed before they could remove theirs
+        remove_stale(partial.parent, f".{glob.escape(Path(rrd).name)}.*.partial.rrd",
+                     STALE_TEMPORARY_S)
     summary.where = where
     return summary
 

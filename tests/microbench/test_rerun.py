@@ -310,8 +310,16 @@ def test_view_command_writes_rrd(session, tmp_path):
     kept = CliRunner().invoke(view_command, [str(mcap), "--rrd", str(out)])
     assert kept.exit_code == 2 and "already exists" in kept.output and "--force" in kept.output
     assert out.read_bytes() == b"a day of viewing"
+    # the hidden file of a view killed an hour ago goes once a view of the same file is whole;
+    # a fresh one (another view writing now) stays
+    killed = tmp_path / ".cmd.rrd.0123456789ab.partial.rrd"
+    writing = tmp_path / ".cmd.rrd.x.partial.rrd"
+    killed.write_bytes(b"cut")
+    writing.write_bytes(b"growing")
+    os.utime(killed, (time.time() - 3600, time.time() - 3600))
     replaced = CliRunner().invoke(view_command, [str(mcap), "--rrd", str(out), "-f"])
     assert replaced.exit_code == 0 and read_rrd(out)[FRAME]
+    assert not killed.exists() and writing.exists()
 
 
 def test_learn_never_replaces_a_rerun_file_without_force(tmp_path):
